@@ -1,0 +1,1 @@
+"""Collection, storage and reading of teacher-student driving datasets. Never imports distill."""

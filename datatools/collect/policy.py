@@ -1,0 +1,41 @@
+"""The Policy protocol: anything that drives. The rule-based expert is one, a teacher checkpoint another.
+
+datatools never imports distill; cli/ wires a teacher checkpoint in as a Policy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from datatools.sim.state import SceneState
+
+
+@dataclass
+class Observation:
+    measurements: np.ndarray  # (6,) Roach measurements (schemas FieldSpec "measurements")
+    command: int
+    target_point: np.ndarray  # (2,) ego frame
+    bev: np.ndarray | None = None  # (C, H, W) uint8 privileged BEV, None for sensor-only agents
+    scene: SceneState | None = None  # privileged full state, None for sensor-only agents
+    sensors: dict[str, np.ndarray] = field(default_factory=dict)  # frame fields: camera.*, lidar.*, imu.*, ...
+
+
+@dataclass
+class PolicyOutput:
+    native: np.ndarray  # (2,) accel, steer in [-1, 1] (steer positive = left)
+    alpha: np.ndarray | None = None  # (2,) Beta parameters when the policy has them
+    beta: np.ndarray | None = None
+    value: float | None = None
+    taps: dict[str, np.ndarray] = field(default_factory=dict)  # named feature taps (schemas.ALL_TAPS)
+
+
+@runtime_checkable
+class Policy(Protocol):
+    name: str
+    privileged: bool  # True: needs obs.bev / obs.scene; False: sensors only
+
+    def reset(self, seed: int) -> None: ...
+
+    def act(self, obs: Observation) -> PolicyOutput: ...

@@ -1,0 +1,75 @@
+"""Storage contracts: what a writer takes and what every shard records about its episodes."""
+from __future__ import annotations
+
+from dataclasses import dataclass, asdict, field
+from typing import Protocol
+
+
+@dataclass
+class EpisodeMeta:
+    episode_id: str
+    scenario: str
+    seed: int
+    policy: str = ""
+    worker: int = 0
+
+
+@dataclass
+class EpisodeOutcome:
+    outcome: str  # schemas.OUTCOMES
+    route_completion: float
+    num_steps: int
+    collision_step: int = -1
+    last_moving_step: int = -1
+    extras: dict = field(default_factory=dict)
+
+
+@dataclass
+class EpisodeRecord:
+    """What a shard stores about each complete episode it holds (enough to rebuild episodes.parquet)."""
+
+    meta: EpisodeMeta
+    outcome: EpisodeOutcome
+    start_row: int
+    num_frames: int
+
+    def to_dict(self) -> dict:
+        return {"meta": asdict(self.meta), "outcome": asdict(self.outcome),
+                "start_row": self.start_row, "num_frames": self.num_frames}
+
+    @staticmethod
+    def from_dict(d: dict) -> "EpisodeRecord":
+        return EpisodeRecord(EpisodeMeta(**d["meta"]), EpisodeOutcome(**d["outcome"]), d["start_row"], d["num_frames"])
+
+
+@dataclass
+class ShardInfo:
+    shard_id: str  # file/dir name under shards/, e.g. "w00-000003.zarr"
+    format: str
+    num_frames: int
+    nbytes: int
+    episodes: list[EpisodeRecord]
+
+
+class ShardWriter(Protocol):
+    """Writes whole episodes into one shard. Nothing is visible to readers before commit()."""
+
+    format: str
+
+    def begin_episode(self, meta: EpisodeMeta) -> None: ...
+
+    def write_frame(self, frame: dict) -> None: ...
+
+    def end_episode(self, outcome: EpisodeOutcome) -> None: ...
+
+    def abort_episode(self) -> None: ...
+
+    @property
+    def num_frames(self) -> int: ...
+
+    @property
+    def nbytes(self) -> int: ...
+
+    def commit(self) -> ShardInfo: ...
+
+    def abort(self) -> None: ...

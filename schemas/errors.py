@@ -1,0 +1,45 @@
+"""Errors that reach a user as one clear line (the CLI prints str(err) and exits non-zero)."""
+
+
+class DrivekitError(Exception):
+    """Base of every error the CLI turns into a one-line message and a non-zero exit."""
+
+    exit_code = 1
+
+
+class SchemaError(DrivekitError):
+    """A frame, manifest or table does not match the schema."""
+
+
+class UnknownVersionError(SchemaError):
+    """A file declares a schema version this drivekit does not know."""
+
+    exit_code = 3
+
+
+class FrameValueError(SchemaError):
+    """A frame holds a bad value (NaN/inf, wrong shape or dtype); the message names the field."""
+
+
+class DatasetNotFoundError(DrivekitError):
+    """A path that should hold a dataset does not."""
+
+    exit_code = 2
+
+
+class CorruptShardError(DrivekitError):
+    """A shard fails its checksum, is truncated, or cannot be parsed."""
+
+    exit_code = 4
+
+
+class TeacherMismatchError(DrivekitError):
+    """The teacher checkpoint's sha256 differs from the one recorded in the dataset."""
+
+    exit_code = 5
+
+
+class StorageFullError(DrivekitError):
+    """The disk filled up while writing; the partial shard was discarded, committed shards are intact."""
+
+    exit_code = 6

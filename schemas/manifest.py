@@ -1,0 +1,158 @@
+"""dataset.json (the manifest), episodes.parquet and index.parquet: each versioned.
+
+A dataset root holds::
+
+    dataset.json        manifest: schema version, full field list, configs, teacher sha256, counts
+    episodes.parquet    one row per episode (derived: rebuildable from the shards)
+    index.parquet       one row per frame (derived: rebuildable from the shards)
+    shards/             <shard_id>.zarr directories or <shard_id>.mcap files; .tmp-* while being written
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field, asdict
+from pathlib import Path
+
+import pyarrow as pa
+
+from .errors import DatasetNotFoundError, SchemaError, UnknownVersionError
+from .frame import FrameSchema, FRAME_SCHEMA_VERSION
+
+MANIFEST_VERSION = 1
+EPISODES_TABLE_VERSION = 1
+INDEX_TABLE_VERSION = 1
+SHARD_VERSION = 1
+
+MANIFEST_NAME = "dataset.json"
+EPISODES_NAME = "episodes.parquet"
+INDEX_NAME = "index.parquet"
+SHARDS_DIR = "shards"
+TMP_PREFIX = ".tmp-"
+
+OUTCOMES = ("success", "collision", "off_road", "timeout", "stuck", "running")
+
+
+@dataclass
+class DatasetManifest:
+    format: str  # "zarr" | "mcap"
+    schema: dict  # FrameSchema.to_dict()
+    teacher_sha256: str | None = None
+    teacher: dict = field(default_factory=dict)  # provenance of the teacher checkpoint (path, config)
+    sim: dict = field(default_factory=dict)  # simulator / scenario config
+    collector: dict = field(default_factory=dict)  # collector version, store_every, policy name, ...
+    counts: dict = field(default_factory=lambda: {"episodes": 0, "frames": 0, "shards": 0})
+    stats: dict = field(default_factory=dict)  # per-field summary statistics (optional)
+    fps: float = 2.0  # stored frame rate
+    version: int = MANIFEST_VERSION
+    description: str = ""
+
+    @property
+    def frame_schema(self) -> FrameSchema:
+        return FrameSchema.from_dict(self.schema)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2, sort_keys=False)
+
+    @staticmethod
+    def from_dict(d: dict, source: str = "dataset.json") -> "DatasetManifest":
+        if not isinstance(d, dict) or "version" not in d:
+            raise SchemaError(f"{source}: not a drivekit manifest (no 'version' key)")
+        if d["version"] != MANIFEST_VERSION:
+            raise UnknownVersionError(f"{source}: manifest version {d['version']!r} is not known "
+                                      f"(this drivekit reads version {MANIFEST_VERSION}); upgrade drivekit")
+        sv = d.get("schema", {}).get("version")
+        if sv != FRAME_SCHEMA_VERSION:
+            raise UnknownVersionError(f"{source}: frame schema version {sv!r} is not known "
+                                      f"(this drivekit reads version {FRAME_SCHEMA_VERSION}); upgrade drivekit")
+        known = set(DatasetManifest.__dataclass_fields__)
+        return DatasetManifest(**{k: v for k, v in d.items() if k in known})
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write a small file atomically: temp file in the same folder, fsync, rename."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=TMP_PREFIX + path.name + ".")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def write_manifest(root: str | os.PathLike, m: DatasetManifest) -> None:
+    atomic_write_bytes(Path(root) / MANIFEST_NAME, m.to_json().encode())
+
+
+def read_manifest(root: str | os.PathLike) -> DatasetManifest:
+    root = Path(root)
+    if not root.exists():
+        raise DatasetNotFoundError(f"no dataset at {root}: path does not exist")
+    p = root / MANIFEST_NAME
+    if not p.is_file():
+        raise DatasetNotFoundError(f"no dataset at {root}: {MANIFEST_NAME} not found")
+    try:
+        d = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise SchemaError(f"{p}: not valid JSON ({e.msg if hasattr(e, 'msg') else e})") from None
+    return DatasetManifest.from_dict(d, source=str(p))
+
+
+# ---------------------------------------------------------------------------------------------- tables
+EPISODES_SCHEMA = pa.schema([
+    ("episode_id", pa.string()),
+    ("scenario", pa.string()),
+    ("seed", pa.int64()),
+    ("outcome", pa.string()),  # one of OUTCOMES
+    ("route_completion", pa.float32()),
+    ("num_frames", pa.int64()),
+    ("num_steps", pa.int64()),  # policy steps driven (frames are every store_every-th step)
+    ("shard", pa.string()),
+    ("shard_row", pa.int64()),  # first row of the episode in its shard
+    ("policy", pa.string()),
+    ("worker", pa.int32()),
+    ("collision_step", pa.int64()),  # -1 when none
+    ("last_moving_step", pa.int64()),
+], metadata={b"drivekit.table": b"episodes", b"drivekit.version": str(EPISODES_TABLE_VERSION).encode()})
+
+INDEX_SCHEMA = pa.schema([
+    ("episode_id", pa.string()),
+    ("step", pa.int64()),
+    ("frame", pa.int64()),  # frame number within the episode
+    ("t_ns", pa.int64()),
+    ("shard", pa.string()),
+    ("row", pa.int64()),  # row within the shard
+    ("speed", pa.float32()),
+    ("command", pa.int8()),
+    ("throttle", pa.float32()),
+    ("steer", pa.float32()),
+    ("brake", pa.float32()),
+    ("teacher_throttle", pa.float32()),
+    ("teacher_steer", pa.float32()),
+    ("teacher_brake", pa.float32()),
+    ("rule_override", pa.bool_()),
+    ("rule_id", pa.int8()),
+    ("collision", pa.bool_()),
+    ("outcome", pa.string()),  # the episode's outcome, repeated for filtering
+    ("frames_to_end", pa.int64()),  # frames left until the episode's last frame
+], metadata={b"drivekit.table": b"index", b"drivekit.version": str(INDEX_TABLE_VERSION).encode()})
+
+
+def check_table_version(table: pa.Table, kind: str, source: str) -> None:
+    md = table.schema.metadata or {}
+    expected = {"episodes": EPISODES_TABLE_VERSION, "index": INDEX_TABLE_VERSION}[kind]
+    got_kind = md.get(b"drivekit.table", b"").decode()
+    if got_kind != kind:
+        raise SchemaError(f"{source}: not a drivekit {kind} table")
+    v = md.get(b"drivekit.version", b"").decode()
+    if v != str(expected):
+        raise UnknownVersionError(f"{source}: {kind} table version {v!r} is not known "
+                                  f"(this drivekit reads version {expected}); run `drivekit index ROOT --rebuild`")
