@@ -73,3 +73,29 @@ class ShardWriter(Protocol):
     def commit(self) -> ShardInfo: ...
 
     def abort(self) -> None: ...
+
+
+class ShardReader(Protocol):
+    """Reads one committed shard. Every format's reader returns the same values for the same frames."""
+
+    format: str
+    path: str
+    episodes: list[EpisodeRecord]  # complete episodes in row order
+
+    @property
+    def num_frames(self) -> int: ...
+
+    def read_field(self, name: str, rows=None):
+        """Values of one field for `rows` (None: all; a slice or an int array), stacked on a leading axis.
+        Strings come back as a list[str]."""
+        ...
+
+    def read_frame(self, row: int) -> dict: ...
+
+    def iter_frames(self): ...
+
+    def verify(self) -> list[str]:
+        """Checksum and structure problems, one line each; empty when the shard is whole."""
+        ...
+
+    def close(self) -> None: ...
