@@ -1,14 +1,87 @@
 """Synthetic frames that follow a FrameSchema: realistic value ranges, for tests and benchmarks."""
 from __future__ import annotations
 
+import zlib
+
+import cv2
 import numpy as np
 
+from .bev import BevLayout
 from .frame import FrameSchema
+
+
+def _stable_seed(*parts) -> int:
+    # hash() of a str changes from process to process; a dataset written twice must hold the same bytes
+    return zlib.crc32(repr(parts).encode())
+
+
+def synthetic_bev(layout: BevLayout, episode_id: str, step: int, seed: int = 0) -> np.ndarray:
+    """A BEV raster with the structure of a real one: a curving multi-lane road, solid and broken lane
+    markings, a 16 px route along the ego lane, and rotated vehicle boxes that move between history steps.
+
+    The scene is fixed per episode and the ego drives through it, so consecutive frames differ the way
+    real ones do (a plain frame of axis-aligned bars compresses ~1000x, far better than real masks).
+    """
+    scene = np.random.default_rng(_stable_seed("bev", episode_id, seed))
+    size, ppm = layout.size_px, layout.px_per_m
+    ego_row, ego_col = size - layout.ego_from_bottom_px, size // 2
+    n_lanes = int(scene.integers(2, 5))
+    lane_w = 3.75 * ppm
+    ego_lane = int(scene.integers(0, n_lanes))
+    amp, wavelength, phase = scene.uniform(2, 12), scene.uniform(60, 160), scene.uniform(0, 2 * np.pi)
+    travelled_m = step * 1.5  # ~15 m/s at 10 Hz
+    rows = np.arange(-20, size + 21, 4, dtype=np.float64)
+    ahead_m = (ego_row - rows) / ppm + travelled_m
+
+    def centre_col(ahead):  # road centre line in pixels for a distance ahead of the episode start
+        return ego_col + (amp * np.sin(2 * np.pi * ahead / wavelength + phase)
+                          - amp * np.sin(2 * np.pi * travelled_m / wavelength + phase)) * ppm
+
+    left_edge = centre_col(ahead_m) - (ego_lane + 0.5) * lane_w
+
+    def line(offset_px):
+        return np.stack([left_edge + offset_px, rows], -1).round().astype(np.int32)
+
+    m = np.zeros(layout.shape, np.uint8)
+    road = np.concatenate([line(0), line(n_lanes * lane_w)[::-1]])
+    cv2.fillPoly(m[0], [road], 255)
+    lane_ch = m[2]
+    for k in (0, n_lanes):
+        cv2.polylines(lane_ch, [line(k * lane_w)], False, 255, 1)
+    dash_px = 3 * ppm
+    for k in range(1, n_lanes):
+        pts = line(k * lane_w)
+        on = ((ahead_m * ppm) // dash_px) % 4 == 0  # 3 m painted, 9 m gap
+        for a, b, draw in zip(pts[:-1], pts[1:], on[:-1]):
+            if draw:
+                cv2.line(lane_ch, tuple(int(v) for v in a), tuple(int(v) for v in b), 120, 1)
+    route = line((ego_lane + 0.5) * lane_w)
+    cv2.polylines(m[layout.route_channel], [route[rows <= ego_row + 2]], False, 255, 16)
+
+    n_vehicles = int(scene.integers(3, 9))
+    lanes = scene.integers(0, n_lanes, n_vehicles)
+    starts = scene.uniform(-10, 60, n_vehicles)
+    speeds = scene.uniform(8, 20, n_vehicles)
+    vehicle_channels = [i for i, c in enumerate(layout.channels) if c.name.startswith("vehicle.")]
+    for ch, hist in zip(vehicle_channels, layout.history_steps):
+        t = (step + hist + 1) * 0.1
+        for lane, s0, v in zip(lanes, starts, speeds):
+            ahead = s0 + v * t
+            row = ego_row - (ahead - travelled_m) * ppm
+            if not -30 < row < size + 30:
+                continue
+            d = 1.0 / ppm
+            col = (centre_col(np.array([ahead]))[0] - (ego_lane + 0.5) * lane_w + (lane + 0.5) * lane_w)
+            slope = (centre_col(np.array([ahead + d]))[0] - centre_col(np.array([ahead]))[0]) / (d * ppm)
+            angle = np.degrees(np.arctan(slope))
+            box = cv2.boxPoints(((col, row), (2.0 * ppm, 4.6 * ppm), -angle)).round().astype(np.int32)
+            cv2.fillPoly(m[ch], [box], 255)
+    return m
 
 
 def synthetic_frame(schema: FrameSchema, episode_id: str, step: int, seed: int = 0,
                     rng: np.random.Generator | None = None) -> dict:
-    rng = rng or np.random.default_rng(hash((episode_id, step)) & 0xFFFFFFFF)
+    rng = rng or np.random.default_rng(_stable_seed(episode_id, step, seed))
     frame: dict = {}
     for spec in schema:
         if spec.optional and spec.name not in schema.fields:
@@ -52,16 +125,7 @@ def synthetic_frame(schema: FrameSchema, episode_id: str, step: int, seed: int =
         elif n == "lidar.num_points":
             continue
         elif n == "bev.masks":
-            c, h, w = spec.shape
-            m = np.zeros(spec.shape, np.uint8)
-            m[0, :, 60:132] = 255
-            m[1, 40:, 88:104] = 255
-            m[2, :, 60:62] = 255
-            m[2, :, 95:97] = 120
-            for k in range(3, 7):
-                y0 = 20 + 10 * k + step % 7
-                m[k, y0:y0 + 22, 70:80] = 255
-            frame[n] = m
+            frame[n] = synthetic_bev(schema.layout, episode_id, step, seed)
         elif n.startswith("teacher.") and len(spec.shape) >= 1 and n not in ("teacher.alpha", "teacher.beta"):
             x = rng.normal(0, 1, spec.shape).astype(np.float32)
             frame[n] = np.maximum(x, 0)  # post-ReLU taps are half zeros
