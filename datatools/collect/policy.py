@@ -39,3 +39,14 @@ class Policy(Protocol):
     def reset(self, seed: int) -> None: ...
 
     def act(self, obs: Observation) -> PolicyOutput: ...
+
+
+def sensor_only(obs: Observation) -> Observation:
+    """The observation a sensor-only agent may see: no BEV, no scene state, no privileged sensor field."""
+    from schemas import FrameSchema
+
+    privileged = {f.name for f in FrameSchema().fields.values() if f.privileged}
+    sensors = {k: v for k, v in obs.sensors.items()
+               if k not in privileged and not k.endswith((".depth", ".semantic"))}
+    return Observation(measurements=obs.measurements, command=obs.command, target_point=obs.target_point,
+                       bev=None, scene=None, sensors=sensors)

@@ -1,0 +1,231 @@
+"""Parallel, resumable collection: one simulator per process, each process writing its own shards.
+
+Episode ids come from the plan, so workers never coordinate; `finalize_dataset` merges the index at the end.
+`resume=True` discards the temp shards of a killed run, skips the episodes already in committed shards and
+drives the rest, so a resumed run ends with exactly the planned episodes.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import queue as queue_mod
+import shutil
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from schemas import FrameSchema, SHARDS_DIR, TMP_PREFIX
+from schemas.errors import DrivekitError
+from datatools.collect.collector import CollectConfig, EpisodeRunner, COLLECTOR_VERSION
+from datatools.collect.plan import EpisodePlan, split_by_family
+
+PolicyFactory = Callable[[], object]
+
+
+@dataclass
+class CollectSummary:
+    root: str
+    planned: int
+    skipped: int  # already present (resume)
+    done: int
+    failed: int
+    frames: int
+    seconds: float
+    outcomes: dict = field(default_factory=dict)
+    failures: list = field(default_factory=list)
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else 0.0
+
+
+def episodes_present(root: str) -> set[str]:
+    """Episode ids held by committed shards (temp shards do not count)."""
+    from datatools.store.index import committed_episode_ids
+
+    return committed_episode_ids(root)
+
+
+def discard_temp_shards(root: str) -> int:
+    d = Path(root) / SHARDS_DIR
+    n = 0
+    if d.is_dir():
+        for p in d.iterdir():
+            if p.name.startswith(TMP_PREFIX):
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
+                n += 1
+    return n
+
+
+def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, root: str, fmt: str,
+                 policy_factory: PolicyFactory, expert_factory: PolicyFactory | None, manifest_extra: dict,
+                 max_shard_frames: int, events) -> dict:
+    """Runs in a fresh process: drives `plans` (one env family) and writes this worker's shards."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except Exception:
+        pass
+    from datatools.store.dataset import DatasetWriter
+
+    policy = policy_factory()
+    expert = expert_factory() if expert_factory is not None else None
+    runner = EpisodeRunner(cfg, policy, expert)
+    results = {"done": 0, "failed": 0, "frames": 0, "outcomes": {}, "failures": []}
+    with DatasetWriter(root, runner.schema, format=fmt, worker=task_idx, max_shard_frames=max_shard_frames,
+                       threaded=True, **manifest_extra) as writer:
+        for plan in plans:
+            frames = [0]
+
+            def on_frame():
+                frames[0] += 1
+                if events is not None:
+                    events.put(("frame", 1))
+
+            try:
+                out = runner.run(plan, writer, worker=task_idx, on_frame=on_frame)
+            except DrivekitError:
+                raise
+            except Exception as e:  # a simulator crash loses this episode only
+                results["failed"] += 1
+                results["failures"].append(f"{plan.episode_id}: {type(e).__name__}: {e}")
+                if events is not None:
+                    events.put(("failed", plan.episode_id))
+                if os.environ.get("DRIVEKIT_DEBUG"):
+                    traceback.print_exc()
+                continue
+            results["done"] += 1
+            results["frames"] += frames[0]
+            results["outcomes"][out.outcome] = results["outcomes"].get(out.outcome, 0) + 1
+            if events is not None:
+                events.put(("episode", out.outcome))
+    return results
+
+
+def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFactory, *,
+            fmt: str = "zarr", workers: int = 1, resume: bool = False, expert_factory: PolicyFactory | None = None,
+            manifest_extra: dict | None = None, max_shard_frames: int = 256, progress: bool = True) -> CollectSummary:
+    from datatools.store.dataset import finalize_dataset
+
+    t0 = time.perf_counter()
+    root = str(root)
+    manifest_extra = dict(manifest_extra or {})
+    manifest_extra.setdefault("collector", {})
+    manifest_extra["collector"] = {"version": COLLECTOR_VERSION, **cfg.to_dict(), **manifest_extra["collector"]}
+    manifest_extra.setdefault("fps", 10.0 / cfg.store_every)
+    skipped = 0
+    shards_dir = Path(root) / SHARDS_DIR
+    if shards_dir.exists() and any(shards_dir.iterdir()):
+        if not resume:
+            present = episodes_present(root)
+            clash = [p.episode_id for p in plans if p.episode_id in present]
+            if clash:
+                raise DrivekitError(f"{root} already holds {len(clash)} of the planned episodes "
+                                    f"(e.g. {clash[0]}); use --resume to continue that run or pick another --out")
+        discard_temp_shards(root)
+        present = episodes_present(root)
+        before = len(plans)
+        plans = [p for p in plans if p.episode_id not in present]
+        skipped = before - len(plans)
+    summary = CollectSummary(root, len(plans) + skipped, skipped, 0, 0, 0, 0.0)
+    tasks = split_by_family(plans, workers) if plans else []
+    ctx = mp.get_context("spawn")
+    manager = ctx.Manager() if progress else None
+    events = manager.Queue() if manager is not None else None
+    bar = _Progress(len(plans), enabled=progress)
+    try:
+        with bar, ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, max_tasks_per_child=1) as pool:
+            # task indices continue after a resumed run's so shard names never collide
+            base = _next_worker_index(root)
+            futs = [pool.submit(_worker_task, base + i, t, cfg, root, fmt, policy_factory, expert_factory,
+                                manifest_extra, max_shard_frames, events) for i, t in enumerate(tasks)]
+            pending = set(futs)
+            while pending:
+                _drain(events, bar)
+                done_now = [f for f in pending if f.done()]
+                for f in done_now:
+                    pending.discard(f)
+                    r = f.result()
+                    summary.done += r["done"]
+                    summary.failed += r["failed"]
+                    summary.frames += r["frames"]
+                    summary.failures += r["failures"]
+                    for k, v in r["outcomes"].items():
+                        summary.outcomes[k] = summary.outcomes.get(k, 0) + v
+                if pending:
+                    time.sleep(0.05)
+            _drain(events, bar)
+    finally:
+        if manager is not None:
+            manager.shutdown()
+    finalize_dataset(root)
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def _next_worker_index(root: str) -> int:
+    d = Path(root) / SHARDS_DIR
+    best = -1
+    if d.is_dir():
+        for p in d.iterdir():
+            name = p.name
+            if name.startswith("w") and "-" in name:
+                try:
+                    best = max(best, int(name[1:name.index("-")]))
+                except ValueError:
+                    pass
+    return best + 1
+
+
+def _drain(events, bar) -> None:
+    if events is None:
+        return
+    while True:
+        try:
+            kind, val = events.get_nowait()
+        except (queue_mod.Empty, EOFError, OSError):
+            return
+        bar.update(kind, val)
+
+
+class _Progress:
+    """rich progress bar: episodes done, frames/s, failures."""
+
+    def __init__(self, total: int, enabled: bool = True):
+        self.enabled = enabled
+        self.total = total
+        self.frames = 0
+        self.failed = 0
+        self.t0 = time.perf_counter()
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.progress import Progress, BarColumn, TextColumn, TimeElapsedColumn, MofNCompleteColumn
+
+            self.p = Progress(TextColumn("collect"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                              TimeElapsedColumn(), transient=False)
+            self.p.__enter__()
+            self.task = self.p.add_task("collect", total=self.total, info="")
+        return self
+
+    def update(self, kind, val):
+        if not self.enabled:
+            return
+        if kind == "frame":
+            self.frames += val
+        elif kind == "episode":
+            self.p.advance(self.task)
+        elif kind == "failed":
+            self.failed += 1
+            self.p.advance(self.task)
+        fps = self.frames / max(1e-6, time.perf_counter() - self.t0)
+        self.p.update(self.task, info=f"{self.frames} frames  {fps:.1f} frames/s  {self.failed} failed")
+
+    def __exit__(self, *a):
+        if self.enabled:
+            self.p.__exit__(*a)
