@@ -1,0 +1,209 @@
+"""DistillConfig: every switch of the DriveAdapter recipe and its ablations (paper Tables 4-6) in one dataclass.
+
+A YAML file may name a `base:` YAML (relative to itself) and override only what differs, so each ablation
+file says exactly what it changes. Unknown keys and bad values are refused with one clear line.
+"""
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from schemas.errors import DrivekitError
+from schemas.taps import CONV_TAPS
+
+
+class ConfigError(DrivekitError):
+    """A YAML recipe has an unknown key or a bad value."""
+
+    exit_code = 2
+
+
+TARGETS = ("bev", "cnn2", "cnn4", "cnn6", "latent", "action")
+# The paper's CNN-i counts Roach's convs from 1; our taps count from 0 (cnn0..cnn5).
+TARGET_TAP = {"cnn2": "cnn1", "cnn4": "cnn3", "cnn6": "cnn5", "latent": "latent"}
+ADAPTERS = ("all", "early", "late", "none")
+CAMERA_LIFTS = ("ipm", "lss")
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 1e-4
+    weight_decay: float = 1e-7
+    schedule: str = "cosine"  # "cosine" | "constant"
+    warmup_steps: int = 0
+    grad_clip: float = 35.0  # L2 norm
+
+
+@dataclass
+class LossConfig:
+    # feature alignment: smooth L1 per tap; FACTS.md gives cnn0..cnn5 and latent. The public release aligns no
+    # policy_head feature, so its weight is 0 (its adapter learns from the action loss only).
+    tap_weights: dict = field(default_factory=lambda: {**dict(zip(CONV_TAPS, (50.0, 20.0, 10.0, 5.0, 2.0, 1.0))),
+                                                       "latent": 2.5, "policy_head": 0.0})
+    action_weight: float = 2.0
+    override_accel_beta: tuple = (0.8, 5.5)  # target accel Beta on rule-override frames (a firm brake)
+    seg_weight: float = 1.0
+    seg_bce_weight: float = 1.0
+    seg_dice_weight: float = 1.0
+
+
+@dataclass
+class StudentConfig:
+    bev_res_m: float = 0.4  # student grid cell; the teacher's window is 0.2 m/px, F is upsampled to it
+    margin_m: float = 0.0  # student grid extends this far beyond the teacher window on every side (cropped)
+    use_lidar: bool = True
+    use_cameras: bool = True
+    history: bool = True  # one history frame [-1, 0] for LiDAR (stacked sweeps) and cameras (warped BEV)
+    lidar_channels: int = 32
+    camera_channels: int = 32
+    image_stride: int = 4
+    camera_lift: str = "ipm"  # "ipm" (bilinear sampling at fixed heights) | "lss" (lift-splat, depth bins)
+    ipm_heights_m: tuple = (0.0, 1.0)
+    lss_depth_bins: int = 24
+    lss_depth_m: tuple = (2.0, 40.0)
+    raw_channels: int = 64  # channels of the fused raw BEV feature F
+
+
+@dataclass
+class AdapterConfig:
+    # channels of the raw-feature conv stack, one per teacher conv (the public release uses 256..1024; scaled
+    # down by default so CPU training is practical)
+    raw_stack_channels: tuple = (32, 32, 64, 64, 128, 128)
+    raw_proj_dim: int = 1024  # projection of the flattened last raw feature, fed to the 1D adapters
+    head_hidden: int = 256  # hidden size of the student's own heads (latent / action targets)
+
+
+@dataclass
+class DistillConfig:
+    name: str = "driveadapter"
+    description: str = ""
+    target: str = "bev"  # what the student predicts: bev | cnn2 | cnn4 | cnn6 | latent | action (paper Table 6)
+    adapters: str = "all"  # all | early (2D maps only) | late (1D features only) | none
+    raw_bev_feature: bool = True  # adapters see the student's raw BEV feature F
+    freeze_teacher: bool = True
+    feature_alignment: bool = True
+    mask: bool = True  # mask feature alignment on rule-override frames
+    action_loss: bool = True
+    seg_loss: bool = True
+    batch_size: int = 96
+    epochs: int = 60
+    seed: int = 0
+    teacher_checkpoint: str | None = None
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    student: StudentConfig = field(default_factory=StudentConfig)
+    adapter: AdapterConfig = field(default_factory=AdapterConfig)
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        def one_of(name, value, options):
+            if value not in options:
+                raise ConfigError(f"config {self.name!r}: {name} must be one of {', '.join(options)}, got {value!r}")
+
+        one_of("target", self.target, TARGETS)
+        one_of("adapters", self.adapters, ADAPTERS)
+        one_of("student.camera_lift", self.student.camera_lift, CAMERA_LIFTS)
+        one_of("optim.schedule", self.optim.schedule, ("cosine", "constant"))
+        if len(self.adapter.raw_stack_channels) != len(CONV_TAPS):
+            raise ConfigError(f"config {self.name!r}: adapter.raw_stack_channels needs {len(CONV_TAPS)} entries")
+        if not (self.student.use_lidar or self.student.use_cameras):
+            raise ConfigError(f"config {self.name!r}: the student needs LiDAR or cameras (both are off)")
+        bad = set(self.loss.tap_weights) - set(CONV_TAPS) - {"latent", "policy_head"}
+        if bad:
+            raise ConfigError(f"config {self.name!r}: loss.tap_weights has unknown taps {sorted(bad)}")
+        if len(self.loss.override_accel_beta) != 2:
+            raise ConfigError(f"config {self.name!r}: loss.override_accel_beta needs (alpha, beta)")
+        for k in ("batch_size", "epochs"):
+            if getattr(self, k) < 1:
+                raise ConfigError(f"config {self.name!r}: {k} must be >= 1")
+        if self.optim.lr <= 0:
+            raise ConfigError(f"config {self.name!r}: optim.lr must be > 0")
+
+    @property
+    def target_tap(self) -> str | None:
+        """The teacher tap the student regresses (None for bev / action)."""
+        return TARGET_TAP.get(self.target)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        return _plain(d)
+
+    @staticmethod
+    def from_dict(d: dict, source: str = "config") -> "DistillConfig":
+        return _build(DistillConfig, d, source)
+
+    @staticmethod
+    def from_yaml(path: str | Path) -> "DistillConfig":
+        return DistillConfig.from_dict(load_yaml_with_base(path), source=str(path))
+
+
+# ---------------------------------------------------------------------------------------------- YAML plumbing
+def _plain(x):
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_yaml_with_base(path: str | Path, _seen: tuple = ()) -> dict:
+    path = Path(path)
+    if path.resolve() in _seen:
+        raise ConfigError(f"{path}: `base:` chain loops back to itself")
+    try:
+        d = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(d, dict):
+        raise ConfigError(f"{path}: a config must be a mapping of keys to values")
+    base = d.pop("base", None)
+    if base is None:
+        return d
+    return _merge(load_yaml_with_base(path.parent / base, _seen + (path.resolve(),)), d)
+
+
+def _build(cls, d: dict, source: str):
+    if not isinstance(d, dict):
+        raise ConfigError(f"{source}: {cls.__name__} section must be a mapping, got {type(d).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - names
+    if unknown:
+        raise ConfigError(f"{source}: unknown key(s) {', '.join(sorted(unknown))} for {cls.__name__}; "
+                          f"known: {', '.join(sorted(names))}")
+    kw = {}
+    for k, v in d.items():
+        t = hints[k]
+        if dataclasses.is_dataclass(t):
+            kw[k] = _build(t, v, f"{source}: {k}")
+        elif t is tuple and isinstance(v, list):
+            kw[k] = tuple(v)
+        elif t is float and isinstance(v, (int, str)) and not isinstance(v, bool):
+            # YAML 1.1 reads "1e-4" (no dot) as a string
+            try:
+                kw[k] = float(v)
+            except ValueError:
+                raise ConfigError(f"{source}: {k} must be a number, got {v!r}") from None
+        elif t in (int, float, bool, str) and not isinstance(v, t):
+            raise ConfigError(f"{source}: {k} must be {t.__name__}, got {v!r}")
+        else:
+            kw[k] = v
+    try:
+        return cls(**kw)
+    except TypeError as e:
+        raise ConfigError(f"{source}: {e}") from None

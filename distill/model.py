@@ -1,0 +1,53 @@
+"""DistillModel: student (sensors -> BEV segmentation + raw feature F) feeding the DriveAdapter model.
+
+    seg, F      = Student(sensors)
+    H_0         = merge(seg) with the drawn route        (target bev only; straight-through hard masks)
+    alpha, beta = DriveAdapter(H_0, measurements, F, route)
+
+`build_distill_model(config, teacher, schema)` builds any recipe of configs/distill/*.yaml.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from schemas.frame import FrameSchema
+from schemas.errors import SchemaError
+
+from .adapter.model import DriveAdapter
+from .config import DistillConfig
+from .student.model import StudentBEV, seg_to_teacher_bev
+from .teacher.model import RoachNet
+
+
+class DistillModel(nn.Module):
+    def __init__(self, config: DistillConfig, teacher: RoachNet, schema: FrameSchema):
+        super().__init__()
+        if teacher.config.in_channels != schema.layout.num_channels or teacher.config.bev_size != schema.layout.size_px:
+            raise SchemaError(f"teacher input {teacher.config.in_channels} x {teacher.config.bev_size} px does not "
+                              f"match the dataset's BEV layout {schema.layout.name!r} {schema.layout.shape}")
+        self.config = config
+        self.layout = schema.layout
+        self.student = StudentBEV(config.student, schema)
+        self.drive = DriveAdapter(teacher, self.student.raw_channels, config)
+
+    @property
+    def teacher(self) -> RoachNet:
+        return self.drive.teacher
+
+    def forward(self, inputs: dict) -> dict:
+        """inputs: student sensor fields (B, T, ...), "measurements" (B, 6) or (B, T, 6), "route_mask" (B, S, S)."""
+        s = self.student(inputs)
+        route = torch.as_tensor(inputs["route_mask"])
+        meas = torch.as_tensor(inputs["measurements"])
+        if meas.ndim == 3:
+            meas = meas[:, -1]
+        bev = seg_to_teacher_bev(s["seg_logits"], route, self.layout) if self.config.target == "bev" else None
+        out = self.drive(bev, meas, s["raw_feature"], route)
+        out["seg_logits"] = s["seg_logits"]
+        out["teacher_input"] = bev
+        return out
+
+
+def build_distill_model(config: DistillConfig, teacher: RoachNet, schema: FrameSchema | None = None) -> DistillModel:
+    return DistillModel(config, teacher, schema or FrameSchema())
