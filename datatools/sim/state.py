@@ -115,6 +115,12 @@ class SceneState:
     scenario: str = ""
     seed: int = 0
     extras: dict = field(default_factory=dict)
+    # added by datatools/sim (all optional, so hand-built states stay valid)
+    speed_limit: float = 0.0  # m/s cruise speed of the route (the scenario's target speed); 0 = unknown
+    outcome: str = "running"  # schemas.OUTCOMES; not "running" exactly when done
+    # privileged intent: per actors_world entry, the (P, 2) world-frame polyline it plans to drive,
+    # starting at its centre (a single point for static obstacles); None when unknown
+    actor_paths: list | None = None
 
     @property
     def route_completion(self) -> float:

@@ -1,0 +1,8 @@
+# Four-way intersection (right of way to the crossing road), ego turns left; spawned IDM traffic.
+name: intersection-left
+family: intersection-left
+target_speed: 9.0
+vehicles_count: 10
+spawn_probability: 0.6
+route_length_m: 90.0
+duration_s: 30.0
