@@ -65,15 +65,15 @@ def make_scene(geometry: MapGeometry, ego_pose=(0.0, 0.0, 0.0), actors_world: Ac
 
 
 def busy_highway_scene(n_actors: int = 20, seed: int = 0, step: int = 0, ego_x: float = 0.0) -> SceneState:
-    """A 4-lane straight road with n_actors vehicles spread 60 m around the ego (for benchmarks)."""
+    """A 4-lane straight road with n_actors vehicles in free 10 m slots from 30 m behind to 60 m ahead."""
     rng = np.random.default_rng(seed)
-    geo = _BUSY_ROAD
+    slots = [(lane, x) for lane in range(4) for x in np.arange(-30.0, 61.0, 10.0) if not (lane == 1 and x == 0)]
     rows = []
-    for i in range(n_actors):
-        lane = int(rng.integers(0, 4))
-        x = ego_x + float(rng.uniform(-30, 60))
-        rows.append((i + 1, 0, x, -4.0 * lane + rng.normal(0, 0.3), rng.normal(0, 0.05), 5.0, 2.0, 1.5, 20.0, 0.0))
-    return make_scene(geo, (ego_x, -4.0, 0.02), make_actors(rows), step=step, speed=20.0)
+    for i, k in enumerate(rng.permutation(len(slots))[:n_actors]):
+        lane, x = slots[k]
+        rows.append((i + 1, 0, ego_x + x + rng.uniform(-2, 2), -4.0 * lane + rng.normal(0, 0.3), rng.normal(0, 0.05),
+                     5.0, 2.0, 1.5, 20.0, 0.0))
+    return make_scene(_BUSY_ROAD, (ego_x, -4.0, 0.02), make_actors(rows), step=step, speed=20.0)
 
 
 _BUSY_ROAD = straight_road(lanes=4, length=2000.0, x0=-500.0, name="busy-highway")
