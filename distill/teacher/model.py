@@ -56,6 +56,8 @@ class RoachNet(nn.Module):
             if layout is None:
                 raise SchemaError("RoachNet needs a BEV layout or a RoachConfig")
             config = RoachConfig.from_layout(layout)
+        if min(tap_shapes(config.bev_size)[CONV_TAPS[-1]][1:]) < 1:
+            raise SchemaError(f"a {config.bev_size} px BEV is too small for Roach's six convs (at least 141 px)")
         self.config = config
         self.layout = layout
         h = config.hidden

@@ -1,0 +1,121 @@
+import math
+
+import pytest
+import torch
+from torch.distributions import Beta, kl_divergence
+
+from distill.losses import (DEFAULT_TAP_WEIGHTS, action_kl_loss, bev_seg_loss, masked_alignment_loss,
+                            override_target_beta)
+
+
+def test_default_tap_weights_are_the_facts():
+    assert DEFAULT_TAP_WEIGHTS == {"cnn0": 50.0, "cnn1": 20.0, "cnn2": 10.0, "cnn3": 5.0, "cnn4": 2.0, "cnn5": 1.0,
+                                   "latent": 2.5}
+
+
+def test_alignment_smooth_l1_by_hand():
+    # |d| < 1: 0.5 d^2; |d| >= 1: |d| - 0.5
+    adapted = {"cnn5": torch.tensor([[[[0.5, 2.0]]]]), "latent": torch.tensor([[1.0, 1.0]])}
+    target = {"cnn5": torch.zeros(1, 1, 1, 2), "latent": torch.tensor([[0.0, 4.0]])}
+    loss = masked_alignment_loss(adapted, target, torch.tensor([False]))
+    cnn5 = (0.5 * 0.25 + 1.5) / 2  # mean over the tap's elements
+    latent = (0.5 + 2.5) / 2
+    assert loss.item() == pytest.approx(1.0 * cnn5 + 2.5 * latent)
+    # a tap with no weight (or no target) does not count
+    assert masked_alignment_loss(adapted, target, torch.tensor([False]), {"cnn5": 1.0}).item() == pytest.approx(cnn5)
+    assert masked_alignment_loss(adapted, {"cnn5": target["cnn5"]}, torch.tensor([False])).item() == pytest.approx(cnn5)
+
+
+def test_alignment_normalised_by_unmasked_samples():
+    torch.manual_seed(0)
+    a = {"cnn3": torch.randn(4, 2, 3, 3), "latent": torch.randn(4, 5)}
+    t = {"cnn3": torch.randn(4, 2, 3, 3), "latent": torch.randn(4, 5)}
+    override = torch.tensor([False, True, False, True])
+    keep = [0, 2]
+    masked = masked_alignment_loss(a, t, override)
+    only_kept = masked_alignment_loss({k: v[keep] for k, v in a.items()}, {k: v[keep] for k, v in t.items()},
+                                      torch.zeros(2, dtype=torch.bool))
+    assert masked.item() == pytest.approx(only_kept.item(), rel=1e-6)
+    # mask off (the "w/o mask" ablation): every sample counts, i.e. the plain batch mean
+    unmasked = masked_alignment_loss(a, t, override, mask=False)
+    assert unmasked.item() == pytest.approx(masked_alignment_loss(a, t, torch.zeros(4, dtype=torch.bool)).item())
+    assert unmasked.item() != pytest.approx(masked.item())
+
+
+def test_all_override_batch_zero_alignment_nonzero_action():
+    a = {"cnn0": torch.randn(3, 8, 4, 4, requires_grad=True), "latent": torch.randn(3, 256, requires_grad=True)}
+    t = {"cnn0": torch.randn(3, 8, 4, 4), "latent": torch.randn(3, 256)}
+    override = torch.ones(3, dtype=torch.bool)
+    align = masked_alignment_loss(a, t, override)
+    assert align.item() == 0.0 and torch.isfinite(align)
+    align.backward()
+    assert all(torch.isfinite(v.grad).all() and (v.grad == 0).all() for v in a.values())
+    alpha_p = torch.full((3, 2), 2.0, requires_grad=True)
+    beta_p = torch.full((3, 2), 2.0, requires_grad=True)
+    act = action_kl_loss(alpha_p, beta_p, torch.full((3, 2), 2.0), torch.full((3, 2), 2.0), override)
+    # the teacher's own Beta equals the prediction, but on override frames the target accel is the brake Beta
+    assert act.item() > 0.1
+    act.backward()
+    assert alpha_p.grad[:, 0].abs().sum() > 0
+
+
+def test_action_kl_by_hand():
+    # KL(Beta(1,1) || Beta(2,1)) = integral of log(1 / 2x) over [0, 1] = 1 - ln 2
+    one, two = torch.ones(1, 2), torch.tensor([[2.0, 2.0]])
+    loss = action_kl_loss(two, one, one, one, torch.tensor([False]), steer=torch.tensor([0.0]))
+    kl = 1 - math.log(2)
+    assert loss.item() == pytest.approx(2.0 * 0.5 * (0.5 * kl + 0.5 * kl))  # weight 2, (1 + 0)^3 / 2, both dims
+    # a steer of 1 weighs (1 + 1)^3 / 2 = 4 instead of 1/2
+    loss_turn = action_kl_loss(two, one, one, one, torch.tensor([False]), steer=torch.tensor([1.0]))
+    assert loss_turn.item() == pytest.approx(loss.item() * 8)
+    # identical distributions: zero
+    assert action_kl_loss(two, one, two, one, torch.tensor([False])).item() == pytest.approx(0.0, abs=1e-7)
+    # without an explicit steer, the target's mode steer weighs the sample: Beta(1,1) has mean 0.5 -> steer 0
+    assert action_kl_loss(two, one, one, one, torch.tensor([False])).item() == pytest.approx(loss.item())
+
+
+def test_action_weight_is_per_sample_not_the_public_broadcast():
+    alpha_p = torch.tensor([[2.0, 2.0], [2.0, 5.0]])
+    beta_p = torch.tensor([[2.0, 2.0], [3.0, 1.5]])
+    alpha_t = torch.tensor([[2.0, 3.0], [2.0, 2.0]])
+    beta_t = torch.tensor([[2.0, 2.0], [3.0, 2.0]])
+    steer = torch.tensor([0.0, 0.8])
+    loss = action_kl_loss(alpha_p, beta_p, alpha_t, beta_t, torch.zeros(2, dtype=torch.bool), steer=steer)
+    kl = kl_divergence(Beta(alpha_t, beta_t), Beta(alpha_p, beta_p))
+    w = (1 + steer.abs()) ** 3 / 2
+    per_sample = 2.0 * (w * (0.5 * kl[:, 0] + 0.5 * kl[:, 1])).mean()
+    assert loss.item() == pytest.approx(per_sample.item(), rel=1e-6)
+    # the public release: mean(kl_acc * w) * 0.5 + mean(kl_steer[:, None]... ) broadcasts to (B, B)
+    buggy = 2.0 * (torch.mean(kl[..., 0] * w) * 0.5 + torch.mean(kl[..., 1] * w.unsqueeze(1)) * 0.5)
+    assert abs(buggy.item() - loss.item()) > 1e-3
+
+
+def test_override_replaces_the_accel_target_only():
+    alpha_t = torch.tensor([[3.0, 2.0], [4.0, 6.0]])
+    beta_t = torch.tensor([[2.0, 2.0], [1.5, 3.0]])
+    override = torch.tensor([True, False])
+    a, b = override_target_beta(alpha_t, beta_t, override)
+    torch.testing.assert_close(a, torch.tensor([[0.8, 2.0], [4.0, 6.0]]))
+    torch.testing.assert_close(b, torch.tensor([[5.5, 2.0], [1.5, 3.0]]))
+    assert alpha_t[0, 0] == 3.0  # the caller's tensors are not modified
+    alpha_p, beta_p = torch.full((2, 2), 1.5), torch.full((2, 2), 2.5)
+    steer = torch.tensor([0.3, -0.2])
+    with_override = action_kl_loss(alpha_p, beta_p, alpha_t, beta_t, override, steer)
+    explicit = action_kl_loss(alpha_p, beta_p, a, b, torch.zeros(2, dtype=torch.bool), steer)
+    assert with_override.item() == pytest.approx(explicit.item())
+    # whatever the teacher's accel Beta was on the override frame, the loss is the same
+    alpha_t2 = alpha_t.clone()
+    alpha_t2[0, 0] = 9.0
+    assert action_kl_loss(alpha_p, beta_p, alpha_t2, beta_t, override, steer).item() == pytest.approx(with_override.item())
+
+
+def test_bev_seg_loss_by_hand():
+    # logit 0 -> p = 0.5; BCE on target 1 = ln 2; dice with eps 1: 1 - (2 * 0.5 + 1) / (0.5 + 1 + 1) = 0.2
+    loss = bev_seg_loss(torch.zeros(1, 1, 1, 1), torch.ones(1, 1, 1, 1))
+    assert loss.item() == pytest.approx(math.log(2) + 0.2, rel=1e-6)
+    target = torch.zeros(2, 3, 8, 8, dtype=torch.bool)
+    target[:, 0, 2:5, 2:5] = True
+    perfect = bev_seg_loss(torch.where(target, 12.0, -12.0), target)
+    wrong = bev_seg_loss(torch.where(target, -12.0, 12.0), target)
+    assert perfect.item() < 1e-3 < 1.0 < wrong.item()
+    assert bev_seg_loss(torch.zeros(1, 1, 1, 1), torch.ones(1, 1, 1, 1), dice_weight=0).item() == pytest.approx(math.log(2))
