@@ -1,0 +1,663 @@
+"""MCAP shards: one .mcap file per shard, zstd chunks with CRCs, Foxglove schemas (see mcap_channels).
+
+File layout, in write order::
+
+    header, schemas + channels (all registered up front)
+    metadata drivekit.shard           shard version, FrameSchema, topic -> channel id
+    per episode:
+      metadata drivekit.episode_begin
+      chunks of sensor/teacher messages    (a chunk never spans two episodes)
+      chunks of /frame JSON records        (buffered to the episode end: small chunks that a reader of
+                                            scalars decompresses without touching the sensor data)
+      metadata drivekit.episode         EpisodeRecord: the episode is complete once this is on disk
+      (or metadata drivekit.episode_aborted)
+    metadata drivekit.episodes        the full episode list
+    data end (data-section CRC), summary (chunk/message/metadata indexes), footer
+
+Every message's MCAP ``sequence`` is its row (frame number within the shard) and the JSON record repeats it;
+``log_time`` grows through the shard: episode k starts one second after episode k-1 ended, plus ``t_ns``.
+"""
+from __future__ import annotations
+
+import errno
+import functools
+import json
+import os
+import struct
+import uuid
+import zlib
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.reader import make_reader
+from mcap.records import Chunk, DataEnd
+from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.writer import MCAP0_MAGIC, CompressionType, LIBRARY_IDENTIFIER, Writer
+from mcap_protobuf.schema import register_schema
+
+from schemas.errors import (CorruptShardError, DatasetNotFoundError, DrivekitError, FrameValueError, SchemaError,
+                            StorageFullError, UnknownVersionError)
+from schemas.frame import FrameSchema
+from schemas.manifest import SHARD_VERSION, TMP_PREFIX
+from .base import EncodedImage, EpisodeMeta, EpisodeOutcome, EpisodeRecord, ShardInfo
+from .mcap_channels import FRAME_TOPIC, ChannelPlan, FrameRecordTopic, ImageTopic
+from .mcap_scan import (EPISODE_ABORTED_META, EPISODE_BEGIN_META, EPISODE_META, EPISODES_META, SHARD_META,
+                        chunk_bytes, iter_chunk_messages, message_at, parse_chunk)
+
+EPISODE_GAP_NS = 1_000_000_000
+DEFAULT_CHUNK_SIZE = 4 << 20
+IMAGE_CODECS = ("jpeg", "png")
+COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+FOOTER_TAIL = 8 + 4  # magic + summary CRC: the bytes after what the summary CRC covers
+
+
+class ShardStateError(DrivekitError):
+    """A writer method was called out of order (write_frame before begin_episode, commit mid-episode...)."""
+
+
+class RowIndexError(DrivekitError, IndexError):
+    """A row outside the shard was asked for."""
+
+
+def _disk_guard(method):
+    """Turn a full disk into StorageFullError after discarding the temp file (committed shards stay intact)."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except OSError as e:
+            if e.errno != errno.ENOSPC:
+                raise
+            self.abort()
+            raise StorageFullError(f"disk full while writing shard {self.shard_id}; the partial shard was "
+                                   "discarded, committed shards are intact") from None
+
+    return wrapper
+
+
+def _is_encoded(value) -> bool:
+    return isinstance(value, (EncodedImage, bytes, bytearray, memoryview))
+
+
+class McapShardWriter:
+    """Writes whole episodes into ``shards_dir/.tmp-<uuid>-<shard_id>``; commit() renames it to ``shard_id``.
+
+    Options: ``chunk_size`` (bytes of uncompressed messages per chunk), ``compression`` ("zstd", "lz4",
+    "none"), ``validate`` (check every frame against the schema; on by default).
+    Image fields accept an RGB array or bytes already encoded in the field's codec (copied as they are).
+    """
+
+    format = "mcap"
+
+    def __init__(self, shards_dir: Path, shard_id: str, schema: FrameSchema, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                 compression: str = "zstd", validate: bool = True):
+        if not shard_id.endswith(".mcap") or "/" in shard_id or os.sep in shard_id or shard_id.startswith("."):
+            raise SchemaError(f"MCAP shard id must be a plain file name ending in .mcap, got {shard_id!r}")
+        if compression not in COMPRESSIONS:
+            raise SchemaError(f"unknown MCAP compression {compression!r}; known: {', '.join(COMPRESSIONS)}")
+        self.shards_dir = Path(shards_dir)
+        self.shard_id = shard_id
+        self.schema = schema
+        self.plan = ChannelPlan(schema)
+        self.validate = validate
+        self.final_path = self.shards_dir / shard_id
+        if self.final_path.exists():
+            raise ShardStateError(f"shard {self.final_path} already exists")
+        self.tmp_path = self.shards_dir / f"{TMP_PREFIX}{uuid.uuid4().hex}-{shard_id}"
+        self._file = open(self.tmp_path, "xb")
+        self._done = False
+        self._episodes: list[EpisodeRecord] = []
+        self._open: EpisodeMeta | None = None
+        self._rows = 0  # rows in complete episodes
+        self._ep_rows = 0
+        self._base = EPISODE_GAP_NS
+        self._last_log_time = 0
+        self._pending_records: list[tuple[int, int, bytes]] = []
+        self._aborted_any = False
+        try:
+            self._mcap = Writer(self._file, chunk_size=chunk_size, compression=COMPRESSIONS[compression],
+                                enable_crcs=True, enable_data_crcs=True)
+            self._mcap.start(profile="", library=f"drivekit-shard/{SHARD_VERSION} {LIBRARY_IDENTIFIER}")
+            self._channel_ids = self._register_channels()
+            self._mcap.add_metadata(SHARD_META, {
+                "shard_version": str(SHARD_VERSION), "format": self.format,
+                "frame_schema": json.dumps(schema.to_dict()), "channels": json.dumps(self._channel_ids)})
+        except BaseException:
+            self.abort()
+            raise
+
+    def _register_channels(self) -> dict[str, int]:
+        schema_ids: dict[str, int] = {}
+        ids = {}
+        for t in self.plan.topics:
+            if t.schema_name not in schema_ids:
+                if isinstance(t, FrameRecordTopic):
+                    schema_ids[t.schema_name] = self._mcap.register_schema(
+                        t.schema_name, "jsonschema", json.dumps(t.json_schema()).encode())
+                else:
+                    schema_ids[t.schema_name] = register_schema(self._mcap, t.message_class)
+            encoding = "json" if isinstance(t, FrameRecordTopic) else "protobuf"
+            ids[t.topic] = self._mcap.register_channel(t.topic, encoding, schema_ids[t.schema_name],
+                                                       {"drivekit.fields": ",".join(t.fields)})
+        return ids
+
+    # ------------------------------------------------------------------ episodes
+    @property
+    def num_frames(self) -> int:
+        """Frames written so far, the open episode's included."""
+        return self._rows + self._ep_rows
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes in the temp file so far (the chunk being filled, at most chunk_size, is not counted)."""
+        return self.final_path.stat().st_size if self._done and self.final_path.exists() else self._file.tell()
+
+    def _check_writable(self):
+        if self._done:
+            raise ShardStateError(f"shard {self.shard_id} is already committed or aborted")
+
+    @_disk_guard
+    def begin_episode(self, meta: EpisodeMeta) -> None:
+        self._check_writable()
+        if self._open is not None:
+            raise ShardStateError(f"begin_episode({meta.episode_id!r}) while episode {self._open.episode_id!r} "
+                                  "is open: end_episode or abort_episode first")
+        if any(e.meta.episode_id == meta.episode_id for e in self._episodes):
+            raise ShardStateError(f"episode {meta.episode_id!r} is already in shard {self.shard_id}")
+        self._mcap.flush()
+        self._mcap.add_metadata(EPISODE_BEGIN_META, {"episode_id": meta.episode_id, "start_row": str(self._rows)})
+        self._open = meta
+        self._ep_rows = 0
+        self._pending_records = []
+
+    @_disk_guard
+    def write_frame(self, frame: dict) -> None:
+        self._check_writable()
+        if self._open is None:
+            raise ShardStateError("write_frame before begin_episode")
+        if self.validate:
+            self._validate(frame)
+        row = self.num_frames
+        log_time = max(self._base + int(frame["t_ns"]), self._last_log_time + 1)
+        # encode everything before adding anything, so a bad value leaves no half frame behind
+        payloads = [(t.topic, t.encode(frame, row, log_time)) for t in self.plan.topics if t.present(frame)]
+        for topic, payload in payloads:
+            self._add(topic, log_time, row, payload)
+        self._ep_rows += 1
+        self._last_log_time = log_time
+
+    def _validate(self, frame: dict) -> None:
+        encoded = {k for k, v in frame.items() if _is_encoded(v)}
+        for k in encoded:
+            if not isinstance(self.plan.by_field.get(k), ImageTopic):
+                raise FrameValueError(f"field {k!r} holds encoded bytes; only image fields take them")
+        missing = [s.name for s in self.schema.required() if frame.get(s.name) is None]
+        if missing:
+            raise FrameValueError(f"frame is missing field {missing[0]!r}")
+        self.schema.validate({k: v for k, v in frame.items() if k not in encoded and v is not None}, partial=True)
+        if frame["episode_id"] != self._open.episode_id:
+            raise FrameValueError(f"frame of episode {frame['episode_id']!r} written into episode "
+                                  f"{self._open.episode_id!r}")
+
+    def _add(self, topic: str, log_time: int, row: int, payload: bytes) -> None:
+        if topic == FRAME_TOPIC:
+            self._pending_records.append((log_time, row, payload))
+        else:
+            self._mcap.add_message(self._channel_ids[topic], log_time, payload, log_time, row)
+
+    @_disk_guard
+    def end_episode(self, outcome: EpisodeOutcome) -> None:
+        self._check_writable()
+        if self._open is None:
+            raise ShardStateError("end_episode without begin_episode")
+        self._mcap.flush()  # sensor chunks of this episode end here
+        frame_channel = self._channel_ids[FRAME_TOPIC]
+        for log_time, row, payload in self._pending_records:
+            self._mcap.add_message(frame_channel, log_time, payload, log_time, row)
+        self._mcap.flush()
+        record = EpisodeRecord(self._open, outcome, self._rows, self._ep_rows)
+        self._mcap.add_metadata(EPISODE_META, {"record": json.dumps(record.to_dict())})
+        self._file.flush()  # a killed collector keeps this episode (salvage finds it)
+        self._episodes.append(record)
+        self._close_episode()
+        self._rows += record.num_frames
+
+    @_disk_guard
+    def abort_episode(self) -> None:
+        if self._done or self._open is None:
+            return
+        self._mcap.flush()
+        self._mcap.add_metadata(EPISODE_ABORTED_META, {"episode_id": self._open.episode_id,
+                                                       "frames": str(self._ep_rows)})
+        self._aborted_any = self._aborted_any or self._ep_rows > 0
+        self._close_episode()
+
+    def _close_episode(self):
+        self._open = None
+        self._ep_rows = 0
+        self._pending_records = []
+        self._base = self._last_log_time + EPISODE_GAP_NS
+
+    # ------------------------------------------------------------------ copying (salvage)
+    def _copy_message(self, topic: str, log_time: int, row: int, payload: bytes) -> None:
+        """Add an already encoded message of the open episode under a new row number."""
+        if topic == FRAME_TOPIC:
+            doc = json.loads(bytes(payload))
+            doc["row"] = row
+            payload = json.dumps(doc, separators=(",", ":")).encode()
+            self._ep_rows += 1
+        self._add(topic, log_time, row, bytes(payload))
+        self._last_log_time = max(self._last_log_time, log_time)
+
+    # ------------------------------------------------------------------ commit / abort
+    @_disk_guard
+    def commit(self) -> ShardInfo:
+        self._check_writable()
+        if self._open is not None:
+            raise ShardStateError(f"commit with episode {self._open.episode_id!r} still open: "
+                                  "end_episode or abort_episode first")
+        self._mcap.add_metadata(EPISODES_META, {"episodes": json.dumps([e.to_dict() for e in self._episodes])})
+        self._mcap.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        if self._aborted_any:
+            # aborted frames are in the temp file: keep only the complete episodes
+            info = salvage_mcap_shard(self.tmp_path, self.shards_dir, self.shard_id, self.schema)
+            if info is None or [e.to_dict() for e in info.episodes] != [e.to_dict() for e in self._episodes]:
+                raise CorruptShardError(f"rewriting {self.tmp_path.name} without its aborted episodes lost data; "
+                                        "the temp file is kept")
+            self.tmp_path.unlink()
+            self._done = True
+            return info
+        if self.final_path.exists():
+            raise ShardStateError(f"shard {self.final_path} appeared while writing; the temp file is kept")
+        os.replace(self.tmp_path, self.final_path)
+        _fsync_dir(self.shards_dir)
+        self._done = True
+        return ShardInfo(self.shard_id, self.format, self._rows, self.final_path.stat().st_size, list(self._episodes))
+
+    def abort(self) -> None:
+        """Discard the shard: close and delete the temp file. Safe to call twice."""
+        if self._done:
+            return
+        self._done = True
+        try:
+            self._file.close()
+        except OSError:
+            pass
+        self.tmp_path.unlink(missing_ok=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is not None:
+            self.abort()
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _rows_array(rows, n: int) -> np.ndarray:
+    """Row numbers as an int64 array; an int gives one row (with its leading axis, as every format does)."""
+    if rows is None:
+        return np.arange(n)
+    if isinstance(rows, slice):
+        return np.arange(n)[rows]
+    idx = np.asarray(rows)
+    if idx.dtype == bool:
+        if idx.shape != (n,):
+            raise RowIndexError(f"boolean row mask of shape {idx.shape} for a shard of {n} frames")
+        return np.flatnonzero(idx)
+    if idx.size and idx.dtype.kind not in "iu":
+        raise RowIndexError(f"rows must be integers, got dtype {idx.dtype}")
+    idx = idx.astype(np.int64).ravel()
+    if idx.size and (idx.min() < 0 or idx.max() >= n):
+        raise RowIndexError(f"row {int(idx[(idx < 0) | (idx >= n)][0])} is outside the shard's {n} frames")
+    return idx
+
+
+class McapShardReader:
+    """Reads a committed MCAP shard through its summary: chunks are read once per call and only the asked
+    channel's messages are decoded. Values match what was written (bit-exact, or within the field's
+    lossy_tol). Rows of an optional field that a frame did not hold read back as zeros."""
+
+    format = "mcap"
+
+    def __init__(self, path, schema: FrameSchema | None = None, *, validate_crcs: bool = True, cache_chunks: int = 4):
+        self.path = str(path)
+        self.name = Path(path).name
+        self.validate_crcs = validate_crcs
+        self._cache: OrderedDict[int, bytes] = OrderedDict()
+        self._cache_size = max(1, cache_chunks)
+        self._records_cache: list[dict] | None = None
+        try:
+            self._file = open(path, "rb")
+        except FileNotFoundError:
+            raise DatasetNotFoundError(f"no MCAP shard at {path}") from None
+        try:
+            self._load(schema)
+        except DrivekitError:
+            self._file.close()
+            raise
+        except (McapError, ValueError, KeyError, TypeError, struct.error, OSError, UnicodeDecodeError) as e:
+            self._file.close()
+            raise CorruptShardError(f"{self.name}: truncated or garbled MCAP shard ({type(e).__name__}: {e}); "
+                                    "repair salvages its complete episodes") from None
+
+    # ------------------------------------------------------------------ loading the summary
+    def _load(self, schema: FrameSchema | None) -> None:
+        self._size = os.fstat(self._file.fileno()).st_size
+        if self._size < 2 * len(MCAP0_MAGIC) or self._file.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
+            raise CorruptShardError(f"{self.name}: not an MCAP file (bad magic bytes)")
+        self._file.seek(self._size - len(MCAP0_MAGIC))
+        if self._file.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
+            raise CorruptShardError(f"{self.name}: MCAP file has no footer (truncated, or its writer never "
+                                    "committed it); repair salvages its complete episodes")
+        self._file.seek(0)
+        reader = make_reader(self._file)
+        summary = reader.get_summary()
+        if summary is None:
+            raise CorruptShardError(f"{self.name}: MCAP file has no summary section (not written by drivekit?)")
+        self._check_summary_crc()
+        metas: dict[str, list[dict]] = {}
+        for m in reader.iter_metadata():
+            metas.setdefault(m.name, []).append(m.metadata)
+        if SHARD_META not in metas or EPISODES_META not in metas:
+            raise CorruptShardError(f"{self.name}: no {SHARD_META}/{EPISODES_META} metadata (not a drivekit shard)")
+        shard = metas[SHARD_META][0]
+        if shard.get("shard_version") != str(SHARD_VERSION):
+            raise UnknownVersionError(f"{self.name}: shard version {shard.get('shard_version')!r} is not known "
+                                      f"(this drivekit reads {SHARD_VERSION})")
+        stored = FrameSchema.from_dict(json.loads(shard["frame_schema"]))
+        if schema is not None and schema.to_dict() != stored.to_dict():
+            raise SchemaError(f"{self.name} was written with a different frame schema than the one given")
+        self.schema = stored
+        self.plan = ChannelPlan(stored)
+        self.episodes = [EpisodeRecord.from_dict(d) for d in json.loads(metas[EPISODES_META][-1]["episodes"])]
+        self._episode_records = [json.loads(m["record"]) for m in metas.get(EPISODE_META, [])]
+        self._num_frames = sum(e.num_frames for e in self.episodes)
+
+        self._topic_of_channel = {cid: ch.topic for cid, ch in summary.channels.items()}
+        self._channel_of_topic = {t: cid for cid, t in self._topic_of_channel.items()}
+        for t in self.plan.topics:
+            if t.topic not in self._channel_of_topic:
+                raise CorruptShardError(f"{self.name}: channel {t.topic} is missing")
+        self._chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+        self._statistics = summary.statistics
+        self._index_messages()
+
+    def _check_summary_crc(self) -> None:
+        self._file.seek(self._size - FOOTER_TAIL - 16)
+        summary_start, _, crc = struct.unpack("<QQI", self._file.read(20))
+        if crc == 0 or summary_start == 0:
+            return
+        self._file.seek(summary_start)
+        computed = zlib.crc32(self._file.read(self._size - FOOTER_TAIL - summary_start))
+        if computed != crc:
+            raise CorruptShardError(f"{self.name}: summary CRC mismatch (the shard's index is garbled); "
+                                    "repair salvages its complete episodes")
+
+    def _index_messages(self) -> None:
+        """Per topic: for every row, which chunk holds its message and at which offset (-1: none)."""
+        per_channel: dict[int, list[np.ndarray]] = {}
+        entry = np.dtype([("t", "<u8"), ("o", "<u8")])
+        for ci_num, ci in enumerate(self._chunks):
+            self._file.seek(ci.chunk_start_offset + ci.chunk_length)
+            buf = self._file.read(ci.message_index_length)
+            pos = 0
+            while pos < len(buf):
+                opcode, length = struct.unpack_from("<BQ", buf, pos)
+                if opcode == Opcode.MESSAGE_INDEX:
+                    channel_id, nbytes = struct.unpack_from("<HI", buf, pos + 9)
+                    recs = np.frombuffer(buf, entry, nbytes // entry.itemsize, pos + 15)
+                    arr = np.empty(len(recs), [("t", "<u8"), ("chunk", "<i8"), ("o", "<i8")])
+                    arr["t"], arr["chunk"], arr["o"] = recs["t"], ci_num, recs["o"]
+                    per_channel.setdefault(channel_id, []).append(arr)
+                pos += 9 + length
+
+        def entries(topic):
+            parts = per_channel.get(self._channel_of_topic[topic], [])
+            a = np.concatenate(parts) if parts else np.empty(0, [("t", "<u8"), ("chunk", "<i8"), ("o", "<i8")])
+            return a[np.argsort(a["t"], kind="stable")]
+
+        frames = entries(FRAME_TOPIC)
+        n = self._num_frames
+        if len(frames) != n:
+            raise CorruptShardError(f"{self.name}: {len(frames)} frame records, but its episodes hold {n} frames")
+        if n and np.any(np.diff(frames["t"].astype(np.int64)) <= 0):
+            raise CorruptShardError(f"{self.name}: two frames share a log time")
+        self._frame_times = frames["t"]
+        self._where: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for t in self.plan.topics:
+            e = frames if t.topic == FRAME_TOPIC else entries(t.topic)
+            rows = np.searchsorted(self._frame_times, e["t"])
+            if len(e) and (rows.max() >= n or np.any(self._frame_times[rows] != e["t"])):
+                raise CorruptShardError(f"{self.name}: channel {t.topic} has messages at times no frame has")
+            if t.required and len(e) != n:
+                raise CorruptShardError(f"{self.name}: channel {t.topic} holds {len(e)} messages for {n} frames")
+            chunk = np.full(n, -1, np.int64)
+            off = np.zeros(n, np.int64)
+            chunk[rows], off[rows] = e["chunk"], e["o"]
+            self._where[t.topic] = (chunk, off)
+
+    # ------------------------------------------------------------------ chunks and messages
+    def _chunk_data(self, ci_num: int) -> bytes:
+        data = self._cache.get(ci_num)
+        if data is not None:
+            self._cache.move_to_end(ci_num)
+            return data
+        ci = self._chunks[ci_num]
+        self._file.seek(ci.chunk_start_offset)
+        raw = self._file.read(ci.chunk_length)
+        try:
+            if len(raw) != ci.chunk_length or raw[0] != Opcode.CHUNK:
+                raise CorruptShardError("chunk index points at no chunk")
+            data = chunk_bytes(parse_chunk(raw[9:]), validate_crc=self.validate_crcs)
+        except CorruptShardError as e:
+            raise CorruptShardError(f"{self.name}: chunk {ci_num} at byte {ci.chunk_start_offset}: {e}") from None
+        except (McapError, struct.error, UnicodeDecodeError) as e:
+            raise CorruptShardError(f"{self.name}: chunk {ci_num} at byte {ci.chunk_start_offset} is garbled "
+                                    f"({type(e).__name__})") from None
+        self._cache[ci_num] = data
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return data
+
+    def _collect(self, topics: list, rows: np.ndarray, decode) -> dict[str, list]:
+        """decode(topic, payload) for every message of `topics` at `rows` (None where a row has none).
+
+        Messages are visited in file order across all the topics, so each chunk is decompressed once and
+        dropped once its messages are decoded (memory: the output plus a few chunks)."""
+        out = {t.topic: [None] * len(rows) for t in topics}
+        parts = []
+        for k, t in enumerate(topics):
+            chunk, off = self._where[t.topic]
+            have = np.flatnonzero(chunk[rows] >= 0)
+            parts.append(np.stack([chunk[rows][have], off[rows][have], np.full(len(have), k), have]))
+        if not parts:
+            return out
+        jobs = np.concatenate(parts, axis=1)
+        for c, o, k, i in jobs[:, np.lexsort((jobs[1], jobs[0]))].T.tolist():
+            t = topics[k]
+            try:
+                channel_id, sequence, _, payload = message_at(self._chunk_data(c), o)
+            except CorruptShardError as e:
+                raise CorruptShardError(f"{self.name}: {t.topic} row {int(rows[i])}: {e}") from None
+            if channel_id != self._channel_of_topic[t.topic] or sequence != rows[i]:
+                raise CorruptShardError(f"{self.name}: {t.topic} row {int(rows[i])}: the index points at another "
+                                        "message (garbled index)")
+            out[t.topic][i] = decode(t, payload)
+        return out
+
+    def _records(self) -> list[dict]:
+        """Every decoded /frame record, in row order (small: read once and kept)."""
+        if self._records_cache is None:
+            rows = np.arange(self._num_frames)
+            fr = self.plan.frame_record
+            recs = self._collect([fr], rows, lambda t, p: t.decode(bytes(p)))[fr.topic]
+            for r, rec in zip(rows, recs):
+                if rec.get("row") != r:
+                    raise CorruptShardError(f"{self.name}: frame record {r} says it is row {rec.get('row')}")
+            self._records_cache = recs
+        return self._records_cache
+
+    # ------------------------------------------------------------------ the ShardReader API
+    @property
+    def num_frames(self) -> int:
+        return self._num_frames
+
+    def read_fields(self, names, rows=None, *, encoded: bool = False) -> dict:
+        """Values of several fields at `rows` (None: all; a slice, an int array or a bool mask), stacked on a
+        leading axis; strings as list[str]; with `encoded`, image fields as list[EncodedImage] (stored bytes).
+        Each chunk the rows need is decompressed once for all the fields."""
+        idx = _rows_array(rows, self._num_frames)
+        names = list(names)
+        topics: dict[str, list[str]] = {}
+        for name in names:
+            self.schema[name]  # an unknown name fails here, with its name
+            topics.setdefault(self.plan.topic_of(name).topic, []).append(name)
+        values: dict[str, list] = {}
+        if FRAME_TOPIC in topics:
+            recs = self._records()
+            for name in topics.pop(FRAME_TOPIC):
+                values[name] = [recs[i].get(name) for i in idx]
+
+        def decode(t, payload):
+            if encoded and isinstance(t, ImageTopic):
+                return {t.spec.name: EncodedImage(t.encoded_bytes(bytes(payload)), t.format)}
+            return t.decode(bytes(payload))
+
+        decoded = self._collect([self.plan.by_topic[t] for t in topics], idx, decode)
+        for topic_name, fields in topics.items():
+            for name in fields:
+                values[name] = [None if d is None else d[name] for d in decoded[topic_name]]
+        return {name: self._stack(name, values[name], encoded) for name in names}
+
+    def _stack(self, name: str, values: list, encoded: bool):
+        spec = self.schema[name]
+        if spec.dtype == "str":
+            return ["" if v is None else v for v in values]
+        if encoded and spec.codec in IMAGE_CODECS:
+            return values
+        if not values:
+            return np.empty((0, *spec.shape), spec.np_dtype)
+        return np.stack([np.zeros(spec.shape, spec.np_dtype) if v is None else v for v in values])
+
+    def read_field(self, name: str, rows=None, *, encoded: bool = False):
+        return self.read_fields([name], rows, encoded=encoded)[name]
+
+    def read_encoded(self, name: str, rows=None) -> list[EncodedImage]:
+        """The stored jpeg/png bytes of an image field, as they are (conversion copies them unchanged)."""
+        if not isinstance(self.plan.topic_of(name), ImageTopic):
+            raise SchemaError(f"field {name!r} is not an encoded image")
+        return self.read_field(name, rows, encoded=True)
+
+    def read_frame(self, row: int, *, encoded: bool = False) -> dict:
+        """Every field of one frame; optional fields the frame did not hold are left out."""
+        idx = _rows_array([row], self._num_frames)
+        vals = self.read_fields(self.schema.names, idx, encoded=encoded)
+        absent = self._absent_optional(int(idx[0]))
+        return {k: v[0] for k, v in vals.items() if k not in absent}
+
+    def _absent_optional(self, row: int) -> set[str]:
+        out = set()
+        for t in self.plan.topics:
+            if not t.required and t.fields and self._where[t.topic][0][row] < 0:
+                out.update(t.fields)
+        rec = self._records()[row]
+        out.update(n for n in self.plan.frame_record.fields if n not in rec)
+        return out
+
+    def iter_frames(self, *, encoded: bool = False, block: int = 32):
+        """Frames in row order, `block` rows per read (the chunks of a block are decompressed once)."""
+        for start in range(0, self._num_frames, block):
+            rows = np.arange(start, min(start + block, self._num_frames))
+            vals = self.read_fields(self.schema.names, rows, encoded=encoded)
+            for i, row in enumerate(rows):
+                absent = self._absent_optional(int(row))
+                yield {k: v[i] for k, v in vals.items() if k not in absent}
+
+    def verify(self) -> list[str]:
+        """Chunk CRCs, the data-section CRC, message counts against the episode records, row numbering."""
+        problems: list[str] = []
+        p = lambda msg: problems.append(f"{self.name}: {msg}")  # noqa: E731
+        counts: dict[int, int] = {}
+        frame_cid = self._channel_of_topic[FRAME_TOPIC]
+        ep_of_row = np.repeat(np.arange(len(self.episodes)), [e.num_frames for e in self.episodes])
+        chunk_num = 0
+        with open(self.path, "rb") as f:
+            try:
+                for record in StreamReader(f, validate_crcs=True, emit_chunks=True).records:
+                    if not isinstance(record, Chunk):
+                        continue
+                    chunk_num += 1
+                    try:
+                        data = chunk_bytes(record, validate_crc=True)
+                        for cid, seq, _, payload in iter_chunk_messages(data):
+                            counts[cid] = counts.get(cid, 0) + 1
+                            if cid == frame_cid:
+                                self._verify_record(seq, payload, ep_of_row, p)
+                    except CorruptShardError as e:
+                        p(f"chunk {chunk_num - 1}: {e}")
+            except CRCValidationError as e:
+                p(f"data section CRC mismatch ({e})" if isinstance(e.record, DataEnd) else str(e))
+            except (McapError, ValueError, struct.error, UnicodeDecodeError) as e:
+                p(f"unreadable record after chunk {chunk_num - 1} ({type(e).__name__}: {e})")
+        n = self._num_frames
+        for t in self.plan.topics:
+            c = counts.get(self._channel_of_topic[t.topic], 0)
+            if (c != n) if t.required else (c > n):
+                p(f"channel {t.topic} holds {c} messages, its episodes hold {n} frames")
+        start = 0
+        for e in self.episodes:
+            if e.start_row != start:
+                p(f"episode {e.meta.episode_id} starts at row {e.start_row}, expected {start}")
+            start = e.start_row + e.num_frames
+        if self._episode_records != [e.to_dict() for e in self.episodes]:
+            p("per-episode records differ from the final episode list")
+        return problems
+
+    def _verify_record(self, seq: int, payload, ep_of_row: np.ndarray, p) -> None:
+        try:
+            doc = json.loads(bytes(payload))
+        except ValueError:
+            p(f"frame record {seq} is not JSON")
+            return
+        if doc.get("row") != seq:
+            p(f"frame record with sequence {seq} says row {doc.get('row')}")
+        elif seq >= len(ep_of_row):
+            p(f"frame record row {seq} is beyond the episodes' {len(ep_of_row)} frames")
+        elif doc.get("episode_id") != self.episodes[ep_of_row[seq]].meta.episode_id:
+            p(f"row {seq} belongs to episode {doc.get('episode_id')!r}, the records say "
+              f"{self.episodes[ep_of_row[seq]].meta.episode_id!r}")
+
+    def close(self) -> None:
+        self._cache.clear()
+        self._file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def open_mcap_shard(path, schema: FrameSchema | None = None) -> McapShardReader:
+    return McapShardReader(path, schema)
+
+
+from .mcap_salvage import salvage_mcap_shard  # noqa: E402  (it writes through McapShardWriter)
+
+__all__ = ["McapShardWriter", "McapShardReader", "open_mcap_shard", "salvage_mcap_shard", "ShardStateError",
+           "RowIndexError", "SHARD_META", "EPISODE_META", "EPISODES_META"]
