@@ -169,3 +169,14 @@ def test_pixel_helpers_round_trip_and_extent():
 def test_unknown_static_mode_is_a_clear_error():
     with pytest.raises(DrivekitError, match="static BEV mode"):
         BevRasterizer(static="tiles")
+
+
+def test_a_map_too_large_for_a_raster_falls_back_to_polygons():
+    big = crossing(length=1000.0, name="big-crossing")  # 1 km x 1 km: 25 Mpx at 5 px/m
+    sm = static_map_for(big)
+    assert not sm.fits_raster(5.0) and sm.raster_ppm(5.0) < 5.0
+    scene = make_scene(big, (-10.0, 0.0, 0.0))
+    road = BevRasterizer().rasterize(scene)[0]
+    assert road[152, 96] == 255 and road[40, 96] == 255 and road[152, 10] == 0
+    with pytest.raises(DrivekitError, match="too large"):
+        BevRasterizer(static="raster").rasterize(scene)

@@ -7,7 +7,7 @@ import pytest
 
 from schemas import PAPER_DISTORTION, CameraConfig, FrameSchema, FrameSchemaConfig
 from schemas.errors import DrivekitError
-from datatools.bev.synthetic_scene import make_actors, make_scene, straight_road
+from datatools.bev.synthetic_scene import crossing, make_actors, make_scene, straight_road
 from datatools.sensors.cameras import (Camera, CameraRig, SEMANTIC_VEHICLE, default_cameras, undistort_points,
                                        render_cameras, undistort)
 
@@ -173,3 +173,13 @@ def test_bad_camera_configs_are_clear_errors():
         CameraRig((FRONT, FRONT))
     with pytest.raises(DrivekitError, match="noise"):
         CameraRig((FRONT,), noise_std=-1)
+
+
+def test_a_map_too_large_for_a_full_raster_still_renders_its_road():
+    rig = CameraRig((FRONT,), semantic=True, noise_std=0.0)
+    big = crossing(length=1000.0, name="big-crossing-camera")
+    out = rig.render(make_scene(big, (-10.0, 0.0, 0.0)))
+    cam = rig.cameras[0]
+    for (x, y), cls in (((7.0, 0.0), 2), ((7.0, 3.0), 1), ((10.0, 0.0), 2)):  # world x = -3: before the junction
+        u, v = cam.project(np.array([[x, y, 0.0]]))[0]
+        assert out["camera.front.semantic"][int(round(v)), int(round(u))] == cls

@@ -23,8 +23,9 @@ ROAD_BIT, BROKEN_BIT, SOLID_BIT = 1, 2, 4
 SUBPIXEL_BITS = 3  # OpenCV draws at 1/8 px so sub-pixel geometry survives the integer coordinates
 MARKING_THICKNESS_PX = 2
 DEFAULT_CHUNK_M = 20.0
-# a whole-map raster above this many pixels is not built at full resolution (about 32 MB)
-MAX_RASTER_PIXELS = 32_000_000
+# a whole-map raster above this many pixels is not built at full resolution (16 MB; highway-env's largest
+# map, the roundabout, needs 3 Mpx at 5 px/m)
+MAX_RASTER_PIXELS = 16_000_000
 
 
 def _chunk_bounds(points: np.ndarray, chunk_m: float) -> list[tuple[int, int]]:
