@@ -182,6 +182,7 @@ def test_aborted_episode_is_not_in_the_committed_shard(tmp_path, small_schema):
             w.abort_episode()
         else:
             w.end_episode(EpisodeOutcome("collision", 0.5, 4))
+    assert [e.meta.episode_id for e in w.episodes] == ["ep0", "ep2"] and w.num_frames == 8
     info = w.commit()
     assert os.listdir(tmp_path) == ["a.mcap"]
     assert [(e.meta.episode_id, e.start_row) for e in info.episodes] == [("ep0", 0), ("ep2", 4)]
@@ -375,6 +376,9 @@ def test_tensor_proto_file_matches_the_runtime_message():
 def test_bad_input_gives_clear_errors_and_leaves_no_half_frame(tmp_path, small_schema):
     with pytest.raises(SchemaError):
         McapShardWriter(tmp_path, "shard.zarr", small_schema)
+    with pytest.raises(SchemaError, match="chunk_bytes"):
+        McapShardWriter(tmp_path, "shard.mcap", small_schema, chunk_bytes=10)
+    assert os.listdir(tmp_path) == []
     ep = make_episodes(small_schema, n_episodes=1, n_frames=3)[0]
     w = McapShardWriter(tmp_path, "x.mcap", small_schema)
     with pytest.raises(ShardStateError):

@@ -91,7 +91,7 @@ class TopicCodec:
     def encode(self, frame: dict, row: int, log_time: int) -> bytes:
         raise NotImplementedError
 
-    def decode(self, payload: bytes) -> dict:
+    def decode(self, payload) -> dict:  # payload: bytes or a memoryview into a chunk
         raise NotImplementedError
 
 
@@ -350,7 +350,7 @@ class FrameRecordTopic(TopicCodec):
         return json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
 
     def decode(self, payload):
-        doc = json.loads(payload)
+        doc = json.loads(bytes(payload))
         out = {"row": doc.get("row")}
         for name, path in self.paths.items():
             node = doc
@@ -384,8 +384,9 @@ def _json_type(spec: FieldSpec) -> dict:
 class ChannelPlan:
     """All topics of a schema, in a fixed order (the writer registers channels in this order)."""
 
-    def __init__(self, schema: FrameSchema):
+    def __init__(self, schema: FrameSchema, jpeg_quality: int | None = None):
         self.schema = schema
+        quality = schema.config.jpeg_quality if jpeg_quality is None else int(jpeg_quality)
         topics: list[TopicCodec] = []
         carried: set[str] = set()
 
@@ -396,7 +397,7 @@ class ChannelPlan:
         for cam in schema.config.cameras:
             image = f"camera.{cam.name}.image"
             if image in schema:
-                add(ImageTopic(cam, schema[image], schema.config.jpeg_quality))
+                add(ImageTopic(cam, schema[image], quality))
             if f"camera.{cam.name}.intrinsics" in schema and f"camera.{cam.name}.distortion" in schema:
                 add(CalibrationTopic(cam))
             if f"camera.{cam.name}.extrinsics" in schema:

@@ -31,52 +31,45 @@ class _FoundEpisode:
         self.record: EpisodeRecord | None = None
 
 
-def _scan_complete_episodes(path: Path, plan_for) -> tuple[dict | None, dict[str, int] | None, list[_FoundEpisode]]:
-    """First pass of salvage: which episodes have their end record and every chunk intact."""
-    shard_meta, channels = None, None
-    complete: list[_FoundEpisode] = []
+def _scan_episodes(path: Path) -> tuple[dict | None, dict[str, int] | None, list[_FoundEpisode]]:
+    """First pass: the stored schema and channel map, and the episodes whose end record is on disk with every
+    chunk between their begin and end records intact."""
+    stored_schema, channels = None, None
+    ended: list[_FoundEpisode] = []
     current: _FoundEpisode | None = None
     with open(path, "rb") as f:
-        scan = RecordScan(f, os.fstat(f.fileno()).st_size, path.name)
-        for rec in scan:
+        for rec in RecordScan(f, os.fstat(f.fileno()).st_size, path.name):
             if rec.opcode == Opcode.DATA_END:
                 break
-            if rec.opcode == Opcode.CHUNK:
-                if current is None:
-                    continue
+            if rec.opcode == Opcode.CHUNK and current is not None:
                 try:
-                    data = chunk_bytes(parse_chunk(rec.body))
-                    for cid, *_ in iter_chunk_messages(data):
+                    for cid, *_ in iter_chunk_messages(chunk_bytes(parse_chunk(rec.body))):
                         current.counts[cid] = current.counts.get(cid, 0) + 1
                     current.chunk_offsets.append(rec.offset)
                 except (CorruptShardError, McapError, struct.error, UnicodeDecodeError) as e:
                     current.broken = f"chunk at byte {rec.offset}: {e}"
-                continue
-            if rec.opcode != Opcode.METADATA:
-                continue
-            try:
-                md = parse_metadata(rec.body)
-                if md.name == SHARD_META and shard_meta is None:
-                    shard_meta = json.loads(md.metadata["frame_schema"])
-                    channels = json.loads(md.metadata["channels"])
-                elif md.name == EPISODE_BEGIN_META:
-                    current = _FoundEpisode(md.metadata["episode_id"])
-                elif md.name == EPISODE_ABORTED_META:
-                    current = None
-                elif md.name == EPISODE_META and current is not None:
-                    current.record = EpisodeRecord.from_dict(json.loads(md.metadata["record"]))
-                    if not current.broken and current.record.meta.episode_id == current.episode_id:
-                        complete.append(current)
-                    current = None
-            except (McapError, ValueError, KeyError, TypeError, struct.error, UnicodeDecodeError):
-                if current is not None:
-                    current.broken = f"garbled metadata at byte {rec.offset}"
-    complete = [e for e in complete if _counts_match(e, plan_for(shard_meta), channels)]
-    return shard_meta, channels, complete
+            elif rec.opcode == Opcode.METADATA:
+                try:
+                    md = parse_metadata(rec.body)
+                    if md.name == SHARD_META and stored_schema is None:
+                        stored_schema = json.loads(md.metadata["frame_schema"])
+                        channels = json.loads(md.metadata["channels"])
+                    elif md.name == EPISODE_BEGIN_META:
+                        current = _FoundEpisode(md.metadata["episode_id"])
+                    elif md.name == EPISODE_ABORTED_META:
+                        current = None
+                    elif md.name == EPISODE_META and current is not None:
+                        current.record = EpisodeRecord.from_dict(json.loads(md.metadata["record"]))
+                        if not current.broken and current.record.meta.episode_id == current.episode_id:
+                            ended.append(current)
+                        current = None
+                except (McapError, ValueError, KeyError, TypeError, struct.error, UnicodeDecodeError):
+                    if current is not None:
+                        current.broken = f"garbled metadata at byte {rec.offset}"
+    return stored_schema, channels, ended
 
 
-def _counts_match(ep: _FoundEpisode, plan: ChannelPlan, channels: dict[str, int] | None) -> bool:
-    ids = channels or {t.topic: i + 1 for i, t in enumerate(plan.topics)}
+def _counts_match(ep: _FoundEpisode, plan: ChannelPlan, ids: dict[str, int]) -> bool:
     n = ep.record.num_frames
     for t in plan.topics:
         c = ep.counts.get(ids.get(t.topic, -1), 0)
@@ -85,46 +78,47 @@ def _counts_match(ep: _FoundEpisode, plan: ChannelPlan, channels: dict[str, int]
     return True
 
 
+def _choose_schema(name: str, stored: dict | None, given: FrameSchema | None) -> FrameSchema:
+    if stored is None:
+        if given is None:
+            raise CorruptShardError(f"{name}: no frame schema in the file and none given")
+        return given
+    schema = FrameSchema.from_dict(stored)
+    if given is not None and given.to_dict() != schema.to_dict():
+        raise SchemaError(f"{name} was written with a different frame schema than the one given")
+    return schema
+
+
 def salvage_mcap_shard(path, shards_dir: Path, new_shard_id: str, schema: FrameSchema | None) -> ShardInfo | None:
     """Copy every complete episode of a truncated, temp or damaged MCAP file into a new committed shard.
 
-    An episode is complete when its end record was written and every chunk it owns passes its CRC. Messages
-    are copied as they are (images are not re-encoded); rows are renumbered from 0. The source file is only
-    read. Returns None when no complete episode is found (and writes nothing)."""
+    An episode is complete when its end record was written and every chunk it owns passes its CRC and holds
+    all its frames' messages. Messages are copied as they are (images are not re-encoded); rows are
+    renumbered from 0. The source file is only read. Returns None, writing nothing, when no episode is
+    complete."""
+    from .mcap_shard import McapShardWriter  # mcap_shard imports this module
+
     path = Path(path)
     if not path.is_file():
         raise DatasetNotFoundError(f"no MCAP file at {path}")
-    chosen: dict[str, FrameSchema] = {}
-
-    def plan_for(stored: dict | None) -> ChannelPlan:
-        if "plan" not in chosen:
-            if stored is not None:
-                stored_schema = FrameSchema.from_dict(stored)
-                if schema is not None and schema.to_dict() != stored_schema.to_dict():
-                    raise SchemaError(f"{path.name} was written with a different frame schema than the one given")
-                chosen["schema"] = stored_schema
-            elif schema is not None:
-                chosen["schema"] = schema
-            else:
-                raise CorruptShardError(f"{path.name}: no frame schema in the file and none given")
-            chosen["plan"] = ChannelPlan(chosen["schema"])
-        return chosen["plan"]
-
-    shard_meta, channels, complete = _scan_complete_episodes(path, plan_for)
+    stored, channels, ended = _scan_episodes(path)
+    if not ended:
+        return None
+    schema = _choose_schema(path.name, stored, schema)
+    plan = ChannelPlan(schema)
+    # without the shard record, channel ids follow the plan's order (the writer registers them so)
+    ids = channels or {t.topic: i + 1 for i, t in enumerate(plan.topics)}
+    complete = [e for e in ended if _counts_match(e, plan, ids)]
     if not complete:
         return None
-    plan = plan_for(shard_meta)
-    topic_of = {cid: t for t, cid in (channels or {t.topic: i + 1 for i, t in enumerate(plan.topics)}).items()}
-    from .mcap_shard import McapShardWriter
-
-    writer = McapShardWriter(Path(shards_dir), new_shard_id, chosen["schema"])
+    topic_of = {cid: topic for topic, cid in ids.items()}
+    writer = McapShardWriter(Path(shards_dir), new_shard_id, schema)
     try:
         with open(path, "rb") as f:
             for ep in complete:
                 writer.begin_episode(ep.record.meta)
                 shift = writer.num_frames - ep.record.start_row
                 for offset in ep.chunk_offsets:
-                    f.seek(offset + 9)
                     length = struct.unpack("<Q", _read_exact(f, offset + 1, 8))[0]
                     data = chunk_bytes(parse_chunk(_read_exact(f, offset + 9, length)))
                     for cid, seq, log_time, payload in iter_chunk_messages(data):
@@ -141,5 +135,5 @@ def _read_exact(f, offset: int, n: int) -> bytes:
     f.seek(offset)
     data = f.read(n)
     if len(data) != n:
-        raise CorruptShardError(f"{getattr(f, 'name', 'file')}: short read at byte {offset}")
+        raise CorruptShardError(f"{Path(f.name).name}: short read at byte {offset}")
     return data

@@ -87,14 +87,16 @@ class McapShardWriter:
     """Writes whole episodes into ``shards_dir/.tmp-<uuid>-<shard_id>``; commit() renames it to ``shard_id``.
 
     Options: ``chunk_size`` (bytes of uncompressed messages per chunk), ``compression`` ("zstd", "lz4",
-    "none"), ``validate`` (check every frame against the schema; on by default).
-    Image fields accept an RGB array or bytes already encoded in the field's codec (copied as they are).
+    "none"), ``jpeg_quality`` (default: the schema's), ``validate`` (check every frame against the schema).
+    Image fields take an RGB array or an EncodedImage (stored as it is when its codec is the field's).
     """
 
     format = "mcap"
 
     def __init__(self, shards_dir: Path, shard_id: str, schema: FrameSchema, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
-                 compression: str = "zstd", validate: bool = True):
+                 compression: str = "zstd", jpeg_quality: int | None = None, validate: bool = True, **unknown):
+        if unknown:
+            raise SchemaError(f"unknown MCAP writer option(s): {', '.join(sorted(unknown))}")
         if not shard_id.endswith(".mcap") or "/" in shard_id or os.sep in shard_id or shard_id.startswith("."):
             raise SchemaError(f"MCAP shard id must be a plain file name ending in .mcap, got {shard_id!r}")
         if compression not in COMPRESSIONS:
@@ -102,7 +104,7 @@ class McapShardWriter:
         self.shards_dir = Path(shards_dir)
         self.shard_id = shard_id
         self.schema = schema
-        self.plan = ChannelPlan(schema)
+        self.plan = ChannelPlan(schema, jpeg_quality)
         self.validate = validate
         self.final_path = self.shards_dir / shard_id
         if self.final_path.exists():
@@ -150,6 +152,11 @@ class McapShardWriter:
     def num_frames(self) -> int:
         """Frames written so far, the open episode's included."""
         return self._rows + self._ep_rows
+
+    @property
+    def episodes(self) -> list[EpisodeRecord]:
+        """The complete episodes written so far."""
+        return list(self._episodes)
 
     @property
     def nbytes(self) -> int:
@@ -210,7 +217,7 @@ class McapShardWriter:
             self._mcap.add_message(self._channel_ids[topic], log_time, payload, log_time, row)
 
     @_disk_guard
-    def end_episode(self, outcome: EpisodeOutcome) -> None:
+    def end_episode(self, outcome: EpisodeOutcome) -> EpisodeRecord:
         self._check_writable()
         if self._open is None:
             raise ShardStateError("end_episode without begin_episode")
@@ -225,6 +232,7 @@ class McapShardWriter:
         self._episodes.append(record)
         self._close_episode()
         self._rows += record.num_frames
+        return record
 
     @_disk_guard
     def abort_episode(self) -> None:
@@ -505,7 +513,7 @@ class McapShardReader:
         if self._records_cache is None:
             rows = np.arange(self._num_frames)
             fr = self.plan.frame_record
-            recs = self._collect([fr], rows, lambda t, p: t.decode(bytes(p)))[fr.topic]
+            recs = self._collect([fr], rows, lambda t, p: t.decode(p))[fr.topic]
             for r, rec in zip(rows, recs):
                 if rec.get("row") != r:
                     raise CorruptShardError(f"{self.name}: frame record {r} says it is row {rec.get('row')}")
@@ -535,8 +543,8 @@ class McapShardReader:
 
         def decode(t, payload):
             if encoded and isinstance(t, ImageTopic):
-                return {t.spec.name: EncodedImage(t.encoded_bytes(bytes(payload)), t.format)}
-            return t.decode(bytes(payload))
+                return {t.spec.name: EncodedImage(t.encoded_bytes(payload), t.format)}
+            return t.decode(payload)  # a view into the chunk: protobuf parses it without a copy
 
         decoded = self._collect([self.plan.by_topic[t] for t in topics], idx, decode)
         for topic_name, fields in topics.items():
