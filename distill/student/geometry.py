@@ -78,17 +78,20 @@ def rotate(xy: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
     return torch.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], -1)
 
 
-def previous_pose_from_odometry(speed: torch.Tensor, yaw_rate: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
-    """Pose (x, y, yaw) of the previous ego frame in the current one, from speedometer + gyro at both frames.
+def previous_pose_from_odometry(velocity: torch.Tensor, yaw_rate: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
+    """Pose (x, y, yaw) of the previous ego frame in the current one, from ego-frame velocity + gyro.
 
-    speed, yaw_rate: (B, 2) at [previous, current]; dt: (B,) seconds. Midpoint dead reckoning: the ego turns by
-    dyaw = mean(yaw_rate) dt and moves mean(speed) dt along the mid heading dyaw / 2 (exact for a constant turn
-    up to the chord-vs-arc factor sin(dyaw/2) / (dyaw/2)). The student may not read ego.pose (privileged).
+    velocity: (B, 2, 2) ego-frame (vx, vy) at [previous, current]; yaw_rate: (B, 2); dt: (B,) seconds.
+    Midpoint dead reckoning: the ego turns by dyaw = mean(yaw_rate) dt and moves mean(|v|) dt along its slip
+    direction beta = atan2(vy, vx) plus half the turn (the chord of a constant turn; the kinematic bicycle
+    of highway-env moves at heading + beta, so beta matters in every turn). The student may not read
+    ego.pose (privileged).
     """
     dyaw = 0.5 * (yaw_rate[:, 0] + yaw_rate[:, 1]) * dt
-    dist = 0.5 * (speed[:, 0] + speed[:, 1]) * dt
+    dist = 0.5 * (velocity[:, 0].norm(dim=-1) + velocity[:, 1].norm(dim=-1)) * dt
+    slip = torch.atan2(velocity[..., 1], velocity[..., 0]).mean(1)
     # the current ego in the previous frame ...
-    cur_in_prev = torch.stack([dist * torch.cos(dyaw / 2), dist * torch.sin(dyaw / 2)], -1)
+    cur_in_prev = torch.stack([dist * torch.cos(slip + dyaw / 2), dist * torch.sin(slip + dyaw / 2)], -1)
     # ... inverted: the previous ego in the current frame
     prev_in_cur = -rotate(cur_in_prev, -dyaw)
     return torch.cat([prev_in_cur, -dyaw[:, None]], -1)

@@ -1,6 +1,6 @@
 """StudentBEV: sensors -> BEV segmentation of the teacher's classes + the raw BEV feature F.
 
-    prev_pose = odometry(speed, imu.gyro, t_ns)                      previous ego frame in the current one
+    prev_pose = odometry(ego.velocity, imu.gyro, t_ns)                    previous ego frame in the current one
     L   = PillarLiDAR(sweeps [-1, 0] stacked in the current frame, time channel)
     C_t = Lift(cameras at t, stored calibration),  C = Conv([C_0; warp(C_-1, prev_pose)])   (paper supplement)
     F   = Conv([L; C])                                                 fused, on the student grid (res_m / cell)
@@ -27,7 +27,7 @@ from .camera import build_camera_lift, conv_bn_relu
 from .geometry import BevGrid, previous_pose_from_odometry, warp_bev
 from .lidar import PillarLidarEncoder
 
-ODOMETRY_FIELDS = ("speed", "imu.gyro", "t_ns")
+ODOMETRY_FIELDS = ("ego.velocity", "imu.gyro", "t_ns")
 
 
 def student_fields(schema: FrameSchema, use_lidar: bool = True, use_cameras: bool = True) -> list[str]:
@@ -102,9 +102,9 @@ class StudentBEV(nn.Module):
         if t_ns.shape[1] < 2:
             return None
         dt = (t_ns[:, -1] - t_ns[:, -2]).float() * 1e-9
-        speed = self._get(inputs, "speed")[:, -2:].float()
+        velocity = self._get(inputs, "ego.velocity")[:, -2:].float()
         yaw_rate = self._get(inputs, "imu.gyro")[:, -2:, 2].float()
-        return previous_pose_from_odometry(speed, yaw_rate, dt)
+        return previous_pose_from_odometry(velocity, yaw_rate, dt)
 
     # ------------------------------------------------------------------ forward
     def forward(self, inputs: dict) -> dict[str, torch.Tensor]:

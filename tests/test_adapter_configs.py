@@ -1,0 +1,131 @@
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from datatools.bev.segmentation import to_segmentation
+from distill.config import ConfigError, DistillConfig
+from distill.losses import distill_loss
+from distill.model import build_distill_model
+from distill.student.model import collate_windows
+from distill.teacher import RoachNet
+from schemas import FrameSchema, configs_dir
+from schemas.synthetic import synthetic_frame
+from schemas.taps import ALL_TAPS
+
+YAMLS = sorted((configs_dir() / "distill").glob("*.yaml"))
+PAPER_ROWS = {"driveadapter", "wo_feature_alignment", "wo_mask", "wo_action_loss", "adapters_early", "adapters_late",
+              "wo_raw_bev_feature", "unfrozen_teacher", "target_bev", "target_cnn2", "target_cnn4", "target_cnn6",
+              "target_latent", "target_action", "bc_student", "student_frozen_teacher"}
+
+
+@pytest.fixture(scope="module")
+def schema():
+    return FrameSchema()
+
+
+@pytest.fixture(scope="module")
+def batch(schema):
+    """Two windows [-1, 0] of schema-valid frames + the stored targets, collated as a reader would."""
+    windows = [[synthetic_frame(schema, f"ep{b}", s) for s in (4, 5)] for b in range(2)]
+    for w in windows:
+        for i, f in enumerate(w):
+            f["t_ns"] = np.int64(i * 500_000_000)
+    names = [n for n in schema.names if n not in ("episode_id",)]
+    data = collate_windows(windows, names)
+    current = {k: v[:, -1] for k, v in data.items()}
+    current["route_mask"] = current["bev.masks"][:, schema.layout.route_channel]
+    current["seg_target"] = to_segmentation(current["bev.masks"], schema.layout)
+    current["rule_override"] = torch.tensor([True, False])
+    return data, current
+
+
+def teacher_size(teacher) -> int:
+    return sum(p.numel() for p in teacher.parameters())
+
+
+def test_every_paper_row_has_a_yaml():
+    assert {p.stem for p in YAMLS} == PAPER_ROWS
+
+
+@pytest.mark.parametrize("path", YAMLS, ids=lambda p: p.stem)
+def test_yaml_builds_a_model_that_trains_one_step(path: Path, schema, batch):
+    cfg = DistillConfig.from_yaml(path)
+    assert cfg.name == path.stem and cfg.description
+    torch.manual_seed(0)
+    teacher = RoachNet(schema.layout)
+    assert sum(p.numel() for p in build_distill_model(cfg, teacher, schema).parameters()) > teacher_size(teacher)
+    # the recipe's switches at a tiny width: the switches are under test here, not the sizes
+    cfg = replace(cfg, student=replace(cfg.student, lidar_channels=4, camera_channels=4, raw_channels=4),
+                  adapter=replace(cfg.adapter, raw_stack_channels=(4, 4, 4, 4, 8, 8), raw_proj_dim=32, head_hidden=32))
+    model = build_distill_model(cfg, teacher, schema).train()
+    data, current = batch
+    inputs = {k: data[k] for k in model.student.fields}
+    inputs.update(measurements=current["measurements"], route_mask=current["route_mask"])
+    out = model(inputs)
+    assert out["alpha"].shape == (2, 2) and (out["beta"] > 0).all()
+    for tap, x in out["taps"].items():
+        assert tuple(x.shape[1:]) == schema[f"teacher.{tap}"].shape and tap in ALL_TAPS
+    terms = distill_loss(out, current, cfg)
+    assert torch.isfinite(terms["total"]) and terms["total"] > 0
+    assert ("align" in terms) == (cfg.feature_alignment and bool(out["taps"]))
+    assert ("action" in terms) == cfg.action_loss and ("seg" in terms) == cfg.seg_loss
+    terms["total"].backward()
+    teacher_grads = [p.grad for p in teacher.parameters()]
+    if cfg.freeze_teacher:
+        assert all(g is None for g in teacher_grads)
+    else:
+        assert any(g is not None and g.abs().sum() > 0 for g in teacher_grads)
+    trained = [p for p in model.parameters() if p.requires_grad and p.grad is not None and p.grad.abs().sum() > 0]
+    assert trained
+    if cfg.target == "bev" and cfg.adapters == "none" and not cfg.action_loss:
+        # the student alone learns: from the segmentation loss
+        assert all(any(p is q for q in model.student.parameters()) for p in trained)
+
+
+def test_table_switches_are_what_the_paper_ablates():
+    load = lambda name: DistillConfig.from_yaml(configs_dir() / "distill" / f"{name}.yaml")
+    base = load("driveadapter")
+    assert (base.target, base.adapters, base.raw_bev_feature, base.freeze_teacher, base.feature_alignment, base.mask,
+            base.action_loss) == ("bev", "all", True, True, True, True, True)
+    assert (base.optim.lr, base.optim.weight_decay, base.optim.grad_clip, base.optim.schedule, base.epochs) == \
+        (1e-4, 1e-7, 35.0, "cosine", 60)
+    assert base.loss.tap_weights["cnn0"] == 50.0 and base.loss.tap_weights["latent"] == 2.5
+    assert tuple(base.loss.override_accel_beta) == (0.8, 5.5) and base.loss.action_weight == 2.0
+    # each ablation differs from the full recipe in exactly the switch it names
+    changed = {"wo_feature_alignment": {"feature_alignment": False}, "wo_mask": {"mask": False},
+               "wo_action_loss": {"action_loss": False}, "adapters_early": {"adapters": "early"},
+               "adapters_late": {"adapters": "late"}, "wo_raw_bev_feature": {"raw_bev_feature": False},
+               "unfrozen_teacher": {"freeze_teacher": False}}
+    b = base.to_dict()
+    for name, diff in changed.items():
+        d = load(name).to_dict()
+        assert {k: v for k, v in d.items() if b[k] != v and k not in ("name", "description")} == diff, name
+    assert load("target_cnn6").target_tap == "cnn5" and load("target_cnn2").target_tap == "cnn1"
+    assert load("student_frozen_teacher").to_dict() | {"name": 0, "description": 0} == \
+        load("target_bev").to_dict() | {"name": 0, "description": 0}
+
+
+def test_bad_recipes_are_refused_with_one_line(tmp_path):
+    (tmp_path / "a.yaml").write_text("adapters: middle\n")
+    with pytest.raises(ConfigError, match="adapters must be one of all, early, late, none"):
+        DistillConfig.from_yaml(tmp_path / "a.yaml")
+    (tmp_path / "b.yaml").write_text("optim: {lr: 1e-4, momentum: 0.9}\n")
+    with pytest.raises(ConfigError, match="unknown key\\(s\\) momentum for OptimConfig"):
+        DistillConfig.from_yaml(tmp_path / "b.yaml")
+    (tmp_path / "c.yaml").write_text("optim: {lr: 1e-4}\nbatch_size: many\n")
+    with pytest.raises(ConfigError, match="batch_size must be int"):
+        DistillConfig.from_yaml(tmp_path / "c.yaml")
+    (tmp_path / "d.yaml").write_text("base: d.yaml\n")
+    with pytest.raises(ConfigError, match="loops back"):
+        DistillConfig.from_yaml(tmp_path / "d.yaml")
+    (tmp_path / "e.yaml").write_text("target: [bev\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        DistillConfig.from_yaml(tmp_path / "e.yaml")
+    # "1e-4" without a dot is a string to YAML 1.1; it still reads as a number
+    (tmp_path / "f.yaml").write_text(f"base: {configs_dir() / 'distill' / 'driveadapter.yaml'}\noptim: {{lr: 3e-4}}\n")
+    cfg = DistillConfig.from_yaml(tmp_path / "f.yaml")
+    assert cfg.optim.lr == 3e-4 and cfg.optim.grad_clip == 35.0 and cfg.adapters == "all"
+    assert DistillConfig.from_dict(cfg.to_dict()) == cfg
