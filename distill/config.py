@@ -117,6 +117,10 @@ class DistillConfig:
         bad = set(self.loss.tap_weights) - set(CONV_TAPS) - {"latent", "policy_head"}
         if bad:
             raise ConfigError(f"config {self.name!r}: loss.tap_weights has unknown taps {sorted(bad)}")
+        try:
+            self.loss.tap_weights = {k: float(v) for k, v in self.loss.tap_weights.items()}
+        except (TypeError, ValueError):
+            raise ConfigError(f"config {self.name!r}: loss.tap_weights must map taps to numbers") from None
         if len(self.loss.override_accel_beta) != 2:
             raise ConfigError(f"config {self.name!r}: loss.override_accel_beta needs (alpha, beta)")
         for k in ("batch_size", "epochs"):

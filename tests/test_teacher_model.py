@@ -185,3 +185,33 @@ def test_teacher_train_config_loads_default_yaml(tmp_path):
     bad.write_text("epochs: 0\n")
     with pytest.raises(ConfigError, match="epochs must be >= 1"):
         TeacherTrainConfig.from_yaml(bad)
+
+
+def test_teacher_policy_drives_a_real_highway_env_episode(tmp_path, teacher):
+    from datatools.bev.rasterize import BevHistory, rasterize_bev
+    from datatools.sensors import measurements
+    from datatools.sim.scenarios import make_scenario
+    from schemas.actions import native_to_triple
+
+    path = tmp_path / "teacher.pt"
+    save_teacher(path, teacher, LAYOUT)
+    pol = TeacherPolicy(path, expected_layout=LAYOUT)
+    pol.reset(0)
+    sim = make_scenario("highway", seed=2)
+    scene = sim.reset()
+    hist = BevHistory(LAYOUT)
+    prev = np.zeros(3, np.float32)
+    seen = []
+    for _ in range(6):
+        hist.push(scene)
+        bev = rasterize_bev(scene, hist, LAYOUT)
+        out = pol.act(Observation(measurements=measurements(prev, scene), command=scene.command,
+                                  target_point=scene.target_point, bev=bev, scene=scene))
+        assert out.native.shape == (2,) and np.isfinite(out.native).all() and np.all(np.abs(out.native) <= 1)
+        seen.append(out.taps["cnn0"])
+        prev = native_to_triple(out.native)
+        scene = sim.step(out.native)
+        if scene.done:
+            break
+    sim.close()
+    assert len(seen) >= 2 and not np.allclose(seen[0], seen[-1])  # the scene moved, and so did the features

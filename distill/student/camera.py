@@ -43,12 +43,12 @@ class ImageEncoder(nn.Module):
         layers.append(conv_bn_relu(c, out_channels, 3, 1))
         self.net = nn.Sequential(*layers)
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1) * 255)
-        self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1) * 255)
+        self.register_buffer("inv_std", 1.0 / (torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1) * 255))
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """(M, H, W, 3) uint8 -> (M, C, H/stride, W/stride)."""
         x = images.permute(0, 3, 1, 2).float()
-        return self.net((x - self.mean) / self.std)
+        return self.net((x - self.mean) * self.inv_std)
 
 
 class _CalibratedLift(nn.Module):
@@ -102,8 +102,9 @@ class IPMLift(_CalibratedLift):
         sampled = F.grid_sample(feat, geo[..., :2].reshape(b * n, *geo.shape[2:4], 2), mode="bilinear",
                                 padding_mode="zeros", align_corners=False)  # (B N, C, nh rows, cols)
         sampled = sampled.view(b, n, feat.shape[1], len(self.heights), self.grid.rows, self.grid.cols)
-        vis = geo[..., 2].view(b, n, 1, len(self.heights), self.grid.rows, self.grid.cols)
-        mean = (sampled * vis).sum(1) / vis.sum(1).clamp(min=1.0)  # average over the cameras that see a cell
+        # a cell a camera does not see was sampled at (2, 2), outside the image: it is already zero
+        seen_by = geo[..., 2].view(b, n, 1, len(self.heights), self.grid.rows, self.grid.cols).sum(1)
+        mean = sampled.sum(1) / seen_by.clamp(min=1.0)  # average over the cameras that see a cell
         return mean.flatten(1, 2)  # (B, C * heights, rows, cols)
 
 

@@ -8,7 +8,6 @@ intrinsics a pinhole K; distortion Brown-Conrady (k1, k2, p1, p2, k3), applied t
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -18,7 +17,6 @@ import torch
 
 from schemas.bev import BevLayout
 from schemas.errors import SchemaError
-from schemas.frame import CameraConfig
 
 
 @dataclass(frozen=True)
@@ -112,18 +110,6 @@ def warp_bev(feature: torch.Tensor, prev_pose: torch.Tensor, grid: BevGrid) -> t
 
 
 # ---------------------------------------------------------------------------------------------- cameras
-def extrinsics_from_camera_config(cam: CameraConfig) -> np.ndarray:
-    """Camera-to-ego 4x4 for a CameraConfig mount (yaw about +z, then pitch about +y: positive looks down)."""
-    base = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # columns: cam x, y, z in ego axes
-    yaw, pitch = math.radians(cam.yaw_deg), math.radians(cam.pitch_deg)
-    rz = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
-    ry = np.array([[math.cos(pitch), 0, math.sin(pitch)], [0, 1, 0], [-math.sin(pitch), 0, math.cos(pitch)]])
-    out = np.eye(4)
-    out[:3, :3] = rz @ ry @ base
-    out[:3, 3] = (cam.x, cam.y, cam.z)
-    return out.astype(np.float32)
-
-
 def project_to_image(points_ego: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray,
                      distortion: np.ndarray, image_hw: tuple[int, int], max_tan: float = 4.0):
     """Ego points (N, 3) -> pixel (u, v) (N, 2) with OpenCV's distortion model, and a (N,) visibility mask.

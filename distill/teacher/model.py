@@ -79,7 +79,8 @@ class RoachNet(nn.Module):
     @staticmethod
     def bev_to_input(bev: torch.Tensor) -> torch.Tensor:
         """uint8 masks -> [0, 1]; a float BEV (e.g. the student's merged prediction) is taken as already scaled."""
-        return bev.float() / 255.0 if bev.dtype == torch.uint8 else bev
+        # in place: the BEV is the biggest tensor of the forward pass and the copy is the memory-bound part
+        return bev.float().mul_(1.0 / 255.0) if bev.dtype == torch.uint8 else bev
 
     def latent(self, cnn_last: torch.Tensor, measurement_feature: torch.Tensor) -> torch.Tensor:
         return self.latent_layer(torch.cat([cnn_last.flatten(1), measurement_feature], dim=1))
