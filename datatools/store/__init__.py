@@ -1,0 +1,7 @@
+"""Shard writers and readers (Zarr v3, MCAP), the dataset writer, index, validation, repair, conversion."""
+from .base import EncodedImage, EpisodeMeta, EpisodeOutcome, EpisodeRecord, ShardInfo, ShardReader, ShardWriter
+from .dataset import DatasetWriter, finalize_dataset
+from .formats import FORMATS, format_available, format_of, new_shard_id, open_shard
+from .index import QueryError, filter_table, parse_where, trim_mask
+from .reader import Dataset, open_dataset, trimmed_index
+from .zarr_shard import ZarrShardReader, ZarrShardWriter, open_zarr_shard, salvage_zarr_shard

@@ -99,3 +99,15 @@ class ShardReader(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class EncodedImage:
+    """An image field's stored bytes (codec "jpeg" or "png"), passed through without decoding.
+
+    Readers hand these out when asked for encoded values (`read_encoded`); writers that see one for a field
+    of the same codec store the bytes as they are, so conversion and salvage never re-encode a JPEG.
+    """
+
+    data: bytes
+    codec: str

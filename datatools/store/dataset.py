@@ -1,0 +1,350 @@
+"""DatasetWriter: validated frames -> whole-episode shards under a dataset root; finalize_dataset: the tables.
+
+Each worker process owns one DatasetWriter and writes its own shards (ids `w<worker>-<seq>-<uuid8>`);
+nothing is shared between workers but dataset.json, which every writer creates identically or checks.
+`finalize_dataset` (run once, after the workers) rebuilds index.parquet and episodes.parquet from the
+committed shards and updates the manifest counts.
+"""
+from __future__ import annotations
+
+import errno
+import json
+import queue
+import shutil
+import tempfile
+import threading
+import warnings
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from schemas import (EPISODES_NAME, INDEX_NAME, OUTCOMES, SHARDS_DIR, CorruptShardError, DatasetManifest,
+                     DatasetNotFoundError, FrameSchema, FrameValueError, SchemaError, StorageFullError,
+                     TeacherMismatchError, UnknownVersionError)
+
+from .base import EpisodeMeta, EpisodeOutcome, ShardInfo
+from .formats import FORMATS, format_available, new_shard_id, open_shard, parse_shard_id
+from .index import build_tables
+from .location import DatasetLocation
+
+DEFAULT_MAX_SHARD_FRAMES = 2048
+DEFAULT_MAX_SHARD_BYTES = 1 << 30
+
+
+def _is_enospc(e: BaseException) -> bool:
+    while e is not None:
+        if isinstance(e, OSError) and e.errno == errno.ENOSPC:
+            return True
+        e = e.__cause__ or e.__context__
+    return False
+
+
+def _canonical(d: dict) -> dict:
+    return json.loads(json.dumps(d))
+
+
+class _ShardSink:
+    """The shard-level work of a DatasetWriter: open, write, roll and commit shards (one thread runs it)."""
+
+    def __init__(self, shards_dir: Path, schema: FrameSchema, fmt: str, worker: int, seq: int,
+                 max_frames: int, max_bytes: int | None, options: dict, on_commit):
+        self.shards_dir, self.schema, self.fmt, self.worker, self.seq = shards_dir, schema, fmt, worker, seq
+        self.max_frames, self.max_bytes, self.options, self.on_commit = max_frames, max_bytes, options, on_commit
+        self.shard = None
+        self.committed: list[ShardInfo] = []
+
+    def _guard(self, fn, *args):
+        try:
+            return fn(*args)
+        except BaseException as e:
+            if not _is_enospc(e):
+                raise
+            lost = self.shard
+            self.shard = None
+            if lost is not None:
+                lost.abort()  # frees the space the partial shard took
+            name = getattr(lost, "shard_id", "?")
+            raise StorageFullError(f"disk full while writing shard {name}; the partial shard was discarded, "
+                                   f"{len(self.committed)} committed shard(s) are intact") from None
+
+    def begin(self, meta: EpisodeMeta) -> None:
+        def run():
+            if self.shard is None:
+                Writer = FORMATS[self.fmt].writer
+                self.shard = Writer(self.shards_dir, new_shard_id(self.worker, self.seq, self.fmt), self.schema,
+                                    **self.options)
+                self.seq += 1
+            self.shard.begin_episode(meta)
+        self._guard(run)
+
+    def frame(self, frame: dict) -> None:
+        self._guard(self.shard.write_frame, frame)
+
+    def end(self, outcome: EpisodeOutcome) -> None:
+        def run():
+            self.shard.end_episode(outcome)
+            if self.shard.num_frames >= self.max_frames or (self.max_bytes and self.shard.nbytes >= self.max_bytes):
+                self._commit()
+        self._guard(run)
+
+    def abort_episode(self) -> None:
+        if self.shard is not None:
+            self._guard(self.shard.abort_episode)
+
+    def _commit(self) -> None:
+        info = self.shard.commit()
+        self.shard = None
+        self.on_commit(info)
+        self.committed.append(info)
+
+    def close(self) -> None:
+        """Commit the current shard if it holds a complete episode, else discard it."""
+        if self.shard is None:
+            return
+        if self.shard.num_frames or getattr(self.shard, "episodes", None):
+            self._guard(self._commit)
+        else:
+            self.shard.abort()
+            self.shard = None
+
+    def discard(self) -> None:
+        if self.shard is not None:
+            self.shard.abort()
+            self.shard = None
+
+
+class _EncoderThread:
+    """Runs a _ShardSink on a background thread so compression and I/O leave the collector's hot path.
+
+    Calls are queued in order; an error on the thread is raised by the next call from the caller."""
+
+    def __init__(self, sink: _ShardSink, max_queued: int):
+        self.sink = sink
+        self.q: queue.Queue = queue.Queue(maxsize=max_queued)
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, name="drivekit-shard-writer", daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while True:
+            op, args = self.q.get()
+            try:
+                if op is None:
+                    return
+                if self.error is None:
+                    getattr(self.sink, op)(*args)
+            except BaseException as e:  # kept for the caller
+                self.error = e
+            finally:
+                self.q.task_done()
+
+    def raise_error(self):
+        if self.error is not None:
+            e, self.error = self.error, None
+            raise e
+
+    def call(self, op: str, *args):
+        self.raise_error()
+        self.q.put((op, args))
+
+    def wait(self):
+        self.q.join()
+        self.raise_error()
+
+    def stop(self):
+        self.q.put((None, ()))
+        self.thread.join()
+
+
+class DatasetWriter:
+    """Validated frames in, whole-episode shards out.
+
+    with DatasetWriter(root, schema, format="zarr", worker=0) as w:
+        w.begin_episode(EpisodeMeta(...)); w.write_frame(frame); ...; w.end_episode(EpisodeOutcome(...))
+
+    A frame failing validation (NaN, shape, dtype) raises FrameValueError naming the field and is not
+    written; the episode stays open, so the caller may go on or abort_episode(). A shard is rolled at an
+    episode end once it holds `max_shard_frames` frames or `max_shard_bytes` bytes.
+    """
+
+    def __init__(self, root, schema: FrameSchema, format: str = "zarr", worker: int = 0, *,
+                 max_shard_frames: int = DEFAULT_MAX_SHARD_FRAMES, max_shard_bytes: int | None = DEFAULT_MAX_SHARD_BYTES,
+                 teacher_sha256: str | None = None, teacher: dict | None = None, sim: dict | None = None,
+                 collector: dict | None = None, fps: float = 2.0, description: str = "", threaded: bool = False,
+                 max_queued_frames: int = 32, shard_options: dict | None = None, finalize_on_close: bool = True,
+                 staging_dir: str | None = None):
+        if format not in FORMATS:
+            raise SchemaError(f"unknown shard format {format!r}; known: {', '.join(FORMATS)}")
+        if not format_available(format):
+            raise SchemaError(f"shard format {format!r} is not available in this drivekit build")
+        self.loc = DatasetLocation(root)
+        self.schema = schema
+        self.format = format
+        self.worker = int(worker)
+        self.finalize_on_close = finalize_on_close
+        self._threaded = threaded
+        self._ensure_manifest(DatasetManifest(
+            format=format, schema=_canonical(schema.to_dict()), teacher_sha256=teacher_sha256,
+            teacher=teacher or {}, sim=sim or {}, collector=collector or {}, fps=fps, description=description))
+        if self.loc.is_local:
+            self._staging = None
+            shards_dir = self.loc.local_root / SHARDS_DIR
+            on_commit = lambda info: None  # noqa: E731
+        else:
+            self._staging = Path(tempfile.mkdtemp(prefix="drivekit-staging-", dir=staging_dir))
+            shards_dir = self._staging / SHARDS_DIR
+            on_commit = self._upload
+        shards_dir.mkdir(parents=True, exist_ok=True)
+        self._sink = _ShardSink(shards_dir, schema, format, self.worker, self._next_seq(), max_shard_frames,
+                                max_shard_bytes, dict(shard_options or {}), on_commit)
+        self._thread = _EncoderThread(self._sink, max_queued_frames) if threaded else None
+        self._episode: EpisodeMeta | None = None
+        self._closed = False
+        self.frames_written = 0
+
+    # ---------------------------------------------------------------- setup
+    def _ensure_manifest(self, m: DatasetManifest) -> None:
+        try:
+            have = self.loc.read_manifest()
+        except DatasetNotFoundError:
+            self.loc.makedirs(SHARDS_DIR)
+            self.loc.write_manifest(m)
+            return
+        if have.format != m.format:
+            raise SchemaError(f"{self.loc}: dataset holds {have.format} shards; cannot add {m.format} shards")
+        if _canonical(have.schema) != m.schema:
+            theirs = {f["name"]: f for f in have.schema.get("fields", [])}
+            ours = {f["name"]: f for f in m.schema["fields"]}
+            diff = sorted(set(theirs) ^ set(ours)) or sorted(k for k in ours if theirs.get(k) != ours[k])
+            hint = f" (differs in {', '.join(diff[:5])})" if diff else " (configs differ)"
+            raise SchemaError(f"{self.loc}: existing dataset.json has a different frame schema{hint}")
+        if have.teacher_sha256 and m.teacher_sha256 and have.teacher_sha256 != m.teacher_sha256:
+            raise TeacherMismatchError(f"{self.loc}: dataset features come from teacher {have.teacher_sha256[:12]}, "
+                                       f"this writer has teacher {m.teacher_sha256[:12]}; write to a new root")
+
+    def _next_seq(self) -> int:
+        seqs = [p[1] for n in self.loc.committed_shards() if (p := parse_shard_id(n)) and p[0] == self.worker]
+        return max(seqs) + 1 if seqs else 0
+
+    def _upload(self, info: ShardInfo) -> None:
+        local = self._sink.shards_dir / info.shard_id
+        self.loc.upload_shard(local, info.shard_id)
+        shutil.rmtree(local) if local.is_dir() else local.unlink()
+
+    def _call(self, op: str, *args):
+        if self._thread is not None:
+            self._thread.call(op, *args)
+        else:
+            getattr(self._sink, op)(*args)
+
+    # ---------------------------------------------------------------- episodes
+    def begin_episode(self, meta: EpisodeMeta) -> None:
+        if self._closed:
+            raise SchemaError("DatasetWriter is closed")
+        if self._episode is not None:
+            raise SchemaError(f"episode {self._episode.episode_id!r} is still open; end or abort it first")
+        if not meta.episode_id:
+            raise SchemaError("episode_id must be a non-empty string")
+        meta = replace(meta, worker=self.worker)
+        self._call("begin", meta)
+        self._episode = meta
+
+    def write_frame(self, frame: dict) -> None:
+        if self._episode is None:
+            raise SchemaError("write_frame called outside an episode (begin_episode first)")
+        self.schema.validate(frame)
+        if frame.get("episode_id", self._episode.episode_id) != self._episode.episode_id:
+            raise FrameValueError(f"field 'episode_id' is {frame['episode_id']!r} but the open episode is "
+                                  f"{self._episode.episode_id!r}")
+        frame = self.schema.coerce(frame)
+        if self._thread is not None:  # the caller may reuse its buffers once we return
+            frame = {k: (np.array(v, copy=True) if isinstance(v, np.ndarray) else v) for k, v in frame.items()}
+        self._call("frame", frame)
+        self.frames_written += 1
+
+    def end_episode(self, outcome: EpisodeOutcome) -> None:
+        if self._episode is None:
+            raise SchemaError("end_episode called with no open episode")
+        if outcome.outcome not in OUTCOMES:
+            raise SchemaError(f"unknown episode outcome {outcome.outcome!r}; known: {', '.join(OUTCOMES)}")
+        self._call("end", outcome)
+        self._episode = None
+
+    def abort_episode(self) -> None:
+        if self._episode is None:
+            return
+        self._call("abort_episode")
+        self._episode = None
+
+    # ---------------------------------------------------------------- lifecycle
+    def flush(self) -> None:
+        """Wait until the background thread has written everything queued (no-op when not threaded)."""
+        if self._thread is not None:
+            self._thread.wait()
+
+    @property
+    def committed(self) -> list[ShardInfo]:
+        self.flush()
+        return list(self._sink.committed)
+
+    def close(self, finalize: bool | None = None) -> None:
+        """Drop an unfinished episode, commit the current shard, and (by default) rebuild the tables."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self._episode is not None:
+                warnings.warn(f"episode {self._episode.episode_id!r} was not ended; it is not stored", stacklevel=2)
+                self._call("abort_episode")
+                self._episode = None
+            self._call("close")
+            self.flush()
+        finally:
+            if self._thread is not None:
+                self._thread.stop()
+            if self._staging is not None:
+                shutil.rmtree(self._staging, ignore_errors=True)
+        if self.finalize_on_close if finalize is None else finalize:
+            finalize_dataset(self.loc.url)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.close()
+            return
+        try:  # keep every complete episode; the open one is dropped
+            self.close()
+        except Exception:
+            self._sink.discard()
+
+
+# ------------------------------------------------------------------------------------------ finalize
+def finalize_dataset(root, cache_dir=None) -> DatasetManifest:
+    """Rebuild index.parquet + episodes.parquet from the committed shards and update the manifest counts.
+
+    A shard that cannot be opened is left out (and named in a warning); `drivekit validate` reports it and
+    `drivekit repair` salvages it."""
+    loc = DatasetLocation(root, cache_dir)
+    m = loc.read_manifest()
+    schema = m.frame_schema
+    readers, skipped = [], []
+    for name in loc.committed_shards():
+        try:
+            readers.append((name, open_shard(loc.shard_path(name), schema)))
+        except (CorruptShardError, UnknownVersionError) as e:
+            skipped.append(f"{name} ({e})")
+    episodes, index = build_tables(readers, schema)
+    for _, r in readers:
+        r.close()
+    loc.write_table(EPISODES_NAME, episodes)
+    loc.write_table(INDEX_NAME, index)
+    m.counts = {"episodes": episodes.num_rows, "frames": index.num_rows, "shards": len(readers)}
+    outcomes = episodes["outcome"].to_pylist()
+    m.stats = {**m.stats, "outcomes": {o: outcomes.count(o) for o in sorted(set(outcomes))}}
+    loc.write_manifest(m)
+    if skipped:
+        warnings.warn("shards left out of the index: " + "; ".join(skipped), stacklevel=2)
+    return m

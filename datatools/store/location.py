@@ -1,0 +1,147 @@
+"""Where a dataset lives: a local folder or any fsspec URL (memory://, s3://, ...).
+
+Shards are always written on local disk and committed there; for a remote root they are then uploaded
+to `shards/.tmp-...` and moved to their final name, so a reader listing the remote folder never sees a
+half-uploaded shard under a real name. Reading a remote shard downloads it once into a local cache
+(shard names carry a uuid and committed shards never change, so the name is the cache key).
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import posixpath
+import shutil
+import tempfile
+import uuid
+from pathlib import Path
+
+import fsspec
+import pyarrow as pa
+import pyarrow.parquet as pq
+from fsspec.implementations.local import LocalFileSystem
+
+from schemas import (MANIFEST_NAME, SHARDS_DIR, TMP_PREFIX, DatasetManifest, DatasetNotFoundError, SchemaError,
+                     atomic_write_bytes)
+from schemas.manifest import read_manifest
+
+from .formats import format_of
+
+QUARANTINE_DIR = ".quarantine"
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("DRIVEKIT_CACHE") or Path(tempfile.gettempdir()) / "drivekit-cache")
+
+
+class DatasetLocation:
+    def __init__(self, root, cache_dir: str | os.PathLike | None = None):
+        self.url = os.fspath(root)
+        self.fs, self.path = fsspec.core.url_to_fs(self.url)
+        self.is_local = isinstance(self.fs, LocalFileSystem)
+        self.local_root = Path(self.path) if self.is_local else None
+        key = hashlib.sha1(self.url.encode()).hexdigest()[:16]
+        self.cache_dir = Path(cache_dir) if cache_dir else default_cache_dir() / key
+
+    def __str__(self) -> str:
+        return self.url
+
+    def join(self, *parts: str) -> str:
+        return posixpath.join(self.path, *parts)
+
+    # ---------------------------------------------------------------- small files
+    def exists(self, rel: str) -> bool:
+        return self.fs.exists(self.join(rel))
+
+    def read_bytes(self, rel: str) -> bytes:
+        return self.fs.cat_file(self.join(rel))
+
+    def write_bytes(self, rel: str, data: bytes) -> None:
+        if self.is_local:
+            atomic_write_bytes(self.local_root / rel, data)
+        else:  # object stores replace a whole object at once
+            self.fs.pipe_file(self.join(rel), data)
+
+    def read_manifest(self) -> DatasetManifest:
+        if self.is_local:
+            return read_manifest(self.local_root)
+        if not self.fs.exists(self.path):
+            raise DatasetNotFoundError(f"no dataset at {self.url}: path does not exist")
+        if not self.exists(MANIFEST_NAME):
+            raise DatasetNotFoundError(f"no dataset at {self.url}: {MANIFEST_NAME} not found")
+        import json
+        try:
+            d = json.loads(self.read_bytes(MANIFEST_NAME))
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise SchemaError(f"{self.url}/{MANIFEST_NAME}: not valid JSON ({e})") from None
+        return DatasetManifest.from_dict(d, source=f"{self.url}/{MANIFEST_NAME}")
+
+    def write_manifest(self, m: DatasetManifest) -> None:
+        self.makedirs("")
+        self.write_bytes(MANIFEST_NAME, m.to_json().encode())
+
+    def read_table(self, rel: str) -> pa.Table | None:
+        if not self.exists(rel):
+            return None
+        return pq.read_table(io.BytesIO(self.read_bytes(rel)))
+
+    def write_table(self, rel: str, table: pa.Table) -> None:
+        buf = io.BytesIO()
+        pq.write_table(table, buf, compression="zstd")
+        self.write_bytes(rel, buf.getvalue())
+
+    def makedirs(self, rel: str) -> None:
+        self.fs.makedirs(self.join(rel) if rel else self.path, exist_ok=True)
+
+    # ---------------------------------------------------------------- shards
+    def _shard_entries(self) -> list[str]:
+        d = self.join(SHARDS_DIR)
+        if not self.fs.exists(d):
+            return []
+        return sorted(posixpath.basename(p.rstrip("/")) for p in self.fs.ls(d, detail=False))
+
+    def committed_shards(self) -> list[str]:
+        return [n for n in self._shard_entries() if not n.startswith(".") and format_of(n)]
+
+    def temp_shards(self) -> list[str]:
+        return [n for n in self._shard_entries() if n.startswith(TMP_PREFIX)]
+
+    def quarantined(self) -> list[str]:
+        d = self.join(SHARDS_DIR, QUARANTINE_DIR)
+        if not self.fs.exists(d):
+            return []
+        return sorted(posixpath.basename(p.rstrip("/")) for p in self.fs.ls(d, detail=False))
+
+    def stray_entries(self) -> list[str]:
+        """Entries in shards/ that are neither shards, temp shards nor the quarantine folder."""
+        return [n for n in self._shard_entries()
+                if not n.startswith(TMP_PREFIX) and n != QUARANTINE_DIR and not format_of(n)]
+
+    def shard_path(self, name: str) -> Path:
+        """A local path to read a shard from: the file itself, or a cached download of a remote one."""
+        if self.is_local:
+            return self.local_root / SHARDS_DIR / name
+        local = self.cache_dir / SHARDS_DIR / name
+        if not local.exists():
+            remote = self.join(SHARDS_DIR, name)
+            if not self.fs.exists(remote):
+                raise DatasetNotFoundError(f"{self.url}: shard {name} not found")
+            part = local.parent / f"{TMP_PREFIX}{uuid.uuid4().hex}-{name}"
+            part.parent.mkdir(parents=True, exist_ok=True)
+            self.fs.get(remote, str(part), recursive=self.fs.isdir(remote))
+            os.replace(part, local)
+        return local
+
+    def upload_shard(self, local: Path, name: str) -> None:
+        """Upload a committed local shard under a temp name, then move it to its final name."""
+        self.makedirs(SHARDS_DIR)
+        tmp = self.join(SHARDS_DIR, f"{TMP_PREFIX}{uuid.uuid4().hex}-{name}")
+        self.fs.put(str(local), tmp, recursive=local.is_dir())
+        self.fs.mv(tmp, self.join(SHARDS_DIR, name), recursive=local.is_dir())
+
+
+def remove_path(p: Path) -> None:
+    if p.is_dir() and not p.is_symlink():
+        shutil.rmtree(p)
+    elif p.exists() or p.is_symlink():
+        p.unlink()

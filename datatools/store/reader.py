@@ -1,0 +1,180 @@
+"""open_dataset(root) -> Dataset: the manifest, the tables, and frames by global row.
+
+A global row is a row of index.parquet. Reads of many rows are grouped by shard, and the chunks every
+shard needs are fetched in one concurrent trip before any is decoded into the answer.
+"""
+from __future__ import annotations
+
+import functools
+import inspect
+import os
+import warnings
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from schemas import FrameSchema, SchemaError
+
+from .formats import open_shard
+from .index import build_tables, read_tables, trim_mask
+from .location import DatasetLocation
+from .zarr_shard import BLOCK_ROWS, IMAGE_CODECS, _gather, alloc_output
+
+
+@functools.cache
+def _reader_fills_outputs(cls) -> bool:
+    fn = getattr(cls, "read_fields", None)
+    return fn is not None and "out" in inspect.signature(fn).parameters
+
+
+def _fills_outputs(reader) -> bool:
+    """The reader can write into preallocated outputs (one copy per value for reads across shards)."""
+    return _reader_fills_outputs(type(reader))
+
+
+def _stale(episodes: pa.Table | None, index: pa.Table | None, shards: list[str]) -> bool:
+    """The stored tables do not describe exactly the committed shards."""
+    if episodes is None or index is None:
+        return True
+    indexed = set(episodes["shard"].to_pylist())
+    return indexed != set(shards) or not set(pc.unique(index["shard"]).to_pylist()) <= indexed
+
+
+class Dataset:
+    def __init__(self, root, cache_dir=None):
+        self.loc = DatasetLocation(root, cache_dir)
+        self.root = self.loc.url
+        self.manifest = self.loc.read_manifest()
+        self.schema: FrameSchema = self.manifest.frame_schema
+        episodes, index = read_tables(self.loc)
+        shards = self.loc.committed_shards()
+        if _stale(episodes, index, shards):
+            if index is not None or shards:
+                warnings.warn(f"{self.root}: index is missing or out of date; rebuilt in memory "
+                              "(run `drivekit index ROOT --rebuild` to store it)", stacklevel=3)
+            readers = [(n, open_shard(self.loc.shard_path(n), self.schema)) for n in shards]
+            episodes, index = build_tables(readers, self.schema)
+            self._readers = dict(readers)
+        else:
+            self._readers = {}
+        self.episodes: pa.Table = episodes
+        self.index: pa.Table = index
+        shard_col = index["shard"].combine_chunks().dictionary_encode() if index.num_rows else None
+        self.shard_names: list[str] = shard_col.dictionary.to_pylist() if shard_col is not None else []
+        self.shard_of = shard_col.indices.to_numpy().astype(np.int32) if shard_col is not None else np.zeros(0, np.int32)
+        self.row = index["row"].to_numpy()
+        self.frame = index["frame"].to_numpy()
+        self.frames_to_end = index["frames_to_end"].to_numpy()
+        self._pid = os.getpid()
+
+    def __len__(self) -> int:
+        return self.index.num_rows
+
+    def __repr__(self) -> str:
+        return (f"Dataset({self.root!r}: {self.manifest.format}, {self.episodes.num_rows} episodes, "
+                f"{len(self)} frames, {len(self.shard_names)} shards)")
+
+    # ---------------------------------------------------------------- shards
+    def reader(self, shard: str | int):
+        """The open reader of a shard (opened lazily, once per process: DataLoader workers open their own)."""
+        if os.getpid() != self._pid:
+            self._readers, self._pid = {}, os.getpid()
+        name = self.shard_names[shard] if isinstance(shard, (int, np.integer)) else shard
+        if name not in self._readers:
+            self._readers[name] = open_shard(self.loc.shard_path(name), self.schema)
+        return self._readers[name]
+
+    def block_rows(self, shard: str | int) -> int:
+        return int(getattr(self.reader(shard), "block_rows", BLOCK_ROWS))
+
+    def close(self) -> None:
+        for r in self._readers.values():
+            r.close()
+        self._readers = {}
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_readers"] = {}
+        return d
+
+    # ---------------------------------------------------------------- reads
+    def _check_rows(self, rows) -> np.ndarray:
+        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        n = len(self)
+        if rows.size and (rows.min() < -n or rows.max() >= n):
+            raise IndexError(f"row out of range for a dataset of {n} frames")
+        return np.where(rows < 0, rows + n, rows)
+
+    def read_fields(self, names, rows, *, keep_float16: bool = False) -> dict:
+        """{name: values for `rows`}; arrays stacked on a leading axis, strings as lists, in row order.
+
+        keep_float16: f16 fields come back as stored (float16) instead of cast to float32, which halves
+        their bytes on the way to the GPU; the values are identical."""
+        names = list(names)
+        specs = [self.schema[n] for n in names]  # SchemaError for an unknown field
+        rows = self._check_rows(rows)
+        shards = self.shard_of[rows]
+        groups = [(int(s), np.flatnonzero(shards == s)) for s in np.unique(shards)]
+        coros = []
+        for s, pos in groups:
+            r = self.reader(s)
+            if hasattr(r, "fetch_coros"):
+                coros += r.fetch_coros(names, self.row[rows[pos]])
+        _gather(coros)  # every shard's missing chunks in one concurrent trip
+        out = {spec.name: alloc_output(spec, len(rows), keep_float16=keep_float16) for spec in specs}
+        for s, pos in groups:
+            r, shard_rows = self.reader(s), self.row[rows[pos]]
+            if _fills_outputs(r):
+                r.read_fields(names, shard_rows, out=out, out_pos=pos)
+                continue
+            part = r.read_fields(names, shard_rows) if hasattr(r, "read_fields") else \
+                {n: r.read_field(n, shard_rows) for n in names}
+            for spec in specs:
+                vals = part[spec.name]
+                if isinstance(out[spec.name], list):
+                    for p, v in zip(pos, vals):
+                        out[spec.name][p] = v
+                else:
+                    out[spec.name][pos] = vals
+        return out
+
+    def read_field(self, name: str, rows):
+        return self.read_fields([name], rows)[name]
+
+    def read_frame(self, i: int) -> dict:
+        return {k: v[0] for k, v in self.read_fields(self.schema.names, [i]).items()}
+
+    def episode_rows(self, episode_id: str) -> np.ndarray:
+        """Global rows of an episode, in frame order."""
+        ids = self.index["episode_id"].to_numpy(zero_copy_only=False)
+        rows = np.flatnonzero(ids == episode_id)
+        if rows.size == 0:
+            raise SchemaError(f"{self.root}: no episode {episode_id!r}")
+        return rows[np.argsort(self.frame[rows], kind="stable")]
+
+    def episode_frames(self, episode_id: str, fields=None, block: int = 16):
+        """Frames of one episode in order (dicts of `fields`, default all)."""
+        names = list(fields or self.schema.names)
+        rows = self.episode_rows(episode_id)
+        for start in range(0, len(rows), block):
+            vals = self.read_fields(names, rows[start:start + block])
+            for i in range(len(rows[start:start + block])):
+                yield {k: v[i] for k, v in vals.items()}
+
+    def trimmed_rows(self, drop_before_collision: int = 10, stuck_tail: int = 5) -> np.ndarray:
+        return np.flatnonzero(trim_mask(self.index, self.episodes, drop_before_collision, stuck_tail))
+
+    def image_fields(self) -> list[str]:
+        return [f.name for f in self.schema if f.codec in IMAGE_CODECS]
+
+
+def open_dataset(root, cache_dir=None) -> Dataset:
+    return Dataset(root, cache_dir)
+
+
+def trimmed_index(root, drop_before_collision: int = 10, stuck_tail: int = 5) -> pa.Table:
+    """index.parquet rows left after outcome trimming, with their global row in a `global_row` column."""
+    ds = root if isinstance(root, Dataset) else open_dataset(root)
+    rows = ds.trimmed_rows(drop_before_collision, stuck_tail)
+    return ds.index.take(rows).append_column("global_row", pa.array(rows, pa.int64()))
