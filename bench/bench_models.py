@@ -3,6 +3,7 @@
     python bench/bench_models.py [--threads N] [--repeat R]
 
 - teacher forward ms/frame at batch 1 (baseline) and batch 64 (with all taps, as the featurizer runs it);
+- camera lift alone, forward and forward+backward: IPM (baseline) vs lift-splat, on the same 4 real images;
 - student forward ms/sample: camera lift IPM (baseline) vs lift-splat, on the same LiDAR + 4-camera input;
 - student grid 0.4 m/cell (96 x 96, the default, baseline) vs 0.2 m/cell (192 x 192, the teacher's own);
 - the full DriveAdapter forward+backward ms/sample (training step cost) beside the student alone;
@@ -18,6 +19,8 @@ import numpy as np
 import torch
 
 from distill.config import DistillConfig
+from distill.student.camera import IPMLift, LiftSplat
+from distill.student.geometry import BevGrid
 from distill.model import build_distill_model
 from distill.student.model import StudentBEV, collate_windows
 from distill.teacher.model import RoachNet, count_parameters
@@ -84,6 +87,31 @@ def main() -> None:
 
     window = sensor_windows(schema, args.student_batch)
     cfg = DistillConfig()
+    sc = cfg.student
+    grid = BevGrid.for_layout(schema.layout, sc.bev_res_m, sc.margin_m)
+    cams = [c.name for c in schema.config.cameras]
+    cam_data = collate_windows(window, [f"camera.{c}.{k}" for c in cams
+                                        for k in ("image", "intrinsics", "extrinsics", "distortion")])
+    images = torch.stack([cam_data[f"camera.{c}.image"][:, -1] for c in cams], 1)
+    calib = {k: torch.stack([cam_data[f"camera.{c}.{k}"][:, -1] for c in cams], 1)
+             for k in ("intrinsics", "extrinsics", "distortion")}
+    lifts = {f"IPM, heights {list(sc.ipm_heights_m)} m": IPMLift(grid, sc.camera_channels, sc.image_stride,
+                                                               sc.ipm_heights_m),
+             f"lift-splat, {sc.lss_depth_bins} depth bins": LiftSplat(grid, sc.camera_channels, sc.image_stride,
+                                                                     sc.lss_depth_bins, sc.lss_depth_m)}
+    print(f"camera lift alone, one frame of 4 cameras, per sample (batch {args.student_batch}; ratio to IPM)")
+    base_f = base_fb = None
+    for name, lift in lifts.items():
+        def fwd():
+            with torch.no_grad():
+                lift(images, calib)
+
+        tf_ = timed(fwd, args.repeat) / args.student_batch
+        tfb = timed(lambda: lift(images, calib).mean().backward(), args.repeat) / args.student_batch
+        base_f, base_fb = base_f or tf_, base_fb or tfb
+        print(row(f"{name}: forward", tf_, base_f))
+        print(row(f"{name}: forward + backward", tfb, base_fb))
+
     variants = {
         "IPM lift, 0.4 m/cell (default)": cfg.student,
         "lift-splat (24 depth bins), 0.4 m/cell": replace(cfg.student, camera_lift="lss"),

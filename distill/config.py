@@ -53,7 +53,9 @@ class LossConfig:
 
 @dataclass
 class StudentConfig:
-    bev_res_m: float = 0.4  # student grid cell; the teacher's window is 0.2 m/px, F is upsampled to it
+    # student grid cell; the teacher's window is 0.2 m/px and F is upsampled to it. 0.2 m/cell costs 4.5x the
+    # student forward of 0.4 m/cell on CPU (bench/bench_models.py)
+    bev_res_m: float = 0.4
     margin_m: float = 0.0  # student grid extends this far beyond the teacher window on every side (cropped)
     use_lidar: bool = True
     use_cameras: bool = True
@@ -61,7 +63,7 @@ class StudentConfig:
     lidar_channels: int = 32
     camera_channels: int = 32
     image_stride: int = 4
-    camera_lift: str = "ipm"  # "ipm" (bilinear sampling at fixed heights) | "lss" (lift-splat, depth bins)
+    camera_lift: str = "ipm"  # "ipm" (bilinear sampling at fixed heights) | "lss" (lift-splat); see student/camera.py
     ipm_heights_m: tuple = (0.0, 1.0)
     lss_depth_bins: int = 24
     lss_depth_m: tuple = (2.0, 40.0)

@@ -196,8 +196,8 @@ def test_lift_splat_puts_each_depth_bin_on_its_ray():
         assert idx[b, i, j] == GRID.cell_index(torch.tensor([x]), torch.tensor([y]))[0]
 
 
-@pytest.mark.parametrize("kw", [dict(), dict(camera_lift="lss"), dict(use_cameras=False), dict(use_lidar=False),
-                                dict(history=False), dict(margin_m=1.6)])
+@pytest.mark.parametrize("kw", [dict(), dict(camera_lift="lss", margin_m=1.6), dict(use_cameras=False),
+                                dict(use_lidar=False, history=False)], ids=["default", "lss-margin", "lidar", "cameras"])
 def test_student_forward_on_real_sensors(window, kw):
     torch.manual_seed(0)
     student = StudentBEV(small_student_config(**kw), SCHEMA).train()

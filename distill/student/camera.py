@@ -11,8 +11,11 @@ Two lifts, one interface ``lift(images (B, N, H, W, 3) uint8, calib) -> (B, C_ou
   softmax over depth bins; feature x depth probability is splatted into BEV cells with ``index_add_``.
 
 Sampling grids / splat indices depend only on the calibration, so they are cached by its bytes.
-Measured on CPU (bench/bench_models.py): IPM is the cheaper of the two at equal feature size; see README notes
-in the report of that bench.
+Chosen by measurement (bench/bench_models.py, one CPU thread, 4 cameras 160 x 96, 32 channels, 96 x 96 grid):
+IPM at two heights costs about the same forward as lift-splat with 24 bins (12.2 vs 11.4 ms/sample) but 0.70x
+its forward + backward (29 vs 42 ms/sample, index_add's backward and the depth x feature outer product are the
+price), gives twice the channels (one set per height) and needs no depth supervision (camera depth is
+privileged). IPM is the default; lift-splat stays a switch (student.camera_lift: lss).
 """
 from __future__ import annotations
 
