@@ -5,4 +5,5 @@ target_speed: 9.0
 vehicles_count: 10
 spawn_probability: 0.6
 route_length_m: 90.0
-duration_s: 30.0
+duration_s: 45.0
+stuck_s: 30.0

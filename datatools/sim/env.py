@@ -95,6 +95,9 @@ def env_config(cfg: ScenarioConfig) -> dict:
         "duration": 1e9,  # episode ends are decided by DrivingSim
         "offscreen_rendering": True,
         "other_vehicles_type": class_path(HighwayIDMVehicle),
+        # IDM drivers see leaders on the next lane too; without it they run into the back of a car that
+        # has just entered a junction (highway-env 1.12's fix, off by default for compatibility)
+        "neighbour_vehicles_connected_lanes": True,
     }
     if cfg.family == "highway":
         c.update(lanes_count=cfg.lanes_count, vehicles_density=cfg.density, road_length=cfg.road_length_m)
@@ -104,8 +107,8 @@ def env_config(cfg: ScenarioConfig) -> dict:
         c.update(destination=cfg.route_destination, other_vehicles_type=class_path(JunctionIDMVehicle))
         if cfg.vehicles_count is not None:
             c["initial_vehicle_count"] = cfg.vehicles_count
-        if cfg.spawn_probability is not None:
-            c["spawn_probability"] = cfg.spawn_probability
+        per_s = 0.6 if cfg.spawn_probability is None else cfg.spawn_probability
+        c["spawn_probability"] = 1.0 - (1.0 - per_s) ** (1.0 / cfg.policy_hz)
     c.update(cfg.env)
     return c
 
@@ -153,6 +156,7 @@ class DrivingSim:
         if self.config.ego_speed is not None:
             ego.speed = float(self.config.ego_speed)
         self._ids = {}
+        self._crash_t: dict[int, float] = {}
         self.road_map = RoadMap.of(self._env.road.network, self.config.family)
         lane = self._env.road.network.get_lane(ego.lane_index)
         s0 = lane.local_coordinates(ego.position)[0]
@@ -162,6 +166,7 @@ class DrivingSim:
         self._seg = 0
         self._progress = 0.0
         self._last_progress_t = 0.0
+        self._progress_mark = 0.0
         self._prev = (ego.speed, -ego.heading)
         self.state = None
         self.state = self._scene(ax=0.0, yaw_rate=0.0)
@@ -179,6 +184,7 @@ class DrivingSim:
         # highway-env steers in its y-down frame: positive steering turns right there
         self._env.step(np.array([a[0], -a[1]], dtype=np.float32))
         self._step += 1
+        self._clear_crashed()
         ego = self._env.vehicle
         speed0, yaw0 = self._prev
         yaw = -ego.heading
@@ -187,6 +193,22 @@ class DrivingSim:
         self._prev = (ego.speed, yaw)
         self.state = self._scene(ax=ax, yaw_rate=yaw_rate)
         return self.state
+
+    def _clear_crashed(self) -> None:
+        limit = self.config.clear_crashed_s
+        ego = self._env.vehicle
+        if limit is None or ego.crashed:
+            return
+        t = self._step * self.dt
+        keep = []
+        for v in self._env.road.vehicles:
+            if v is not ego and v.crashed:
+                t0 = self._crash_t.setdefault(id(v), t)
+                if t - t0 >= limit:
+                    continue
+            keep.append(v)
+        if len(keep) != len(self._env.road.vehicles):
+            self._env.road.vehicles = keep
 
     def close(self) -> None:
         self._env.close()
@@ -245,8 +267,8 @@ class DrivingSim:
         s, _, seg = project(pts, s_cum, np.array([x, y]), lo=self._seg - 5, hi=self._seg + 60)
         self._seg = seg
         t = self._step * self.dt
-        if s > self._progress + PROGRESS_EPS_M:
-            self._last_progress_t = t
+        if s > self._progress_mark + PROGRESS_EPS_M:
+            self._last_progress_t, self._progress_mark = t, s
         if s > self._progress:
             self._progress = s
         remaining = np.concatenate([point_at(pts, s_cum, s)[None], pts[seg + 1:]])
@@ -266,4 +288,4 @@ class DrivingSim:
             route_length_m=route.length_m, route_progress_m=float(min(self._progress, route.length_m)),
             command=route.command_at(s), target_point=target, collision=collision, off_road=off_road,
             stuck=stuck, done=outcome != "running", scenario=cfg.name, seed=self.seed,
-            speed_limit=float(cfg.target_speed), outcome=outcome, actor_paths=paths)
+            speed_limit=float(cfg.target_speed), outcome=outcome, actor_paths=paths, route_junctions=route.junctions)

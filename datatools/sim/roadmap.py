@@ -58,6 +58,7 @@ class RoutePlan:
     polyline: np.ndarray  # (K, 2) world ISO, resampled at ROUTE_STEP_M, starting at the ego
     s_cum: np.ndarray  # (K,)
     maneuvers: list[tuple[float, float, int]]  # (s_from, s_to, command) windows on the route
+    junctions: np.ndarray = None  # (J, 2) [s_in, s_out] of the route's runs through junctions
 
     @property
     def length_m(self) -> float:
@@ -166,6 +167,7 @@ class RoadMap:
         though its ring curves both ways.
         """
         ids = plan.lane_ids
+        junctions = []
         inside = [self.is_junction_node(a) and self.is_junction_node(b) for a, b, _ in ids]
         out, k = [], 0
         while k < len(ids):
@@ -183,10 +185,12 @@ class RoadMap:
                 h1 = headings(self.centres[after][-2:])[0]
                 dh = float(wrap_angle(h1 - h0))
                 cmd = CMD_LEFT if dh > TURN_THRESHOLD_RAD else CMD_RIGHT if dh < -TURN_THRESHOLD_RAD else CMD_STRAIGHT
-                s_from = plan.lane_start_s[k] - COMMAND_LEAD_M
-                s_to = plan.lane_start_s[j] + float(self.centres_s[ids[j]][-1])
-                out.append((float(s_from), float(s_to), cmd))
+                s_in = float(plan.lane_start_s[k])
+                s_to = float(plan.lane_start_s[j] + self.centres_s[ids[j]][-1])
+                out.append((s_in - COMMAND_LEAD_M, s_to, cmd))
+                junctions.append((s_in, s_to))
             k = j + 1
+        plan.junctions = np.array(junctions, dtype=np.float64).reshape(-1, 2)
         return out
 
     # ------------------------------------------------------------------ other vehicles' intent

@@ -37,7 +37,9 @@ class ScenarioConfig:
     variant: str = ""
     vehicles_count: int | None = None  # highway: other vehicles; intersection: initial vehicles
     density: float = 1.0  # highway vehicles_density (spacing divisor)
-    spawn_probability: float | None = None  # intersection: chance of a new vehicle per step
+    # intersection: chance per second of a new vehicle (highway-env's per-step chance at its native 1 Hz
+    # policy; converted to a per-step chance so traffic does not grow with policy_hz)
+    spawn_probability: float | None = None
     lanes_count: int = 3  # highway
     road_length_m: float = 1500.0  # highway
     ego_speed: float | None = None  # initial ego speed, m/s (None: the family's own)
@@ -50,6 +52,9 @@ class ScenarioConfig:
     stuck_s: float = 20.0  # no route progress for this long ends the episode as "stuck"
     offroad_margin_m: float = 1.0  # beyond a lane's border by this much counts as off road
     target_ahead_m: float = 10.0  # the target point lies this far ahead on the route
+    # other vehicles that crashed among themselves are taken off the road after this long (None: never),
+    # since highway-env leaves them standing in the junction for the rest of the episode
+    clear_crashed_s: float | None = 3.0
     env: dict = field(default_factory=dict)  # extra highway-env config entries
 
     def __post_init__(self):
@@ -62,6 +67,8 @@ class ScenarioConfig:
         for key in ("duration_s", "target_speed", "stuck_s", "target_ahead_m"):
             if not getattr(self, key) > 0:
                 raise ScenarioError(f"scenario {self.name!r}: {key} must be > 0, got {getattr(self, key)}")
+        if self.spawn_probability is not None and not 0.0 <= self.spawn_probability <= 1.0:
+            raise ScenarioError(f"scenario {self.name!r}: spawn_probability must be in [0, 1]")
         if self.route_length_m is not None and self.route_length_m <= 0:
             raise ScenarioError(f"scenario {self.name!r}: route_length_m must be > 0")
         if self.family == "highway" and self.route_length_m is None:

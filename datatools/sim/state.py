@@ -121,6 +121,9 @@ class SceneState:
     # privileged intent: per actors_world entry, the (P, 2) world-frame polyline it plans to drive,
     # starting at its centre (a single point for static obstacles); None when unknown
     actor_paths: list | None = None
+    # (J, 2) route arc-length intervals [start, end) where the route runs through a junction (the lane
+    # entering it starts at the stop line); empty when the route crosses none
+    route_junctions: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
     @property
     def route_completion(self) -> float:

@@ -3,7 +3,8 @@
 - ``EgoVehicle``: highway-env's kinematic bicycle, but braking stops the car instead of driving it
   backwards (highway-env integrates the speed freely below zero).
 - ``EgoContinuousAction``: highway-env's ContinuousAction creating an ``EgoVehicle``.
-- ``HighwayIDMVehicle`` / ``JunctionIDMVehicle``: the IDM traffic of each family as its own class.
+- ``HighwayIDMVehicle`` / ``JunctionIDMVehicle``: the IDM traffic of each family as its own class
+  (and, like the ego, never driving backwards).
   IntersectionEnv writes IDM constants onto the class named in ``other_vehicles_type`` for the whole
   process; giving each family its own subclass, with the library defaults pinned on the highway one,
   keeps families independent inside one process.
@@ -46,13 +47,23 @@ class EgoContinuousAction(ContinuousAction):
         return EgoVehicle
 
 
-class HighwayIDMVehicle(IDMVehicle):
+class _NoReverseIDM(IDMVehicle):
+    """IDM with target speed 0 (yielding at a junction) integrates its speed below zero and backs into
+    whoever waits behind it; a stopped car stays stopped."""
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        if self.speed < 0.0:
+            self.speed = 0.0
+
+
+class HighwayIDMVehicle(_NoReverseIDM):
     COMFORT_ACC_MAX = 3.0
     COMFORT_ACC_MIN = -5.0
     DISTANCE_WANTED = 5.0 + ControlledVehicle.LENGTH
 
 
-class JunctionIDMVehicle(IDMVehicle):
+class JunctionIDMVehicle(_NoReverseIDM):
     """Constants set by IntersectionEnv on every reset (jam distance 7 m, comfort accel 6 / -3)."""
 
 
