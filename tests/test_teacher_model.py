@@ -95,6 +95,9 @@ def test_checkpoint_round_trip_hash_and_atomic_write(tmp_path, teacher, bev_batc
     torch.testing.assert_close(ck.model(bev, meas)["alpha"], teacher(bev, meas)["alpha"], rtol=0, atol=0)
     # the same weights saved again give the same bytes: the hash is a function of the content
     assert save_teacher(tmp_path / "again.pt", teacher, LAYOUT, {"data": "bc-round-3", "epochs": 20}) == sha
+    # provenance of any type is stored as plain JSON, so the checkpoint stays loadable with weights_only
+    save_teacher(tmp_path / "odd.pt", teacher, LAYOUT, {"data": tmp_path, "loss": np.float32(0.5), "n": 3})
+    assert load_teacher(tmp_path / "odd.pt").provenance == {"data": str(tmp_path), "loss": "0.5", "n": 3}
 
 
 def test_checkpoint_refuses_another_layout_and_a_wrong_hash(tmp_path, teacher):

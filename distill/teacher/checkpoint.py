@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import os
 import pickle
 import zipfile
@@ -65,7 +66,8 @@ def save_teacher(path: str | os.PathLike, model: RoachNet, layout: BevLayout,
         "version": CHECKPOINT_VERSION,
         "model_config": model.config.to_dict(),
         "bev_layout": layout.to_dict(),
-        "provenance": dict(provenance or {}),
+        # plain JSON types only: weights_only loading refuses anything else (a Path, a numpy scalar)
+        "provenance": json.loads(json.dumps(dict(provenance or {}), default=str)),
         "state_dict": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
     }
     buf = io.BytesIO()
