@@ -68,6 +68,8 @@ def test_student_reads_only_sensor_fields():
             check_sensor_only(SCHEMA, names + [privileged])
     student = StudentBEV(small_student_config(), SCHEMA)
     assert student.fields == names
+    hist = student.history_request()
+    assert hist["lidar.points"] == [-1, 0] and hist["t_ns"] == [-1, 0] and "camera.front.intrinsics" not in hist
     with pytest.raises(SchemaError, match="does not declare"):
         student._get({"bev.masks": np.zeros((1, 15, 192, 192), np.uint8)}, "bev.masks")
 

@@ -81,6 +81,14 @@ class StudentBEV(nn.Module):
     def raw_channels(self) -> int:
         return self.config.raw_channels
 
+    def history_request(self) -> dict[str, list[int]]:
+        """Frame offsets per field for a history-window reader (datatools.read.DriveDataset `history=`):
+        [-1, 0] for what changes between frames; calibration is read from the current frame only."""
+        if not self.config.history:
+            return {}
+        static = (".intrinsics", ".extrinsics", ".distortion")
+        return {n: [-1, 0] for n in self.fields if not n.endswith(static)}
+
     # ------------------------------------------------------------------ inputs
     def _get(self, inputs: dict, name: str) -> torch.Tensor:
         """(B, T, *shape) of a sensor field; a field given without the time axis counts as T = 1."""
