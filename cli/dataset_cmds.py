@@ -1,8 +1,144 @@
-"""CLI commands: dataset."""
+"""CLI commands: dataset (info, episodes, validate, repair, convert, index, show, video, synth)."""
 from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
 
 import typer
 
+from cli.common import console, err_console, fail, handle_errors
+
 
 def register(app: typer.Typer) -> None:
-    pass
+    @app.command()
+    @handle_errors
+    def info(root: str = typer.Argument(..., help="dataset root (folder or fsspec URL)"),
+             json_out: bool = typer.Option(False, "--json", help="print the summary as JSON")) -> None:
+        """Counts, fields (dtype, shape, codec, bytes per frame) and episode outcomes."""
+        from dataclasses import asdict
+        import json
+
+        from datatools.inspect import dataset_info
+        d = dataset_info(root)
+        if json_out:
+            typer.echo(json.dumps(asdict(d), indent=2))
+            return
+        for t in d.tables():
+            console.print(t)
+
+    @app.command()
+    @handle_errors
+    def episodes(root: str = typer.Argument(..., help="dataset root"),
+                 where: Optional[str] = typer.Option(None, "--where", help="filter, e.g. \"outcome == 'collision' "
+                                                                           "and route_completion > 0.5\""),
+                 limit: int = typer.Option(50, help="rows to print (0: all)")) -> None:
+        """List episodes (episodes.parquet), optionally filtered."""
+        from rich.table import Table
+
+        from datatools.store import filter_table, open_dataset
+        t = filter_table(open_dataset(root).episodes, where)
+        table = Table(title=f"{t.num_rows} episode(s)")
+        cols = ["episode_id", "scenario", "seed", "outcome", "route_completion", "num_frames", "shard"]
+        for c in cols:
+            table.add_column(c, justify="right" if c in ("seed", "route_completion", "num_frames") else "left")
+        rows = t.select(cols).to_pylist()
+        for r in rows[:limit or None]:
+            table.add_row(*(f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in cols))
+        console.print(table)
+        if limit and len(rows) > limit:
+            console.print(f"... {len(rows) - limit} more (use --limit 0)")
+
+    @app.command()
+    @handle_errors
+    def validate(root: str = typer.Argument(..., help="dataset root"),
+                 values: bool = typer.Option(True, "--values/--no-values", help="scan float fields for NaN/inf")) -> None:
+        """Check schema, versions, every chunk's checksum, counts and the index; exit 1 listing each problem."""
+        from datatools.store import validate_dataset
+        rep = validate_dataset(root, check_values=values)
+        for w in rep.warnings:
+            err_console.print(f"[yellow]warning:[/] {w}", highlight=False, soft_wrap=True)
+        for p in rep.problems:
+            err_console.print(f"[bold red]problem:[/] {p}", highlight=False, soft_wrap=True)
+        console.print(rep.summary(), highlight=False)
+        if not rep.ok:
+            raise typer.Exit(1)
+
+    @app.command()
+    @handle_errors
+    def repair(root: str = typer.Argument(..., help="local dataset root")) -> None:
+        """Salvage complete episodes from interrupted and damaged shards, quarantine the rest, rebuild the index."""
+        from datatools.store import repair_dataset
+        rep = repair_dataset(root)
+        for a in rep.actions:
+            console.print(f"- {a}", highlight=False, soft_wrap=True)
+        console.print(rep.summary(), highlight=False)
+
+    @app.command()
+    @handle_errors
+    def convert(src: str = typer.Argument(..., help="source dataset root"),
+                dst: str = typer.Argument(..., help="new dataset root"),
+                to: str = typer.Option(..., "--to", help="zarr or mcap"),
+                check: bool = typer.Option(False, "--check", help="compare every frame after converting")) -> None:
+        """Convert a dataset between Zarr and MCAP shard by shard, without loss."""
+        from datatools.store import convert_dataset
+        console.print(convert_dataset(src, dst, to, check=check).summary(), highlight=False)
+
+    @app.command()
+    @handle_errors
+    def index(root: str = typer.Argument(..., help="dataset root"),
+              rebuild: bool = typer.Option(False, "--rebuild", help="rebuild index.parquet and episodes.parquet")) -> None:
+        """Show, or rebuild from the shards, the episode and frame tables."""
+        from datatools.store import finalize_dataset, open_dataset
+        if rebuild:
+            m = finalize_dataset(root)
+            c = m.counts
+            console.print(f"rebuilt {root}: {c['episodes']} episodes, {c['frames']} frames, {c['shards']} shards",
+                          highlight=False)
+            return
+        ds = open_dataset(root)
+        console.print(f"{root}: {ds.episodes.num_rows} episodes, {len(ds)} frames, {len(ds.shard_names)} shards "
+                      f"(trimmed: {len(ds.trimmed_rows())} frames)", highlight=False)
+
+    @app.command()
+    @handle_errors
+    def show(root: str = typer.Argument(..., help="dataset root"),
+             frame: int = typer.Option(0, "--frame", "-f", help="global frame row"),
+             out: Path = typer.Option(Path("frame.png"), "--out", "-o", help="PNG to write")) -> None:
+        """Render one frame (cameras, every BEV channel, teacher maps) to a PNG."""
+        from datatools.inspect import render_frame_grid, save_png
+        from datatools.store import open_dataset
+        ds = open_dataset(root)
+        if not -len(ds) <= frame < len(ds):
+            fail(f"frame {frame} out of range: the dataset has {len(ds)} frames", 2)
+        save_png(render_frame_grid(ds.read_frame(frame), ds.schema), out)
+        console.print(f"wrote {out}", highlight=False)
+
+    @app.command()
+    @handle_errors
+    def video(root: str = typer.Argument(..., help="dataset root"),
+              episode: str = typer.Option(..., "--episode", "-e", help="episode id"),
+              out: Path = typer.Option(Path("episode.mp4"), "--out", "-o", help="mp4 to write"),
+              fps: Optional[float] = typer.Option(None, help="frames per second (default: the dataset's)")) -> None:
+        """Export one episode as an mp4 of frame grids."""
+        from datatools.inspect import export_episode_video
+        n = export_episode_video(root, episode, out, fps=fps)
+        console.print(f"wrote {out} ({n} frames)", highlight=False)
+
+    @app.command()
+    @handle_errors
+    def synth(root: str = typer.Argument(..., help="dataset root to create or extend"),
+              episodes: int = typer.Option(4, "--episodes", "-n", min=1),
+              frames: int = typer.Option(32, "--frames", "-f", min=1, help="frames per episode"),
+              format: str = typer.Option("zarr", "--format", help="zarr or mcap"),
+              seed: int = typer.Option(0, help="seed (episode ids include it: use another to append)"),
+              cameras: int = typer.Option(4, min=0, max=4, help="how many of the default cameras"),
+              lidar_points: int = typer.Option(8192, min=1, help="LiDAR point budget per frame"),
+              max_shard_frames: int = typer.Option(2048, min=1)) -> None:
+        """Write a synthetic dataset (schemas.synthetic frames; outcomes cycle success/collision/timeout/stuck)."""
+        from schemas import FrameSchemaConfig, default_cameras
+
+        from datatools.store.synth import write_synthetic_dataset
+        cfg = FrameSchemaConfig(cameras=default_cameras()[:cameras], lidar_max_points=lidar_points)
+        write_synthetic_dataset(root, episodes, frames, format=format, seed=seed, config=cfg,
+                                max_shard_frames=max_shard_frames)
+        console.print(f"wrote {episodes} episodes x {frames} frames ({format}) to {root}", highlight=False)

@@ -5,3 +5,6 @@ from .formats import FORMATS, format_available, format_of, new_shard_id, open_sh
 from .index import QueryError, filter_table, parse_where, trim_mask
 from .reader import Dataset, open_dataset, trimmed_index
 from .zarr_shard import ZarrShardReader, ZarrShardWriter, open_zarr_shard, salvage_zarr_shard
+from .convert import ConvertReport, convert_dataset
+from .repair import RepairReport, repair_dataset
+from .validate import ValidationReport, validate_dataset

@@ -19,14 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas import (EPISODES_NAME, INDEX_NAME, OUTCOMES, SHARDS_DIR, CorruptShardError, DatasetManifest,
+from schemas import (EPISODES_NAME, INDEX_NAME, OUTCOMES, SHARDS_DIR, TMP_PREFIX, CorruptShardError, DatasetManifest,
                      DatasetNotFoundError, FrameSchema, FrameValueError, SchemaError, StorageFullError,
                      TeacherMismatchError, UnknownVersionError)
 
 from .base import EpisodeMeta, EpisodeOutcome, ShardInfo
 from .formats import FORMATS, format_available, new_shard_id, open_shard, parse_shard_id
 from .index import build_tables
-from .location import DatasetLocation
+from .location import DatasetLocation, remove_path
 
 DEFAULT_MAX_SHARD_FRAMES = 2048
 DEFAULT_MAX_SHARD_BYTES = 1 << 30
@@ -71,10 +71,14 @@ class _ShardSink:
     def begin(self, meta: EpisodeMeta) -> None:
         def run():
             if self.shard is None:
-                Writer = FORMATS[self.fmt].writer
-                self.shard = Writer(self.shards_dir, new_shard_id(self.worker, self.seq, self.fmt), self.schema,
-                                    **self.options)
+                shard_id = new_shard_id(self.worker, self.seq, self.fmt)
                 self.seq += 1
+                try:
+                    self.shard = FORMATS[self.fmt].writer(self.shards_dir, shard_id, self.schema, **self.options)
+                except BaseException:  # a writer that failed half-way through creating its temp shard
+                    for p in self.shards_dir.glob(f"{TMP_PREFIX}*-{shard_id}"):
+                        remove_path(p)
+                    raise
             self.shard.begin_episode(meta)
         self._guard(run)
 

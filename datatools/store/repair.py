@@ -33,8 +33,8 @@ class RepairReport:
     removed: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
-        if not self.actions:
-            return f"{self.root}: nothing to repair"
+        if not (self.salvaged_episodes or self.quarantined or self.removed):
+            return f"{self.root}: nothing to repair (tables rebuilt)"
         return (f"{self.root}: salvaged {self.salvaged_episodes} episode(s), quarantined {len(self.quarantined)}, "
                 f"removed {len(self.removed)} empty leftover(s)")
 
@@ -104,7 +104,7 @@ def repair_dataset(root) -> RepairReport:
             continue
         recorded = _recorded_episodes(p, fmt)
         saved = salvage(p, fmt)
-        if recorded is not None and saved >= recorded and not _unfinished_frames(p, fmt, recorded, saved):
+        if recorded is not None and saved >= recorded and not _unfinished_frames(p, fmt):
             remove_path(p)
             rep.removed.append(name)
             rep.actions.append(f"removed shards/{name}: interrupted write, every complete episode salvaged")
@@ -137,17 +137,9 @@ def repair_dataset(root) -> RepairReport:
     return rep
 
 
-def _unfinished_frames(p: Path, fmt: str, recorded: int, saved: int) -> bool:
+def _unfinished_frames(p: Path, fmt: str) -> bool:
     """Whether a temp shard holds frames past its last complete episode (an episode cut short)."""
     if fmt != "zarr":
-        return True
+        return True  # cannot tell: keep it
     from .zarr_shard import ZarrShardReader
-    r = ZarrShardReader(p, allow_incomplete=True)
-    if "episode_id" not in r.schema:
-        return True
-    arr = r.array("episode_id")
-    n = r.num_frames
-    if arr.shape[0] <= n:
-        return False
-    tail = arr[n:]
-    return bool(any(str(v) for v in tail))
+    return ZarrShardReader(p, allow_incomplete=True).holds_unfinished_frames()

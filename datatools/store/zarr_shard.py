@@ -18,6 +18,7 @@ leaves a temp shard whose complete episodes `salvage_zarr_shard` can recover.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
 import shutil
@@ -27,7 +28,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 import zarr
 from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, VLenBytesCodec, VLenUTF8Codec, ZstdCodec
 from zarr.core.sync import sync
@@ -38,10 +38,17 @@ from .base import EncodedImage, EpisodeMeta, EpisodeOutcome, EpisodeRecord, Shar
 from .formats import tmp_name
 from .transfer import copy_episode
 
-# vlen-bytes and consolidated metadata are zarr-python extensions of v3: any zarr v3 client reads the
-# numeric arrays; the image byte arrays need zarr-python (or a client that knows its vlen-bytes codec)
-warnings.filterwarnings("ignore", message=r".*does not have a Zarr V3 specification.*")
-warnings.filterwarnings("ignore", message=r".*Consolidated metadata is currently not part.*")
+
+
+@contextlib.contextmanager
+def _extensions_ok():
+    """vlen-bytes and consolidated metadata are zarr-python extensions of v3 that zarr warns about on every
+    use: any zarr v3 client reads the numeric arrays; the image byte arrays need zarr-python (or a client
+    that knows its vlen-bytes codec), and a client without consolidated metadata reads each zarr.json."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r".*does not have a Zarr V3 specification.*")
+        warnings.filterwarnings("ignore", message=r".*Consolidated metadata is currently not part.*")
+        yield
 
 FORMAT = "zarr"
 ATTR_KEY = "drivekit"
@@ -54,15 +61,24 @@ CACHE_BYTES_PER_FIELD = 4 << 20
 
 
 def _gather(coros, return_exceptions: bool = False):
-    """Run zarr coroutines concurrently in one trip to zarr's event loop (one sync call per batch)."""
+    """Run zarr coroutines concurrently in one trip to zarr's event loop (one sync call per batch).
+
+    Every coroutine finishes before this returns, also when one fails: a write still in flight after an
+    error (disk full) would otherwise recreate files in a temp shard that is being removed."""
     coros = list(coros)
     if not coros:
         return []
 
     async def run():
-        return await asyncio.gather(*coros, return_exceptions=return_exceptions)
+        return await asyncio.gather(*coros, return_exceptions=True)
 
-    return sync(run())
+    with _extensions_ok():  # zarr re-serialises metadata (and warns) on resize and attribute updates
+        results = sync(run())
+    if not return_exceptions:
+        for r in results:
+            if isinstance(r, BaseException):
+                raise r
+    return results
 
 
 # ------------------------------------------------------------------------------------------ field plan
@@ -133,7 +149,9 @@ def _copy_into(dst: np.ndarray, pos, vals: np.ndarray) -> None:
     """dst[pos] = vals, casting float16 storage to float32 with torch (numpy's float16 cast is ~5x slower)."""
     if vals.dtype == dst.dtype or vals.dtype != np.float16:
         dst[pos] = vals
-    elif isinstance(pos, slice):
+        return
+    import torch  # only readers that cast pay for the import
+    if isinstance(pos, slice):
         torch.from_numpy(dst[pos]).copy_(torch.from_numpy(np.ascontiguousarray(vals)))
     else:
         dst[pos] = torch.from_numpy(np.ascontiguousarray(vals)).to(torch.from_numpy(dst[:0]).dtype).numpy()
@@ -221,21 +239,26 @@ class ZarrShardWriter:
         self.jpeg_quality = jpeg_quality or schema.config.jpeg_quality
         self.png_compression = png_compression
         self._chunk_bytes, self._block_rows = chunk_bytes, block_rows
-        self._group = zarr.open_group(zarr.storage.LocalStore(self.path), mode="w-")
-        specs = list(schema)
-        arrays = _gather(self._group._async_group.create_array(
-            spec.name, shape=(0,) + stored_shape(spec),
-            chunks=(chunk_rows(spec, chunk_bytes, block_rows),) + stored_shape(spec),
-            dtype=stored_dtype(spec), fill_value=b"" if spec.codec in IMAGE_CODECS else ("" if spec.dtype == "str" else 0),
-            attributes={ATTR_KEY: self._field_attrs(spec)}, config={"write_empty_chunks": True},
-            **field_codecs(spec)) for spec in specs)
-        self._cols = {spec.name: _Column(spec, zarr.Array(a)) for spec, a in zip(specs, arrays)}
-        self._records: list[EpisodeRecord] = []
-        self._open: EpisodeMeta | None = None
-        self._ep_start = 0
-        self._n = 0
-        self._done = False
-        self._write_attrs(complete=False)
+        try:
+            self._group = zarr.open_group(zarr.storage.LocalStore(self.path), mode="w-")
+            specs = list(schema)
+            with _extensions_ok():
+                arrays = _gather(self._group._async_group.create_array(
+                    spec.name, shape=(0,) + stored_shape(spec),
+                    chunks=(chunk_rows(spec, chunk_bytes, block_rows),) + stored_shape(spec),
+                    dtype=stored_dtype(spec), fill_value=b"" if spec.codec in IMAGE_CODECS else ("" if spec.dtype == "str" else 0),
+                    attributes={ATTR_KEY: self._field_attrs(spec)}, config={"write_empty_chunks": True},
+                    **field_codecs(spec)) for spec in specs)
+            self._cols = {spec.name: _Column(spec, zarr.Array(a)) for spec, a in zip(specs, arrays)}
+            self._records: list[EpisodeRecord] = []
+            self._open: EpisodeMeta | None = None
+            self._ep_start = 0
+            self._n = 0
+            self._done = False
+            self._write_attrs(complete=False)
+        except BaseException:  # e.g. the disk filled up while creating the arrays
+            shutil.rmtree(self.path, ignore_errors=True)
+            raise
 
     def _field_attrs(self, spec: FieldSpec) -> dict:
         d = {"dtype": spec.dtype, "codec": spec.codec, "lossy_tol": spec.lossy_tol, "unit": spec.unit,
@@ -245,10 +268,11 @@ class ZarrShardWriter:
         return d
 
     def _write_attrs(self, complete: bool) -> None:
-        self._group.update_attributes({ATTR_KEY: {
-            "shard_version": SHARD_VERSION, "format": FORMAT, "complete": complete, "num_frames": self._ep_start,
-            "schema": self.schema.to_dict(), "episodes": [r.to_dict() for r in self._records],
-            "chunk_bytes": self._chunk_bytes, "block_rows": self._block_rows}})
+        with _extensions_ok():
+            self._group.update_attributes({ATTR_KEY: {
+                "shard_version": SHARD_VERSION, "format": FORMAT, "complete": complete, "num_frames": self._ep_start,
+                "schema": self.schema.to_dict(), "episodes": [r.to_dict() for r in self._records],
+                "chunk_bytes": self._chunk_bytes, "block_rows": self._block_rows}})
 
     # ---------------------------------------------------------------- protocol
     @property
@@ -285,7 +309,8 @@ class ZarrShardWriter:
         dtype = stored_dtype(spec)
         if value is None:
             return np.zeros(spec.shape, dtype)
-        out = np.array(value, dtype=dtype, copy=True)
+        with np.errstate(over="ignore"):  # overflow is checked just below, with a clearer message
+            out = np.array(value, dtype=dtype, copy=True)
         if spec.codec == "f16" and not np.isfinite(out).all() and np.isfinite(np.asarray(value)).all():
             raise FrameValueError(f"field {spec.name!r} exceeds the float16 range (|x| > 65504); "
                                   "store features with feature_codec='raw'")
@@ -341,7 +366,8 @@ class ZarrShardWriter:
         _gather(col.flush() for col in self._cols.values() if col.flushed < len(col.buf))
         _gather(col.array._async_array.resize((self._n,) + stored_shape(col.spec)) for col in self._cols.values())
         self._write_attrs(complete=True)
-        zarr.consolidate_metadata(self._group.store)
+        with _extensions_ok():
+            zarr.consolidate_metadata(self._group.store)
         os.rename(self.path, self.final_path)
         self._done = True
         return ShardInfo(self.shard_id, FORMAT, self._n, self.nbytes, list(self._records))
@@ -370,7 +396,8 @@ class ZarrShardReader:
         if not p.is_dir() or not (p / "zarr.json").is_file():
             raise CorruptShardError(f"{p}: not a zarr shard (no zarr.json)")
         try:
-            self._group = zarr.open_group(zarr.storage.LocalStore(p, read_only=True), mode="r")
+            with _extensions_ok():
+                self._group = zarr.open_group(zarr.storage.LocalStore(p, read_only=True), mode="r")
             meta = self._group.attrs.get(ATTR_KEY)
         except Exception as e:  # zarr raises many kinds for a damaged zarr.json
             raise CorruptShardError(f"{p}: cannot open zarr group ({type(e).__name__}: {e})") from None
@@ -402,13 +429,18 @@ class ZarrShardReader:
             if name not in self.schema:
                 raise SchemaError(f"shard has no field {name!r}")
             try:
-                self._arrays[name] = self._group[name]
+                with _extensions_ok():
+                    self._arrays[name] = self._group[name]
             except Exception as e:
                 raise CorruptShardError(f"{self.path}: field {name!r} unreadable ({type(e).__name__}: {e})") from None
         return self._arrays[name]
 
     def chunk_rows(self, name: str) -> int:
         return self.array(name).chunks[0]
+
+    def field_nbytes(self) -> dict[str, int]:
+        """Stored bytes per field (its chunk files)."""
+        return {spec.name: _dir_nbytes(Path(self.path) / spec.name) for spec in self.schema}
 
     @property
     def block_rows(self) -> int:
@@ -531,6 +563,24 @@ class ZarrShardReader:
                 yield {k: v[i] for k, v in vals.items()}
 
     # ---------------------------------------------------------------- checks
+    def holds_unfinished_frames(self) -> bool:
+        """Whether any field has data written after the last complete episode (a temp shard whose writer
+        was killed mid-episode). Padding past the end is fill values; only chunks on disk are read."""
+        n = self._num_frames
+        for spec in self.schema:
+            arr = self.array(spec.name)
+            r = arr.chunks[0]
+            chunk_dir = Path(self.path) / spec.name / "c"
+            written = sorted(int(c) for c in os.listdir(chunk_dir) if c.isdigit()) if chunk_dir.is_dir() else []
+            for c in (c for c in written if (c + 1) * r > n):
+                tail = arr[max(n, c * r):min((c + 1) * r, arr.shape[0])]
+                if tail.dtype == object:
+                    if any(len(v) for v in tail.reshape(-1)):
+                        return True
+                elif np.any(tail):
+                    return True
+        return False
+
     def verify(self) -> list[str]:
         """Read every chunk of every field (crc32c) and check shapes and episode records against attrs."""
         problems = []

@@ -1,0 +1,77 @@
+"""dataset_info: what a dataset holds, as rich tables (counts, fields with dtype/shape/codec/bytes, outcomes)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from rich.table import Table
+
+from datatools.store.reader import Dataset, open_dataset
+
+
+@dataclass
+class DatasetInfo:
+    root: str
+    format: str
+    fps: float
+    teacher_sha256: str | None
+    episodes: int
+    frames: int
+    shards: int
+    stored_bytes: int
+    fields: list[dict] = field(default_factory=list)  # name, dtype, shape, codec, unit, bytes, bytes_per_frame
+    outcomes: dict[str, int] = field(default_factory=dict)
+
+    def tables(self) -> list[Table]:
+        summary = Table(title=f"dataset {self.root}", show_header=False)
+        summary.add_column("key", style="bold")
+        summary.add_column("value")
+        per_frame = self.stored_bytes / self.frames if self.frames else 0
+        for k, v in (("format", self.format), ("episodes", f"{self.episodes:,}"), ("frames", f"{self.frames:,}"),
+                     ("shards", f"{self.shards:,}"), ("stored", f"{self.stored_bytes / 2**20:,.1f} MiB "
+                                                                f"({per_frame / 1024:,.1f} KiB/frame)"),
+                     ("fps", f"{self.fps:g}"), ("teacher sha256", self.teacher_sha256 or "-")):
+            summary.add_row(k, v)
+        fields = Table(title="fields")
+        for col, kw in (("name", {}), ("dtype", {}), ("shape", {}), ("codec", {}), ("unit", {}),
+                        ("bytes/frame", {"justify": "right"}), ("share", {"justify": "right"})):
+            fields.add_column(col, **kw)
+        total = sum(f["bytes"] for f in self.fields if f["bytes"] is not None) or 1
+        for f in self.fields:
+            b = f["bytes"]
+            fields.add_row(f["name"], f["dtype"], "x".join(map(str, f["shape"])) or "scalar", f["codec"], f["unit"],
+                           "-" if b is None else f"{f['bytes_per_frame']:,.0f}",
+                           "-" if b is None else f"{100 * b / total:.1f}%")
+        outcomes = Table(title="episode outcomes")
+        outcomes.add_column("outcome")
+        outcomes.add_column("episodes", justify="right")
+        for k, v in sorted(self.outcomes.items()):
+            outcomes.add_row(k, str(v))
+        return [summary, fields, outcomes]
+
+
+def dataset_info(root) -> DatasetInfo:
+    ds = root if isinstance(root, Dataset) else open_dataset(root)
+    per_field: dict[str, int] = {}
+    known = True
+    stored = 0
+    for name in ds.shard_names:
+        r = ds.reader(name)
+        sizes = r.field_nbytes() if hasattr(r, "field_nbytes") else None
+        path = ds.loc.shard_path(name)
+        stored += sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else path.stat().st_size
+        if sizes is None:
+            known = False
+            continue
+        for k, v in sizes.items():
+            per_field[k] = per_field.get(k, 0) + v
+    n = len(ds)
+    fields = []
+    for spec in ds.schema:
+        b = per_field.get(spec.name) if known and ds.shard_names else None
+        fields.append({"name": spec.name, "dtype": spec.dtype, "shape": list(spec.shape), "codec": spec.codec,
+                       "unit": spec.unit, "bytes": b, "bytes_per_frame": (b / n) if b is not None and n else 0.0})
+    outcomes: dict[str, int] = {}
+    for o in ds.episodes["outcome"].to_pylist():
+        outcomes[o] = outcomes.get(o, 0) + 1
+    return DatasetInfo(ds.root, ds.manifest.format, ds.manifest.fps, ds.manifest.teacher_sha256,
+                       ds.episodes.num_rows, n, len(ds.shard_names), stored, fields, outcomes)

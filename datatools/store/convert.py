@@ -1,0 +1,110 @@
+"""convert_dataset: zarr <-> mcap, shard by shard, without loss.
+
+JPEG/PNG bytes are copied as stored (never re-encoded), float16 features stay float16 (a float16 value
+read back as float32 and stored as float16 again is the same value), everything else is exact. Shard
+ids keep their worker, sequence and uuid; only the suffix changes. `check=True` re-reads both datasets
+and compares every field of every frame (images by their stored bytes).
+"""
+from __future__ import annotations
+
+import shutil
+import tempfile
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from schemas import SHARDS_DIR, DatasetNotFoundError, SchemaError
+
+from .base import EncodedImage
+from .dataset import finalize_dataset
+from .formats import FORMATS, SUFFIXES, format_available, format_of, open_shard
+from .location import DatasetLocation
+from .transfer import COPY_BLOCK_ROWS, copy_episode, read_block
+
+
+@dataclass
+class ConvertReport:
+    src: str
+    dst: str
+    to: str
+    shards: int = 0
+    episodes: int = 0
+    frames: int = 0
+    checked: bool = False
+
+    def summary(self) -> str:
+        check = ", every frame compared equal" if self.checked else ""
+        return (f"converted {self.src} -> {self.dst} ({self.to}): {self.shards} shards, {self.episodes} episodes, "
+                f"{self.frames} frames{check}")
+
+
+def _converted_id(name: str, to: str) -> str:
+    fmt = format_of(name)
+    return name[: -len(SUFFIXES[fmt])] + SUFFIXES[to]
+
+
+def convert_dataset(src, dst, to: str, check: bool = False) -> ConvertReport:
+    if to not in FORMATS or not format_available(to):
+        raise SchemaError(f"cannot convert to {to!r}; available: {', '.join(f for f in FORMATS if format_available(f))}")
+    s_loc, d_loc = DatasetLocation(src), DatasetLocation(dst)
+    m = s_loc.read_manifest()
+    schema = m.frame_schema
+    try:
+        d_loc.read_manifest()
+        raise SchemaError(f"{dst}: already holds a dataset; convert into a new folder")
+    except DatasetNotFoundError:
+        pass
+    if d_loc.committed_shards() or d_loc.temp_shards():
+        raise SchemaError(f"{dst}: shards/ is not empty; convert into a new folder")
+    d_loc.makedirs(SHARDS_DIR)
+    d_loc.write_manifest(replace(m, format=to, counts={"episodes": 0, "frames": 0, "shards": 0}))
+    staging = None if d_loc.is_local else Path(tempfile.mkdtemp(prefix="drivekit-convert-"))
+    shards_dir = d_loc.local_root / SHARDS_DIR if d_loc.is_local else staging
+    rep = ConvertReport(s_loc.url, d_loc.url, to)
+    Writer = FORMATS[to].writer
+    try:
+        for name in s_loc.committed_shards():
+            new_id = _converted_id(name, to)
+            with open_shard(s_loc.shard_path(name), schema) as reader:
+                writer = Writer(shards_dir, new_id, schema)
+                try:
+                    for rec in reader.episodes:
+                        copy_episode(reader, rec, writer, schema)
+                    info = writer.commit()
+                except BaseException:
+                    writer.abort()
+                    raise
+            if staging is not None:
+                d_loc.upload_shard(staging / new_id, new_id)
+            rep.shards += 1
+            rep.episodes += len(info.episodes)
+            rep.frames += info.num_frames
+    finally:
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+    finalize_dataset(d_loc.url)
+    if check:
+        _compare(s_loc, d_loc, schema, to)
+        rep.checked = True
+    return rep
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, (str, EncodedImage)):
+        return a == b
+    return np.array_equal(np.asarray(a), np.asarray(b))
+
+
+def _compare(s_loc: DatasetLocation, d_loc: DatasetLocation, schema, to: str) -> None:
+    for name in s_loc.committed_shards():
+        with open_shard(s_loc.shard_path(name), schema) as a, \
+                open_shard(d_loc.shard_path(_converted_id(name, to)), schema) as b:
+            if [r.to_dict() for r in a.episodes] != [r.to_dict() for r in b.episodes] or a.num_frames != b.num_frames:
+                raise SchemaError(f"conversion check: episodes of {name} differ after conversion")
+            for start in range(0, a.num_frames, COPY_BLOCK_ROWS):
+                rows = np.arange(start, min(start + COPY_BLOCK_ROWS, a.num_frames))
+                va, vb = read_block(a, schema, rows), read_block(b, schema, rows)
+                for f in schema.names:
+                    if not all(_same(x, y) for x, y in zip(va[f], vb[f])):
+                        raise SchemaError(f"conversion check: field {f!r} of {name} rows {rows[0]}-{rows[-1]} differs")
