@@ -11,7 +11,7 @@ from distill.losses import distill_loss
 from distill.model import build_distill_model
 from distill.student.model import collate_windows
 from distill.teacher import RoachNet
-from schemas import FrameSchema, configs_dir
+from schemas import FrameSchema, FrameSchemaConfig, configs_dir, default_cameras
 from schemas.synthetic import synthetic_frame
 from schemas.taps import ALL_TAPS
 
@@ -23,7 +23,9 @@ PAPER_ROWS = {"driveadapter", "wo_feature_alignment", "wo_mask", "wo_action_loss
 
 @pytest.fixture(scope="module")
 def schema():
-    return FrameSchema()
+    # small cameras and LiDAR budget keep 16 training steps fast; every shape still follows the schema
+    cams = tuple(replace(c, width=64, height=32) for c in default_cameras())
+    return FrameSchema(FrameSchemaConfig(cameras=cams, lidar_max_points=1024))
 
 
 @pytest.fixture(scope="module")
