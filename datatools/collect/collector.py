@@ -64,13 +64,15 @@ class EpisodeRunner:
 
     def __init__(self, cfg: CollectConfig, policy: Policy, expert: Policy | None = None):
         from datatools.bev import BevRasterizer
-        from datatools.sim.safety_rule import SafetyRule
 
         self.cfg = cfg
         self.schema = FrameSchema(cfg.schema)
         self.policy = policy
         self.expert = expert
-        self.rule = SafetyRule()
+        self.rule = None
+        if cfg.use_rule:
+            from datatools.sim.safety_rule import SafetyRule
+            self.rule = SafetyRule()
         self.rasterizer = BevRasterizer(self.schema.layout)
         self.tap_fields = [n for n in self.schema.names if n.startswith("teacher.") and n.split(".", 1)[1] in cfg.schema.taps]
 
@@ -93,7 +95,7 @@ class EpisodeRunner:
                 self.expert.reset(plan.seed)
             sink.begin_episode(EpisodeMeta(plan.episode_id, plan.scenario, plan.seed, self.policy.name, worker))
             prev_triple = np.zeros(3, np.float32)
-            max_steps = cfg.max_steps if cfg.max_steps is not None else sim.max_steps
+            max_steps = cfg.max_steps if cfg.max_steps is not None else sim.config.max_steps
             dt_ns = int(round(1e9 / sim.policy_hz))
             step = 0
             collision_step, last_moving_step = -1, 0

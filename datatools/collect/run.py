@@ -9,7 +9,6 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import queue as queue_mod
-import shutil
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -17,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from schemas import FrameSchema, SHARDS_DIR, TMP_PREFIX
+from schemas import SHARDS_DIR, MANIFEST_NAME, EPISODES_NAME
 from schemas.errors import DrivekitError
 from datatools.collect.collector import CollectConfig, EpisodeRunner, COLLECTOR_VERSION
 from datatools.collect.plan import EpisodePlan, split_by_family
@@ -43,21 +42,28 @@ class CollectSummary:
 
 
 def episodes_present(root: str) -> set[str]:
-    """Episode ids held by committed shards (temp shards do not count)."""
-    from datatools.store.index import committed_episode_ids
+    """Episode ids held by committed shards (temp shards do not count); rebuilds the index first."""
+    from datatools.store.dataset import finalize_dataset
+    from datatools.store.location import DatasetLocation
 
-    return committed_episode_ids(root)
+    loc = DatasetLocation(root)
+    if not loc.exists(MANIFEST_NAME):
+        return set()
+    finalize_dataset(root)
+    eps = loc.read_table(EPISODES_NAME)
+    return set() if eps is None else set(eps["episode_id"].to_pylist())
 
 
 def discard_temp_shards(root: str) -> int:
-    d = Path(root) / SHARDS_DIR
-    n = 0
-    if d.is_dir():
-        for p in d.iterdir():
-            if p.name.startswith(TMP_PREFIX):
-                shutil.rmtree(p) if p.is_dir() else p.unlink()
-                n += 1
-    return n
+    """Remove the temp shards of a killed run (their episodes are driven again)."""
+    from datatools.store.location import DatasetLocation
+
+    loc = DatasetLocation(root)
+    names = loc.temp_shards()
+    for name in names:
+        p = loc.join(SHARDS_DIR, name)
+        loc.fs.rm(p, recursive=loc.fs.isdir(p))
+    return len(names)
 
 
 def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, root: str, fmt: str,
@@ -78,7 +84,7 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
     runner = EpisodeRunner(cfg, policy, expert)
     results = {"done": 0, "failed": 0, "frames": 0, "outcomes": {}, "failures": []}
     with DatasetWriter(root, runner.schema, format=fmt, worker=task_idx, max_shard_frames=max_shard_frames,
-                       threaded=True, **manifest_extra) as writer:
+                       threaded=True, finalize_on_close=False, **manifest_extra) as writer:
         for plan in plans:
             frames = [0]
 
@@ -119,8 +125,10 @@ def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_fact
     manifest_extra["collector"] = {"version": COLLECTOR_VERSION, **cfg.to_dict(), **manifest_extra["collector"]}
     manifest_extra.setdefault("fps", 10.0 / cfg.store_every)
     skipped = 0
-    shards_dir = Path(root) / SHARDS_DIR
-    if shards_dir.exists() and any(shards_dir.iterdir()):
+    from datatools.store.location import DatasetLocation
+
+    loc = DatasetLocation(root)
+    if loc.committed_shards() or loc.temp_shards():
         if not resume:
             present = episodes_present(root)
             clash = [p.episode_id for p in plans if p.episode_id in present]
@@ -169,17 +177,11 @@ def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_fact
 
 
 def _next_worker_index(root: str) -> int:
-    d = Path(root) / SHARDS_DIR
-    best = -1
-    if d.is_dir():
-        for p in d.iterdir():
-            name = p.name
-            if name.startswith("w") and "-" in name:
-                try:
-                    best = max(best, int(name[1:name.index("-")]))
-                except ValueError:
-                    pass
-    return best + 1
+    from datatools.store.formats import parse_shard_id
+    from datatools.store.location import DatasetLocation
+
+    workers = [p[0] for n in DatasetLocation(root).committed_shards() if (p := parse_shard_id(n))]
+    return max(workers) + 1 if workers else 0
 
 
 def _drain(events, bar) -> None:
