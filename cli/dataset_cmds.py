@@ -59,7 +59,7 @@ def register(app: typer.Typer) -> None:
             err_console.print(f"[yellow]warning:[/] {w}", highlight=False, soft_wrap=True)
         for p in rep.problems:
             err_console.print(f"[bold red]problem:[/] {p}", highlight=False, soft_wrap=True)
-        console.print(rep.summary(), highlight=False)
+        console.print(rep.summary(), highlight=False, soft_wrap=True)
         if not rep.ok:
             raise typer.Exit(1)
 
@@ -71,7 +71,7 @@ def register(app: typer.Typer) -> None:
         rep = repair_dataset(root)
         for a in rep.actions:
             console.print(f"- {a}", highlight=False, soft_wrap=True)
-        console.print(rep.summary(), highlight=False)
+        console.print(rep.summary(), highlight=False, soft_wrap=True)
 
     @app.command()
     @handle_errors
@@ -81,7 +81,7 @@ def register(app: typer.Typer) -> None:
                 check: bool = typer.Option(False, "--check", help="compare every frame after converting")) -> None:
         """Convert a dataset between Zarr and MCAP shard by shard, without loss."""
         from datatools.store import convert_dataset
-        console.print(convert_dataset(src, dst, to, check=check).summary(), highlight=False)
+        console.print(convert_dataset(src, dst, to, check=check).summary(), highlight=False, soft_wrap=True)
 
     @app.command()
     @handle_errors
@@ -93,11 +93,11 @@ def register(app: typer.Typer) -> None:
             m = finalize_dataset(root)
             c = m.counts
             console.print(f"rebuilt {root}: {c['episodes']} episodes, {c['frames']} frames, {c['shards']} shards",
-                          highlight=False)
+                          highlight=False, soft_wrap=True)
             return
         ds = open_dataset(root)
         console.print(f"{root}: {ds.episodes.num_rows} episodes, {len(ds)} frames, {len(ds.shard_names)} shards "
-                      f"(trimmed: {len(ds.trimmed_rows())} frames)", highlight=False)
+                      f"(trimmed: {len(ds.trimmed_rows())} frames)", highlight=False, soft_wrap=True)
 
     @app.command()
     @handle_errors
@@ -111,7 +111,7 @@ def register(app: typer.Typer) -> None:
         if not -len(ds) <= frame < len(ds):
             fail(f"frame {frame} out of range: the dataset has {len(ds)} frames", 2)
         save_png(render_frame_grid(ds.read_frame(frame), ds.schema), out)
-        console.print(f"wrote {out}", highlight=False)
+        console.print(f"wrote {out}", highlight=False, soft_wrap=True)
 
     @app.command()
     @handle_errors
@@ -122,7 +122,7 @@ def register(app: typer.Typer) -> None:
         """Export one episode as an mp4 of frame grids."""
         from datatools.inspect import export_episode_video
         n = export_episode_video(root, episode, out, fps=fps)
-        console.print(f"wrote {out} ({n} frames)", highlight=False)
+        console.print(f"wrote {out} ({n} frames)", highlight=False, soft_wrap=True)
 
     @app.command()
     @handle_errors
@@ -141,4 +141,5 @@ def register(app: typer.Typer) -> None:
         cfg = FrameSchemaConfig(cameras=default_cameras()[:cameras], lidar_max_points=lidar_points)
         write_synthetic_dataset(root, episodes, frames, format=format, seed=seed, config=cfg,
                                 max_shard_frames=max_shard_frames)
-        console.print(f"wrote {episodes} episodes x {frames} frames ({format}) to {root}", highlight=False)
+        console.print(f"wrote {episodes} episodes x {frames} frames ({format}) to {root}",
+                      highlight=False, soft_wrap=True)

@@ -52,6 +52,9 @@ class _Formats(Mapping):
             self._loaded[name] = ShardFormat(getattr(mod, writer), pick(readers), pick(salvagers))
         return self._loaded[name]
 
+    def __contains__(self, name) -> bool:
+        return name in _MODULES
+
     def __iter__(self):
         return iter(_MODULES)
 

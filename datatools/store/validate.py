@@ -95,7 +95,7 @@ def validate_dataset(root, check_values: bool = True, cache_dir=None) -> Validat
                 where[rec.meta.episode_id].append(name)
         finally:
             reader.close()
-    rep.episodes = len(where)
+    rep.episodes = sum(len(s) for s in where.values())  # episode records; duplicates are reported below
     for ep, shards in sorted(where.items()):
         if len(shards) > 1:
             kind = "split across" if len(set(shards)) > 1 else "duplicated in"

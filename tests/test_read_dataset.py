@@ -1,0 +1,115 @@
+"""DriveDataset (history windows, pad masks, trimming) and ChunkBatchSampler, through a real DataLoader."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from datatools.read import ChunkBatchSampler, DriveDataset
+from datatools.store import EpisodeOutcome, open_dataset
+from schemas import SchemaError
+from store_helpers import episodes, small_schema, write
+
+FIELDS = ["episode_id", "step", "bev.masks", "teacher.cnn3", "lidar.points", "camera.front.image", "rule_override"]
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("read") / "ds"
+    schema = small_schema()
+    eps = episodes(schema, 4, 18)  # 18, 19, 20, 18 frames
+    outs = [EpisodeOutcome("success", 1.0, len(ep)) for ep in eps]
+    outs[1] = EpisodeOutcome("collision", 0.3, len(eps[1]), collision_step=12)
+    write(root, schema, eps, outcomes=outs, max_shard_frames=30)
+    return root, eps
+
+
+def by_key(eps):
+    return {(f["episode_id"], int(f["step"])): f for ep in eps for f in ep}
+
+
+def test_samples_match_the_frames(root):
+    root, eps = root
+    dd = DriveDataset(root, fields=FIELDS)
+    frames = by_key(eps)
+    assert len(dd) == sum(map(len, eps))
+    s = dd[25]
+    want = frames[(s["episode_id"], int(s["step"]))]
+    assert isinstance(s["bev.masks"], torch.Tensor) and s["bev.masks"].dtype == torch.uint8
+    assert torch.equal(s["bev.masks"], torch.from_numpy(want["bev.masks"]))
+    assert s["teacher.cnn3"].dtype == torch.float32
+    assert torch.allclose(s["teacher.cnn3"], torch.from_numpy(want["teacher.cnn3"]), rtol=2 ** -10, atol=1e-7)
+    assert set(s) == set(FIELDS)
+    b = dd.read_batch([3, 40, 7])  # rows 37.. belong to the third episode (18 + 19 frames before it)
+    assert b["bev.masks"].shape == (3, 15, 192, 192) and b["step"].tolist() == [3, 3, 7]
+    assert b["episode_id"] == [eps[0][0]["episode_id"], eps[2][0]["episode_id"], eps[0][0]["episode_id"]]
+    assert torch.equal(b["bev.masks"][1], torch.from_numpy(eps[2][3]["bev.masks"]))
+    f16 = DriveDataset(root, fields=["teacher.cnn3"], keep_float16=True)[25]["teacher.cnn3"]
+    assert f16.dtype == torch.float16 and torch.equal(f16.float(), s["teacher.cnn3"])
+
+
+def test_history_windows_pad_inside_the_episode(root):
+    root, eps = root
+    dd = DriveDataset(root, fields=["step", "episode_id", "lidar.points", "speed"],
+                      history={"lidar.points": [-2, -1, 0], "step": [-1, 0, 1]})
+    first_of_ep1 = len(eps[0])
+    s = dd[first_of_ep1]  # the first frame of the second episode
+    assert s["lidar.points"].shape == (3, 64, 5)
+    assert s["lidar.points_is_pad"].tolist() == [True, True, False]
+    assert s["step"].tolist() == [0, 0, 1] and s["step_is_pad"].tolist() == [True, False, False]
+    # padding repeats the edge frame of the same episode, never the previous episode's last frame
+    assert torch.equal(s["lidar.points"][0], s["lidar.points"][2])
+    assert torch.equal(s["lidar.points"][2], torch.from_numpy(eps[1][0]["lidar.points"]))
+    last = dd[first_of_ep1 - 1]
+    assert last["step_is_pad"].tolist() == [False, False, True] and last["step"].tolist() == [16, 17, 17]
+    mid = dd[first_of_ep1 + 5]
+    assert torch.equal(mid["lidar.points"][0], torch.from_numpy(eps[1][3]["lidar.points"]))
+    assert "speed_is_pad" not in mid
+    batch = dd.read_batch([first_of_ep1, first_of_ep1 + 5])
+    assert batch["lidar.points"].shape == (2, 3, 64, 5) and batch["lidar.points_is_pad"].shape == (2, 3)
+    with pytest.raises(SchemaError, match="not among the loaded fields"):
+        DriveDataset(root, fields=["step"], history={"speed": [0]})
+
+
+def test_trimmed_dataset_drops_frames_before_the_collision(root):
+    root, eps = root
+    dd = DriveDataset(root, fields=["episode_id", "step"], trimmed=True)
+    ids = [dd[i]["episode_id"] for i in range(len(dd))]
+    assert ids.count(eps[1][0]["episode_id"]) == 2  # collision at step 12: frames 0, 1 remain
+    assert len(dd) == len(open_dataset(root)) - (len(eps[1]) - 2)
+    assert len(DriveDataset(root, fields=["step"], trimmed={"drop_before_collision": 0})) == len(dd) + 10
+
+
+def test_chunk_batch_sampler_covers_every_sample_once_and_groups_chunks(root):
+    root, _ = root
+    dd = DriveDataset(root, fields=FIELDS)
+    s = ChunkBatchSampler(dd, batch_size=8, seed=3)
+    batches = list(s)
+    flat = [i for b in batches for i in b]
+    assert sorted(flat) == list(range(len(dd))) and all(len(b) == 8 for b in batches[:-1])
+    ds = dd.ds
+    blocks = [{(int(ds.shard_of[i]), int(ds.row[i]) // ds.block_rows(int(ds.shard_of[i]))) for i in b} for b in batches]
+    assert max(map(len, blocks)) <= 2, "a batch of 8 touches at most its 1 block (+1 where a block ends)"
+    s.set_epoch(1)
+    assert list(s) != batches and sorted(i for b in s for i in b) == list(range(len(dd)))
+    s.set_epoch(0)
+    assert list(s) == batches, "deterministic per epoch"
+    halves = [ChunkBatchSampler(dd, 8, seed=3, num_replicas=2, rank=r) for r in (0, 1)]
+    assert sorted(i for h in halves for b in h for i in b) == list(range(len(dd)))
+
+
+def test_dataloader_with_workers(root):
+    root, eps = root
+    frames = by_key(eps)
+    dd = DriveDataset(root, fields=FIELDS, history={"teacher.cnn3": [-1, 0]})
+    loader = DataLoader(dd, batch_sampler=ChunkBatchSampler(dd, 16, seed=0), num_workers=2)
+    seen = 0
+    for batch in loader:
+        assert batch["bev.masks"].shape[1:] == (15, 192, 192) and batch["teacher.cnn3"].shape[1:3] == (2, 64)
+        for k in range(len(batch["step"])):
+            want = frames[(batch["episode_id"][k], int(batch["step"][k]))]
+            assert torch.equal(batch["bev.masks"][k], torch.from_numpy(want["bev.masks"]))
+            assert batch["rule_override"][k].item() == bool(want["rule_override"])
+        seen += len(batch["step"])
+    assert seen == len(dd)

@@ -1,0 +1,102 @@
+"""validate_dataset finds what is wrong; repair_dataset salvages what is whole and rebuilds the index."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import zarr
+
+from datatools.store import finalize_dataset, open_dataset, repair_dataset, validate_dataset
+from datatools.store.zarr_shard import ZarrShardReader
+from store_helpers import assert_field_equal, episodes, small_schema, write
+
+
+@pytest.fixture()
+def ds_root(tmp_path):
+    schema = small_schema()
+    eps = episodes(schema, 3, 8)  # 8, 9, 10 frames in one shard
+    write(tmp_path / "ds", schema, eps)
+    return tmp_path / "ds", schema, eps
+
+
+def flip_byte(path, offset=None):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2 if offset is None else offset] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def test_clean_dataset_validates(ds_root):
+    root, _, eps = ds_root
+    rep = validate_dataset(root)
+    assert rep.ok, rep.problems
+    assert (rep.shards, rep.episodes, rep.frames) == (1, 3, sum(map(len, eps)))
+
+
+def test_flipped_byte_in_a_chunk_is_found_and_repair_keeps_the_other_episodes(ds_root):
+    root, schema, eps = ds_root
+    shard = next((root / "shards").iterdir())
+    # bev.masks is chunked every 4 frames: chunk 5 (rows 20..23) lies inside the third episode only
+    assert ZarrShardReader(shard).chunk_rows("bev.masks") == 4
+    flip_byte(shard / "bev.masks" / "c" / "5" / "0" / "0" / "0")
+    rep = validate_dataset(root)
+    assert not rep.ok
+    assert any("bev.masks" in p and "chunk 5" in p for p in rep.problems), rep.problems
+    fixed = repair_dataset(root)
+    assert fixed.salvaged_episodes == 2 and fixed.quarantined == [shard.name]
+    assert (root / "shards" / ".quarantine" / shard.name).is_dir(), "the damaged original is kept"
+    after = validate_dataset(root)
+    assert after.ok, after.problems
+    assert any("quarantine" in w for w in after.warnings)
+    ds = open_dataset(root)
+    assert ds.episodes["episode_id"].to_pylist() == [eps[0][0]["episode_id"], eps[1][0]["episode_id"]]
+    frame = ds.read_frame(len(eps[0]) + 3)
+    for spec in schema:
+        assert_field_equal(spec, frame[spec.name], eps[1][3][spec.name])
+    # running repair again finds nothing more to do
+    again = repair_dataset(root)
+    assert again.salvaged_episodes == 0 and not again.quarantined and "nothing to repair" in again.summary()
+
+
+def test_nan_written_behind_the_writers_back_is_reported(ds_root):
+    root, _, _ = ds_root
+    shard = next((root / "shards").iterdir())
+    arr = zarr.open_array(str(shard / "speed"), mode="r+")
+    vals = arr[:]
+    vals[4] = np.nan
+    arr[:] = vals
+    rep = validate_dataset(root)
+    assert any("'speed' holds NaN/inf at row 4" in p for p in rep.problems), rep.problems
+    assert validate_dataset(root, check_values=False).ok
+
+
+def test_counts_index_temp_files_and_duplicates(ds_root):
+    root, schema, eps = ds_root
+    m = json.loads((root / "dataset.json").read_text())
+    m["counts"]["frames"] += 1
+    (root / "dataset.json").write_text(json.dumps(m))
+    (root / ".tmp-index.parquet.abc").write_bytes(b"half")
+    (root / "shards" / "notes.txt").write_text("hi")
+    shard = next((root / "shards").iterdir())
+    shutil.copytree(shard, root / "shards" / shard.name.replace(shard.name[11:19], "0000beef"))
+    rep = validate_dataset(root)
+    text = "\n".join(rep.problems)
+    assert "counts.frames" in text and ".tmp-index.parquet.abc" in text
+    assert f"episode {eps[0][0]['episode_id']!r} is split across shards" in text
+    assert "index.parquet does not match the shards" in text
+    assert any("notes.txt" in w for w in rep.warnings)
+    (root / "index.parquet").unlink()
+    assert any("index.parquet / episodes.parquet missing" in p for p in validate_dataset(root).problems)
+    finalize_dataset(root)
+    assert not any("counts" in p for p in validate_dataset(root).problems)
+
+
+def test_repair_removes_empty_temp_shards(ds_root, tmp_path):
+    root, schema, _ = ds_root
+    from datatools.store.zarr_shard import ZarrShardWriter
+    ZarrShardWriter(root / "shards", "w00-000009-0000cafe.zarr", schema)  # created, never written, never committed
+    assert any("interrupted write" in p for p in validate_dataset(root).problems)
+    rep = repair_dataset(root)
+    assert len(rep.removed) == 1 and not rep.quarantined and rep.salvaged_episodes == 0
+    assert validate_dataset(root).ok
