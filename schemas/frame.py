@@ -187,6 +187,9 @@ class FrameSchema:
             F("command", "int8", (), group="route", description="high-level command " + str(COMMANDS)),
             F("target_point", "float32", (2,), unit="m", frame="ego", group="route",
               description="next route target point"),
+            F("route.waypoints", "float32", (32, 2), unit="m", frame="ego", group="route",
+              description="next route waypoints every 1.5 m (padded with the last); the BEV route channel is "
+                          "drawn from exactly these (datatools.bev.draw_route_mask)"),
             F("route.completion", "float32", (), group="route", description="fraction of route length driven"),
             F("bev.masks", "uint8", self.layout.shape, frame="ego", codec="mask", privileged=True, group="bev",
               description=f"privileged BEV raster, layout {self.layout.name}: " + ", ".join(self.layout.channel_names)),

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from datatools.bev.route import route_waypoints
+
 from schemas import BevLayout, get_layout
 from schemas.errors import DrivekitError
 from datatools.sim.state import Actors, SceneState, world_to_ego
@@ -229,7 +231,7 @@ class BevRasterizer:
         a2 = world_to_pixel_affine(scene.ego.x, scene.ego.y, scene.ego.yaw, self.layout)
         self.draw_static(out, scene, a2)
         if self._route is not None:
-            self.draw_route(out[self._route], scene.route)
+            self.draw_route(out[self._route], route_waypoints(scene.route))
         for ch, qi in self._vehicle:
             self.draw_boxes(out[ch], history.at(qi).vehicles, a2)
         for ch, qi in self._pedestrian:
@@ -257,3 +259,18 @@ def _center_convention(a: np.ndarray) -> np.ndarray:
     out = a.copy()
     out[:, 2] += a[:, :2] @ np.array([0.5, 0.5]) - 0.5
     return out
+
+
+def draw_route_mask(waypoints: np.ndarray, layout: BevLayout | None = None) -> np.ndarray:
+    """The BEV route channel drawn from `route.waypoints` alone: identical to the privileged raster's channel."""
+    layout = layout or get_layout("roach15")
+    img = np.zeros((layout.size_px, layout.size_px), np.uint8)
+    BevRasterizer.draw_route(_RouteOnly(layout), img, waypoints)
+    return img
+
+
+class _RouteOnly:
+    """The one attribute draw_route reads, so drawing a route needs no map."""
+
+    def __init__(self, layout: BevLayout):
+        self.layout = layout

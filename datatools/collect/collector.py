@@ -148,9 +148,11 @@ class EpisodeRunner:
     def _observe(self, scene, history, sensors, prev_triple, need_sensors: bool) -> Observation:
         bev = self.rasterizer.rasterize(scene, history)
         from datatools.sensors.imu import measurements as roach_measurements
+        from datatools.bev.route import route_waypoints
 
         meas = roach_measurements(prev_triple, scene)
         sens = sensors.read(scene, prev_triple) if (sensors is not None and need_sensors) else {}
+        sens["route.waypoints"] = route_waypoints(scene.route)
         return Observation(measurements=meas, command=int(scene.command),
                            target_point=np.asarray(scene.target_point, np.float32), bev=bev, scene=scene, sensors=sens)
 
