@@ -1,8 +1,48 @@
-"""CLI commands: eval."""
+"""CLI commands: eval (closed loop on a benchmark split)."""
 from __future__ import annotations
+
+from typing import List, Optional
 
 import typer
 
+from cli.common import console, handle_errors
+
 
 def register(app: typer.Typer) -> None:
-    pass
+    from cli.agents import AGENT_HELP
+
+    @app.command("eval")
+    @handle_errors
+    def eval_cmd(
+        agent: List[str] = typer.Option(..., "--agent", help=AGENT_HELP + "; repeat to compare agents"),
+        benchmark: str = typer.Option("default", help="benchmark name (configs/benchmarks/NAME.yaml)"),
+        split: str = typer.Option("eval", help="benchmark split (held-out seeds)"),
+        rule: bool = typer.Option(True, "--rule/--no-rule", help="apply the safety rule on the agent's action"),
+        workers: int = typer.Option(1, help="simulator processes"),
+        episodes: Optional[int] = typer.Option(None, help="episodes (default: the split's pairs once)"),
+        max_steps: Optional[int] = typer.Option(None, help="cap on policy steps per episode"),
+        out: str = typer.Option("runs/eval", help="folder for per-episode JSON and the summary"),
+        quiet: bool = typer.Option(False, help="no progress bar"),
+    ) -> None:
+        """Drive agents closed-loop and report route completion, infraction score and driving score."""
+        from pathlib import Path
+
+        from cli.agents import agent_factory
+        from distill.evaluate import evaluate_policy, markdown_table, rich_table
+
+        results = []
+        for spec in agent:
+            factory, name = agent_factory(spec)
+            sub = Path(out) / f"{name.replace(':', '_').replace('/', '_')}{'' if rule else '-norule'}"
+            results.append(evaluate_policy(factory, benchmark, split, use_rule=rule, workers=workers,
+                                           episodes=episodes, max_steps=max_steps, out_dir=sub, progress=not quiet,
+                                           agent_name=name))
+        console.print(rich_table(results))
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / "results.md").write_text(markdown_table(results))
+        console.print(f"per-episode JSON and summaries under {out}/, table in {out}/results.md")
+        if any(r.failures for r in results):
+            for r in results:
+                for f in r.failures[:5]:
+                    console.print(f"[yellow]failed:[/] {r.agent}: {f}", highlight=False)
+            raise typer.Exit(1)

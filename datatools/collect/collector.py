@@ -99,6 +99,7 @@ class EpisodeRunner:
             dt_ns = int(round(1e9 / sim.policy_hz))
             step = 0
             collision_step, last_moving_step = -1, 0
+            fired_steps = 0
             while True:
                 history.push(scene)
                 store = step % cfg.store_every == 0
@@ -110,6 +111,7 @@ class EpisodeRunner:
                 else:
                     final_native, fired, rule_id = policy_native, False, 0
                 final_native = np.asarray(final_native, np.float32)
+                fired_steps += bool(fired) and rule_changed_action(policy_native, final_native)
                 noise = (rng.normal(0, cfg.noise_std, 2).astype(np.float32) if noisy else np.zeros(2, np.float32))
                 applied = np.clip(final_native + noise, -1, 1)
                 if store:
@@ -133,7 +135,8 @@ class EpisodeRunner:
             outcome = sim.outcome if scene.done else "timeout"
             result = EpisodeOutcome(outcome=outcome, route_completion=float(scene.route_completion), num_steps=step,
                                     collision_step=collision_step, last_moving_step=last_moving_step,
-                                    extras={"noisy": bool(noisy)})
+                                    extras={"noisy": bool(noisy), "rule_fired_frac": fired_steps / max(1, step),
+                                            "collided_with": str(scene.extras.get("collided_with", "vehicle"))})
             sink.end_episode(result)
             return result
         except BaseException:

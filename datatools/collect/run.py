@@ -35,6 +35,7 @@ class CollectSummary:
     seconds: float
     outcomes: dict = field(default_factory=dict)
     failures: list = field(default_factory=list)
+    episodes: list = field(default_factory=list)  # one dict per driven episode (outcome, RC, rule share, ...)
 
     @property
     def frames_per_s(self) -> float:
@@ -66,10 +67,11 @@ def discard_temp_shards(root: str) -> int:
     return len(names)
 
 
-def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, root: str, fmt: str,
+def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, root: str | None, fmt: str,
                  policy_factory: PolicyFactory, expert_factory: PolicyFactory | None, manifest_extra: dict,
                  max_shard_frames: int, events) -> dict:
-    """Runs in a fresh process: drives `plans` (one env family) and writes this worker's shards."""
+    """Runs in a fresh process: drives `plans` (one env family) and writes this worker's shards
+    (root None: a NullSink, for closed-loop evaluation and overhead measurements)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
         import torch
@@ -77,14 +79,21 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
         torch.set_num_threads(1)
     except Exception:
         pass
+    from contextlib import nullcontext
+
+    from datatools.collect.collector import NullSink
     from datatools.store.dataset import DatasetWriter
 
     policy = policy_factory()
     expert = expert_factory() if expert_factory is not None else None
     runner = EpisodeRunner(cfg, policy, expert)
-    results = {"done": 0, "failed": 0, "frames": 0, "outcomes": {}, "failures": []}
-    with DatasetWriter(root, runner.schema, format=fmt, worker=task_idx, max_shard_frames=max_shard_frames,
-                       threaded=True, finalize_on_close=False, **manifest_extra) as writer:
+    results = {"done": 0, "failed": 0, "frames": 0, "outcomes": {}, "failures": [], "episodes": []}
+    if root is None:
+        sink_ctx = nullcontext(NullSink())
+    else:
+        sink_ctx = DatasetWriter(root, runner.schema, format=fmt, worker=task_idx, max_shard_frames=max_shard_frames,
+                                 threaded=True, finalize_on_close=False, **manifest_extra)
+    with sink_ctx as writer:
         for plan in plans:
             frames = [0]
 
@@ -93,6 +102,7 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
                 if events is not None:
                     events.put(("frame", 1))
 
+            t0 = time.perf_counter()
             try:
                 out = runner.run(plan, writer, worker=task_idx, on_frame=on_frame)
             except DrivekitError:
@@ -108,6 +118,10 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
             results["done"] += 1
             results["frames"] += frames[0]
             results["outcomes"][out.outcome] = results["outcomes"].get(out.outcome, 0) + 1
+            results["episodes"].append({"episode_id": plan.episode_id, "scenario": plan.scenario, "seed": plan.seed,
+                                        "outcome": out.outcome, "route_completion": out.route_completion,
+                                        "num_steps": out.num_steps, "seconds": time.perf_counter() - t0,
+                                        **out.extras})
             if events is not None:
                 events.put(("episode", out.outcome))
     return results
@@ -116,53 +130,67 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
 def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFactory, *,
             fmt: str = "zarr", workers: int = 1, resume: bool = False, expert_factory: PolicyFactory | None = None,
             manifest_extra: dict | None = None, max_shard_frames: int = 256, progress: bool = True) -> CollectSummary:
+    """Drive `plans` and write them into the dataset at `root`; with `resume`, finish a killed run."""
     from datatools.store.dataset import finalize_dataset
+    from datatools.store.location import DatasetLocation
 
     t0 = time.perf_counter()
     root = str(root)
     manifest_extra = dict(manifest_extra or {})
-    manifest_extra.setdefault("collector", {})
-    manifest_extra["collector"] = {"version": COLLECTOR_VERSION, **cfg.to_dict(), **manifest_extra["collector"]}
+    manifest_extra["collector"] = {"version": COLLECTOR_VERSION, **cfg.to_dict(), **manifest_extra.get("collector", {})}
     manifest_extra.setdefault("fps", 10.0 / cfg.store_every)
     skipped = 0
-    from datatools.store.location import DatasetLocation
-
     loc = DatasetLocation(root)
     if loc.committed_shards() or loc.temp_shards():
+        if resume:
+            discard_temp_shards(root)
+        present = episodes_present(root)
         if not resume:
-            present = episodes_present(root)
             clash = [p.episode_id for p in plans if p.episode_id in present]
             if clash:
                 raise DrivekitError(f"{root} already holds {len(clash)} of the planned episodes "
                                     f"(e.g. {clash[0]}); use --resume to continue that run or pick another --out")
-        discard_temp_shards(root)
-        present = episodes_present(root)
         before = len(plans)
         plans = [p for p in plans if p.episode_id not in present]
         skipped = before - len(plans)
-    summary = CollectSummary(root, len(plans) + skipped, skipped, 0, 0, 0, 0.0)
+    summary = drive(plans, cfg, policy_factory, root=root, fmt=fmt, workers=workers, expert_factory=expert_factory,
+                    manifest_extra=manifest_extra, max_shard_frames=max_shard_frames, progress=progress)
+    summary.planned += skipped
+    summary.skipped = skipped
+    finalize_dataset(root)
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def drive(plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFactory, *, root: str | None = None,
+          fmt: str = "zarr", workers: int = 1, expert_factory: PolicyFactory | None = None,
+          manifest_extra: dict | None = None, max_shard_frames: int = 256, progress: bool = True,
+          label: str = "collect") -> CollectSummary:
+    """Drive `plans` in fresh worker processes (one env family each); write into `root`, or nowhere if None."""
+    t0 = time.perf_counter()
+    summary = CollectSummary(str(root), len(plans), 0, 0, 0, 0, 0.0)
     tasks = split_by_family(plans, workers) if plans else []
     ctx = mp.get_context("spawn")
     manager = ctx.Manager() if progress else None
     events = manager.Queue() if manager is not None else None
-    bar = _Progress(len(plans), enabled=progress)
+    bar = _Progress(len(plans), enabled=progress, label=label)
     try:
         with bar, ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, max_tasks_per_child=1) as pool:
-            # task indices continue after a resumed run's so shard names never collide
-            base = _next_worker_index(root)
+            # worker indices continue after earlier runs' so shard names never collide
+            base = _next_worker_index(root) if root is not None else 0
             futs = [pool.submit(_worker_task, base + i, t, cfg, root, fmt, policy_factory, expert_factory,
-                                manifest_extra, max_shard_frames, events) for i, t in enumerate(tasks)]
+                                manifest_extra or {}, max_shard_frames, events) for i, t in enumerate(tasks)]
             pending = set(futs)
             while pending:
                 _drain(events, bar)
-                done_now = [f for f in pending if f.done()]
-                for f in done_now:
+                for f in [f for f in pending if f.done()]:
                     pending.discard(f)
                     r = f.result()
                     summary.done += r["done"]
                     summary.failed += r["failed"]
                     summary.frames += r["frames"]
                     summary.failures += r["failures"]
+                    summary.episodes += r["episodes"]
                     for k, v in r["outcomes"].items():
                         summary.outcomes[k] = summary.outcomes.get(k, 0) + v
                 if pending:
@@ -171,7 +199,6 @@ def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_fact
     finally:
         if manager is not None:
             manager.shutdown()
-    finalize_dataset(root)
     summary.seconds = time.perf_counter() - t0
     return summary
 
@@ -198,8 +225,9 @@ def _drain(events, bar) -> None:
 class _Progress:
     """rich progress bar: episodes done, frames/s, failures."""
 
-    def __init__(self, total: int, enabled: bool = True):
+    def __init__(self, total: int, enabled: bool = True, label: str = "collect"):
         self.enabled = enabled
+        self.label = label
         self.total = total
         self.frames = 0
         self.failed = 0
@@ -209,7 +237,7 @@ class _Progress:
         if self.enabled:
             from rich.progress import Progress, BarColumn, TextColumn, TimeElapsedColumn, MofNCompleteColumn
 
-            self.p = Progress(TextColumn("collect"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+            self.p = Progress(TextColumn(self.label), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                               TimeElapsedColumn(), transient=False)
             self.p.__enter__()
             self.task = self.p.add_task("collect", total=self.total, info="")

@@ -1,0 +1,34 @@
+"""Agent specs on the command line -> picklable Policy factories (cli/ is where distill meets datatools)."""
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+from schemas.errors import DrivekitError
+
+AGENT_HELP = ("expert | constant | teacher:PATH.pt | distill:RUN_DIR_OR_CKPT "
+              "(a bare .pt path means teacher:PATH)")
+
+
+def agent_factory(spec: str):
+    """Returns (factory, display name)."""
+    kind, _, arg = spec.partition(":")
+    if spec == "expert":
+        from datatools.sim.expert import RuleBasedExpert
+        return functools.partial(RuleBasedExpert), "expert"
+    if spec == "constant":
+        from datatools.collect.baselines import ConstantPolicy
+        return functools.partial(ConstantPolicy, 0.3, 0.0), "constant"
+    if not arg and spec.endswith(".pt"):
+        kind, arg = "teacher", spec
+    if kind == "teacher":
+        if not Path(arg).is_file():
+            raise DrivekitError(f"teacher checkpoint {arg} not found")
+        from distill.teacher.policy import TeacherPolicy
+        return functools.partial(TeacherPolicy, arg), "teacher"
+    if kind == "distill":
+        if not Path(arg).exists():
+            raise DrivekitError(f"distill checkpoint {arg} not found")
+        from distill.agent import DistillAgent
+        return functools.partial(DistillAgent, arg), f"distill:{Path(arg).name}"
+    raise DrivekitError(f"unknown agent {spec!r}; use {AGENT_HELP}")

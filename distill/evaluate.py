@@ -1,0 +1,99 @@
+"""Closed-loop evaluation of any Policy on a named benchmark split (held-out seeds).
+
+Sensor-only agents (privileged=False) get `datatools.collect.sensor_only(obs)`: no BEV, no scene state, no
+privileged sensor field. Metrics are distill/metrics.py's (CARLA leaderboard definitions adapted).
+Writes per-episode JSON, summary.json and summary.md into `out_dir`.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from schemas import FrameSchemaConfig
+from datatools.collect import CollectConfig, drive, plan_episodes
+from datatools.sim.benchmarks import load_benchmark
+from distill.metrics import EpisodeScore, infractions_of, summarize
+
+EVAL_STORE_EVERY = 10 ** 9  # nothing is stored in closed-loop evaluation: only the first frame is assembled
+
+
+@dataclass
+class EvalResult:
+    agent: str
+    benchmark: str
+    split: str
+    use_rule: bool
+    summary: dict
+    per_family: dict
+    episodes: list[EpisodeScore] = field(default_factory=list)
+    failures: list[str] = field(default_factory=list)
+    out_dir: str | None = None
+
+    def to_dict(self) -> dict:
+        return {"agent": self.agent, "benchmark": self.benchmark, "split": self.split, "use_rule": self.use_rule,
+                "summary": self.summary, "per_family": self.per_family, "failures": self.failures}
+
+
+def _family(scenario: str) -> str:
+    return scenario.split("-")[0]
+
+
+def evaluate_policy(policy_factory, benchmark: str, split: str = "eval", *, use_rule: bool = True, workers: int = 1,
+                    episodes: int | None = None, max_steps: int | None = None, out_dir=None, progress: bool = True,
+                    agent_name: str | None = None) -> EvalResult:
+    probe = policy_factory()
+    name = agent_name or getattr(probe, "name", "agent")
+    schema_cfg = getattr(probe, "schema_config", None) or FrameSchemaConfig()
+    schema_cfg = schema_cfg.with_(taps=())
+    cfg = CollectConfig(store_every=EVAL_STORE_EVERY, max_steps=max_steps, use_rule=use_rule,
+                        sensors=not probe.privileged, schema=schema_cfg)
+    del probe
+    plans = plan_episodes(load_benchmark(benchmark).split(split), episodes, prefix=f"{benchmark}-{split}-")
+    s = drive(plans, cfg, policy_factory, root=None, workers=workers, progress=progress, label=f"eval {name}")
+    scores = [EpisodeScore(e["episode_id"], e["scenario"], e["seed"], e["outcome"], float(e["route_completion"]),
+                           infractions_of(e["outcome"], e.get("collided_with", "vehicle")),
+                           float(e.get("rule_fired_frac", 0.0)), int(e["num_steps"]))
+              for e in sorted(s.episodes, key=lambda e: e["episode_id"])]
+    fams = sorted({_family(x.scenario) for x in scores})
+    per_family = {f: summarize([x for x in scores if _family(x.scenario) == f]) for f in fams}
+    res = EvalResult(name, benchmark, split, use_rule, summarize(scores), per_family, scores, s.failures,
+                     str(out_dir) if out_dir else None)
+    if out_dir is not None:
+        write_eval(res, Path(out_dir))
+    return res
+
+
+def write_eval(res: EvalResult, out: Path) -> None:
+    (out / "episodes").mkdir(parents=True, exist_ok=True)
+    for e in res.episodes:
+        (out / "episodes" / f"{e.episode_id}.json").write_text(json.dumps(e.to_dict(), indent=2))
+    (out / "summary.json").write_text(json.dumps(res.to_dict(), indent=2))
+    (out / "summary.md").write_text(markdown_table([res]))
+
+
+COLUMNS = [("driving_score", "DS"), ("route_completion", "RC"), ("infraction_score", "IS"),
+           ("collision_rate", "collisions"), ("success_rate", "success"), ("rule_fired_frac", "rule share")]
+
+
+def markdown_table(results: list[EvalResult], title_col: str = "agent") -> str:
+    head = f"| {title_col} | rule | episodes | " + " | ".join(c for _, c in COLUMNS) + " |"
+    sep = "|" + "---|" * (3 + len(COLUMNS))
+    rows = [head, sep]
+    for r in results:
+        m = r.summary
+        rows.append(f"| {r.agent} | {'yes' if r.use_rule else 'no'} | {m['episodes']} | "
+                    + " | ".join(f"{100 * m[k]:.1f}" for k, _ in COLUMNS) + " |")
+    return "\n".join(rows) + "\n\n(all figures in per cent, means over episodes; DS = RC x IS per episode)\n"
+
+
+def rich_table(results: list[EvalResult]):
+    from rich.table import Table
+
+    t = Table(title=f"closed loop: {results[0].benchmark}/{results[0].split}" if results else "closed loop")
+    for c in ["agent", "rule", "episodes"] + [c for _, c in COLUMNS]:
+        t.add_column(c, justify="left" if c == "agent" else "right")
+    for r in results:
+        m = r.summary
+        t.add_row(r.agent, "yes" if r.use_rule else "no", str(m["episodes"]), *(f"{100 * m[k]:.1f}" for k, _ in COLUMNS))
+    return t
