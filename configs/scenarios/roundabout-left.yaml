@@ -5,4 +5,4 @@ variant: left
 target_speed: 9.0
 destination: wxr
 route_length_m: 160.0
-duration_s: 35.0
+duration_s: 40.0

@@ -5,4 +5,4 @@ variant: right
 target_speed: 9.0
 destination: exr
 route_length_m: 100.0
-duration_s: 30.0
+duration_s: 35.0

@@ -4,4 +4,4 @@ family: roundabout
 target_speed: 9.0
 destination: nxr
 route_length_m: 130.0
-duration_s: 30.0
+duration_s: 35.0

@@ -157,6 +157,7 @@ class DrivingSim:
             ego.speed = float(self.config.ego_speed)
         self._ids = {}
         self._crash_t: dict[int, float] = {}
+        self._stall_t: dict[int, float] = {}
         self.road_map = RoadMap.of(self._env.road.network, self.config.family)
         lane = self._env.road.network.get_lane(ego.lane_index)
         s0 = lane.local_coordinates(ego.position)[0]
@@ -195,20 +196,30 @@ class DrivingSim:
         return self.state
 
     def _clear_crashed(self) -> None:
-        limit = self.config.clear_crashed_s
+        """Take other vehicles off the road that crashed among themselves or stand gridlocked in a junction."""
+        crash_limit, stall_limit = self.config.clear_crashed_s, self.config.clear_stalled_s
         ego = self._env.vehicle
-        if limit is None or ego.crashed:
+        if ego.crashed or (crash_limit is None and stall_limit is None):
             return
         t = self._step * self.dt
         keep = []
         for v in self._env.road.vehicles:
-            if v is not ego and v.crashed:
-                t0 = self._crash_t.setdefault(id(v), t)
-                if t - t0 >= limit:
-                    continue
+            if v is not ego:
+                if v.crashed and crash_limit is not None:
+                    if t - self._crash_t.setdefault(id(v), t) >= crash_limit:
+                        continue
+                elif stall_limit is not None and abs(v.speed) < 0.1 and self._in_junction(v):
+                    if t - self._stall_t.setdefault(id(v), t) >= stall_limit:
+                        continue
+                else:
+                    self._stall_t.pop(id(v), None)
             keep.append(v)
         if len(keep) != len(self._env.road.vehicles):
             self._env.road.vehicles = keep
+
+    def _in_junction(self, v) -> bool:
+        a, b = v.lane_index[0], v.lane_index[1]
+        return self.road_map.is_junction_node(a) and self.road_map.is_junction_node(b)
 
     def close(self) -> None:
         self._env.close()

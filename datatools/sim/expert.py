@@ -218,7 +218,25 @@ class RuleBasedExpert:
             c = self._interaction(scene, i, path, speed, r, s_e, v, v0)
             if c is not None:
                 out.append(c)
-        return out
+        return out + self._keep_junction_clear(scene, out, s_e, v)
+
+    def _keep_junction_clear(self, scene: SceneState, cons: list[Constraint], s_e: float, v: float) -> list[Constraint]:
+        """Do not enter a junction whose exit is blocked: a slow car ahead would leave us standing inside
+        it, across the paths of everyone else."""
+        front = s_e + 0.5 * scene.ego.length
+        stop_dist = v * v / (2.0 * 0.8 * self.p.decel_max)
+        for j0, j1 in scene.route_junctions:
+            if front > j0:
+                continue
+            line = j0 - front + self.p.stop_gap_m
+            if line - self.p.stop_gap_m < stop_dist:
+                return []
+            for c in cons:
+                rear_of_it = front + c.gap_m  # where the car ahead ends, along our route
+                if c.kind in ("leader", "merge") and c.speed < 3.0 and rear_of_it < j1 + scene.ego.length + 2.0:
+                    return [Constraint("yield", c.actor_id, line, 0.0)]
+            return []
+        return []
 
     def _interaction(self, scene: SceneState, i: int, path: np.ndarray, speed: float, r: "_Window",
                      s_e: float, v: float, v0: float) -> Constraint | None:
@@ -243,18 +261,22 @@ class RuleBasedExpert:
             return Constraint("leader", aid, sig[0] - s_e - 0.5 * (ego.length + max(l_a, w_a)), 0.0)
         u = arc_length(path)
         i0 = int(np.argmax(inz))
+        i1 = i0
+        while i1 + 1 < len(path) and inz[i1 + 1]:
+            i1 += 1
         path_h = headings(path)
-        cos = float(np.cos(path_h[i0] - r.h[idx[i0]]))
-        if i0 == 0 and cos > p.align_cos:  # on our route now, going our way
+        cos_in = float(np.cos(path_h[i0] - r.h[idx[i0]]))
+        cos_out = float(np.cos(path_h[i1] - r.h[idx[i1]]))
+        if i0 == 0 and cos_in > p.align_cos:  # on our route now, going our way
             s_a, _, _ = project(r.pts, r.s, path[0])
             if s_a <= s_e:
                 return None  # a follower: its job
-            return Constraint("leader", aid, s_a - s_e - 0.5 * (ego.length + l_a), speed * cos)
-        if i0 > 0 and cos > p.align_cos:  # will merge into our route: place it there at its own distance
+            return Constraint("leader", aid, s_a - s_e - 0.5 * (ego.length + l_a), speed * cos_in)
+        if cos_out > p.align_cos:  # joins our route (at any angle) and drives along it
             s_merge = float(sig[i0])
             if s_e + 0.5 * ego.length > s_merge - 1.0 or u[i0] / max(speed, 0.1) > p.horizon_s:
                 return None  # we are already at the merge point, or it is far off
-            s_virtual = s_merge - u[i0]
+            s_virtual = s_merge - u[i0]  # where it would be on our route at its own distance to the merge
             gap = s_virtual - s_e - 0.5 * (ego.length + l_a)
             if gap > 0:
                 return Constraint("merge", aid, gap, speed)  # it gets in first: follow it already
@@ -263,9 +285,6 @@ class RuleBasedExpert:
             # about level with us: let it in, waiting short of the merge point if need be
             return Constraint("yield", aid, s_merge - s_e - 0.5 * ego.length - 1.0, 0.0)
         # crossing: compare the time windows in which each of us occupies the shared stretch
-        i1 = i0
-        while i1 + 1 < len(path) and inz[i1 + 1]:
-            i1 += 1
         s_in, s_out = float(sig[i0:i1 + 1].min()), float(sig[i0:i1 + 1].max())
         d_in = s_in - s_e - 0.5 * ego.length
         d_out = s_out - s_e + 0.5 * ego.length

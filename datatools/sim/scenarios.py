@@ -55,6 +55,9 @@ class ScenarioConfig:
     # other vehicles that crashed among themselves are taken off the road after this long (None: never),
     # since highway-env leaves them standing in the junction for the rest of the episode
     clear_crashed_s: float | None = 3.0
+    # likewise other vehicles standing still inside a junction this long (IDM gridlock: two cars each
+    # taking the other for its leader) are taken off the road (None: never)
+    clear_stalled_s: float | None = 10.0
     env: dict = field(default_factory=dict)  # extra highway-env config entries
 
     def __post_init__(self):
