@@ -24,11 +24,12 @@ class DriveDataset(TorchDataset):
     trimmed    True (FACTS.md defaults) or {"drop_before_collision": n, "stuck_tail": k}: sample only rows
                kept by outcome trimming; history windows may still reach trimmed frames
     keep_float16  return f16-coded fields (teacher features) as their stored float16, not float32
+    episodes   sample only rows of these episode ids (e.g. a train / validation split by episode)
     """
 
     def __init__(self, root, fields: list[str] | None = None, history: dict[str, list[int]] | None = None,
                  trimmed: bool | dict = False, exclude_privileged: bool = False, keep_float16: bool = False,
-                 cache_dir=None):
+                 cache_dir=None, episodes=None):
         self.ds: Dataset = root if isinstance(root, Dataset) else open_dataset(root, cache_dir)
         schema = self.ds.schema
         if fields is None:
@@ -48,6 +49,9 @@ class DriveDataset(TorchDataset):
             self.anchors = self.ds.trimmed_rows(**opts)
         else:
             self.anchors = np.arange(len(self.ds))
+        if episodes is not None:
+            ids = self.ds.index["episode_id"].to_numpy(zero_copy_only=False)
+            self.anchors = self.anchors[np.isin(ids[self.anchors], np.asarray(list(episodes), dtype=object))]
         # episode bounds of every global row, for clamping history windows
         self._first = np.arange(len(self.ds)) - self.ds.frame
         self._last = np.arange(len(self.ds)) + self.ds.frames_to_end
