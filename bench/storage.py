@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader, Dataset as TorchDataset, RandomSampler
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from datatools.read import ChunkBatchSampler, DriveDataset  # noqa: E402
+from datatools.read import DriveDataset  # noqa: E402
 from datatools.store import DatasetWriter, EpisodeMeta, EpisodeOutcome, format_available, open_dataset  # noqa: E402
 from datatools.store.zarr_shard import CHUNK_BYTES, IMAGE_CODECS  # noqa: E402
 from schemas import FrameSchema  # noqa: E402
@@ -71,7 +71,8 @@ class FolderDataset(TorchDataset):
         out = {}
         for spec in self.schema:
             if spec.codec in IMAGE_CODECS:
-                out[spec.name] = torch.from_numpy(cv2.cvtColor(cv2.imread(str(d / f"{spec.name}.png")), cv2.COLOR_BGR2RGB))
+                bgr = cv2.imread(str(d / f"{spec.name}.png"))
+                out[spec.name] = torch.from_numpy(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
             elif (d / f"{spec.name}.npy").exists():
                 out[spec.name] = torch.from_numpy(np.load(d / f"{spec.name}.npy"))
             elif spec.dtype == "str":
@@ -199,6 +200,7 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--read-batches", type=int, default=12, help="batches timed per read measurement")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved repetitions of the read measurements")
     ap.add_argument("--out", default=None, help="work folder (default: a temp folder, removed afterwards)")
     a = ap.parse_args(argv)
 
@@ -254,21 +256,27 @@ def main(argv=None):
         "folder": lambda: DataLoader(fd, batch_size=a.batch, sampler=RandomSampler(fd), **kw),
         "naive": lambda: DataLoader(nz, batch_size=a.batch, sampler=RandomSampler(nz), **kw),
         "uniform": lambda: DataLoader(dd, batch_size=a.batch, sampler=RandomSampler(dd), **kw),
-        "chunk": lambda: DataLoader(dd, batch_sampler=ChunkBatchSampler(dd, a.batch, seed=0), **kw),
-        "chunk16": lambda: DataLoader(dd16, batch_sampler=ChunkBatchSampler(dd16, a.batch, seed=0), **kw),
+        "chunk": lambda: dd.loader(a.batch, num_workers=a.workers, seed=0),
+        "chunk16": lambda: dd16.loader(a.batch, num_workers=a.workers, seed=0),
     }
     roots = {"folder": work / "folder", "naive": work / "zarr", "uniform": work / "zarr", "chunk": work / "zarr",
              "chunk16": work / "zarr"}
     labels = {"folder": "per-frame folder (PNG + .npy + JSON), RandomSampler",
               "naive": "naive zarr, array[row] per field, RandomSampler",
-              "uniform": "DriveDataset, RandomSampler",
-              "chunk": "DriveDataset + ChunkBatchSampler",
-              "chunk16": "DriveDataset + ChunkBatchSampler, float16 features"}
+              "uniform": "DriveDataset, RandomSampler, default collate",
+              "chunk": "DriveDataset.loader (ChunkBatchSampler, drive_collate)",
+              "chunk16": "DriveDataset.loader, float16 features"}
     for cache in ("hot", "cold"):
-        rate = {k: loader_rate(f, batches if k != "naive" else max(2, batches // 4),
-                               cold_root=roots[k] if cache == "cold" else None) for k, f in readers.items()}
+        # rounds interleave the readers so that load from other processes hits them alike; median per reader
+        runs: dict[str, list[float]] = {k: [] for k in readers}
+        for _ in range(a.rounds):
+            for k, f in readers.items():
+                runs[k].append(loader_rate(f, batches if k != "naive" else max(2, batches // 4),
+                                           cold_root=roots[k] if cache == "cold" else None))
+        rate = {k: float(np.median(v)) for k, v in runs.items()}
         print(f"\n2{'ab'[cache == 'cold']}. random reads of full training samples, {cache} page cache "
-              f"({len(schema.names)} fields, batch {a.batch}, {a.workers} DataLoader workers)")
+              f"({len(schema.names)} fields, batch {a.batch}, {a.workers} DataLoader workers, "
+              f"median of {a.rounds} interleaved rounds)")
         print(f"{'reader':56s} {'samples/s':>10s} {'vs folder':>10s} {'vs naive':>9s}")
         for k, v in rate.items():
             print(f"{labels[k]:56s} {v:10.1f} {v / rate['folder']:9.1f}x {v / rate['naive']:8.1f}x")

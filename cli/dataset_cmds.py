@@ -51,7 +51,8 @@ def register(app: typer.Typer) -> None:
     @app.command()
     @handle_errors
     def validate(root: str = typer.Argument(..., help="dataset root"),
-                 values: bool = typer.Option(True, "--values/--no-values", help="scan float fields for NaN/inf")) -> None:
+                 values: bool = typer.Option(True, "--values/--no-values",
+                                             help="scan float fields for NaN/inf")) -> None:
         """Check schema, versions, every chunk's checksum, counts and the index; exit 1 listing each problem."""
         from datatools.store import validate_dataset
         rep = validate_dataset(root, check_values=values)
@@ -86,7 +87,8 @@ def register(app: typer.Typer) -> None:
     @app.command()
     @handle_errors
     def index(root: str = typer.Argument(..., help="dataset root"),
-              rebuild: bool = typer.Option(False, "--rebuild", help="rebuild index.parquet and episodes.parquet")) -> None:
+              rebuild: bool = typer.Option(False, "--rebuild",
+                                           help="rebuild index.parquet and episodes.parquet")) -> None:
         """Show, or rebuild from the shards, the episode and frame tables."""
         from datatools.store import finalize_dataset, open_dataset
         if rebuild:

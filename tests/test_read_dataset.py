@@ -113,3 +113,22 @@ def test_dataloader_with_workers(root):
             assert batch["rule_override"][k].item() == bool(want["rule_override"])
         seen += len(batch["step"])
     assert seen == len(dd)
+
+
+def test_loader_with_drive_collate_gives_the_same_batches(root):
+    root, eps = root
+    frames = by_key(eps)
+    dd = DriveDataset(root, fields=["episode_id", "step", "bev.masks", "teacher.cnn3"], history={"step": [-1, 0]})
+    seen = set()
+    for batch in dd.loader(8, num_workers=2, seed=4):
+        assert isinstance(batch["bev.masks"], torch.Tensor) and batch["step"].shape[1:] == (2,)
+        assert batch["step_is_pad"].dtype == torch.bool
+        for k, ep_id in enumerate(batch["episode_id"]):
+            step = int(batch["step"][k][1])
+            assert torch.equal(batch["bev.masks"][k], torch.from_numpy(frames[(ep_id, step)]["bev.masks"]))
+            assert int(batch["step"][k][0]) == max(step - 1, 0)
+            seen.add((ep_id, step))
+    assert len(seen) == len(dd)
+    # a batch asked out of storage order comes back in the order asked, either way it is collated
+    b = dd.read_batch([30, 2, 17])
+    assert [int(s[1]) for s in b["step"]] == [30 - 18, 2, 17]

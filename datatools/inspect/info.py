@@ -58,7 +58,8 @@ def dataset_info(root) -> DatasetInfo:
         r = ds.reader(name)
         sizes = r.field_nbytes() if hasattr(r, "field_nbytes") else None
         path = ds.loc.shard_path(name)
-        stored += sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else path.stat().st_size
+        files = path.rglob("*") if path.is_dir() else [path]
+        stored += sum(p.stat().st_size for p in files if p.is_file())
         if sizes is None:
             known = False
             continue

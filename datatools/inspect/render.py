@@ -96,7 +96,8 @@ def render_frame_grid(frame: dict, schema: FrameSchema, features: tuple[str, ...
     if "bev.masks" in frame:
         masks = np.asarray(frame["bev.masks"], np.uint8)
         if masks.shape != schema.layout.shape:
-            raise SchemaError(f"bev.masks has shape {masks.shape}, layout {schema.layout.name} is {schema.layout.shape}")
+            raise SchemaError(f"bev.masks has shape {masks.shape}, "
+                              f"layout {schema.layout.name} is {schema.layout.shape}")
         tiles.append(_label(cv2.resize(bev_colour(masks, schema), (TILE, TILE), interpolation=cv2.INTER_NEAREST), "BEV"))
         for ch, c in zip(masks, schema.layout.channels):
             tiles.append(_label(_grey_tile(ch), c.name + ("" if c.produced else " (n/a)")))

@@ -6,9 +6,11 @@ its last) repeat the edge frame and are marked as padding. Windows never cross a
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
-from torch.utils.data import Dataset as TorchDataset
+from torch.utils.data import Dataset as TorchDataset, default_collate
 
 from datatools.store.reader import Dataset, open_dataset
 from schemas import SchemaError
@@ -108,9 +110,8 @@ class DriveDataset(TorchDataset):
                 out[k] = v[int(w[i])]  # a view: the collate function makes the only copy
         return out
 
-    def read_batch(self, indices) -> dict:
-        """A collated batch: tensors with a leading batch axis (lists for strings), in the order asked."""
-        vals, where, n = self._read(indices)
+    @staticmethod
+    def _collated(vals: dict, where: dict) -> dict:
         out = {}
         for k, v in vals.items():
             w = where[k]
@@ -118,14 +119,61 @@ class DriveDataset(TorchDataset):
                 out[k] = v
             elif isinstance(v, list):
                 out[k] = [[v[j] for j in row] if np.ndim(row) else v[row] for row in w]
+            elif w.ndim == 1 and len(w) == len(v) and (len(w) == 0 or (w[0] == 0 and bool(np.all(np.diff(w) == 1)))):
+                out[k] = v  # rows asked in storage order: the read is the batch, no gather
             else:
                 out[k] = v[torch.from_numpy(np.asarray(w))]
         return out
 
-    def __getitems__(self, indices) -> list[dict]:
-        # the DataLoader fast path: one batched read, then per-sample views for the collate function
+    def read_batch(self, indices) -> dict:
+        """A collated batch: tensors with a leading batch axis (lists for strings), in the order asked."""
+        vals, where, _ = self._read(indices)
+        return self._collated(vals, where)
+
+    def __getitems__(self, indices) -> "Samples":
+        # the DataLoader path: one batched read; `drive_collate` takes the batch as read, the default
+        # collate function gets per-sample views (and makes the only copy)
         vals, where, n = self._read(indices)
-        return [self._sample(vals, where, i) for i in range(n)]
+        return Samples(vals, where, n)
+
+    def loader(self, batch_size: int, num_workers: int = 0, shuffle: bool = True, seed: int = 0, **kw):
+        """A DataLoader over this dataset with a ChunkBatchSampler and drive_collate."""
+        from torch.utils.data import DataLoader
+
+        from .samplers import ChunkBatchSampler
+        sampler = ChunkBatchSampler(self, batch_size, shuffle=shuffle, seed=seed,
+                                    **{k: kw.pop(k) for k in ("drop_last", "blocks_per_batch", "num_replicas", "rank")
+                                       if k in kw})
+        kw.setdefault("persistent_workers", num_workers > 0)
+        return DataLoader(self, batch_sampler=sampler, num_workers=num_workers, collate_fn=drive_collate, **kw)
 
     def __getitem__(self, i: int) -> dict:
         return self.__getitems__([i])[0]
+
+
+class Samples(Sequence):
+    """The samples of one batched read: per-sample dicts (views, built on first use) for any collate
+    function, or the whole batch at once through `drive_collate`."""
+
+    def __init__(self, vals: dict, where: dict, n: int):
+        self._vals, self._where, self._n = vals, where, n
+        self._items: list[dict] | None = None
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i):
+        if self._items is None:
+            self._items = [DriveDataset._sample(self._vals, self._where, k) for k in range(self._n)]
+        return self._items[i]
+
+    def collated(self) -> dict:
+        return DriveDataset._collated(self._vals, self._where)
+
+
+def drive_collate(batch):
+    """collate_fn for DataLoaders over a DriveDataset: a batched read is already a batch (one copy fewer
+    than stacking per-sample views); anything else goes to torch's default_collate."""
+    if isinstance(batch, Samples):
+        return batch.collated()
+    return default_collate(batch)

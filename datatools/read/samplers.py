@@ -4,6 +4,7 @@ A shard's big fields are chunked every `block_rows` frames, and a chunk is decod
 batches touch one chunk per sample, so each decoded chunk serves a single sample. `ChunkBatchSampler`
 shuffles blocks (the rows of one chunk of one shard), then samples within a block, so every decoded chunk
 serves all its rows once per epoch, while block order (and so episode and shard order) stays random.
+Each batch lists its indices in storage order, so a batched read needs no reordering.
 """
 from __future__ import annotations
 
@@ -66,11 +67,11 @@ class ChunkBatchSampler(Sampler[list[int]]):
                 blk[1] += len(seg)
                 current.extend(seg.tolist())
                 while len(current) >= self.batch_size:
-                    batches.append(current[:self.batch_size])
+                    batches.append(sorted(current[:self.batch_size]))
                     current = current[self.batch_size:]
             open_blocks = [b for b in open_blocks if b[1] < len(b[0])]
         if current and not self.drop_last:
-            batches.append(current)
+            batches.append(sorted(current))
         return batches[self.rank::self.num_replicas]
 
     def __iter__(self):

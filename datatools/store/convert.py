@@ -46,7 +46,8 @@ def _converted_id(name: str, to: str) -> str:
 
 def convert_dataset(src, dst, to: str, check: bool = False) -> ConvertReport:
     if to not in FORMATS or not format_available(to):
-        raise SchemaError(f"cannot convert to {to!r}; available: {', '.join(f for f in FORMATS if format_available(f))}")
+        have = ", ".join(f for f in FORMATS if format_available(f))
+        raise SchemaError(f"cannot convert to {to!r}; available: {have}")
     s_loc, d_loc = DatasetLocation(src), DatasetLocation(dst)
     m = s_loc.read_manifest()
     schema = m.frame_schema

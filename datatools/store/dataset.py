@@ -173,7 +173,8 @@ class DatasetWriter:
     """
 
     def __init__(self, root, schema: FrameSchema, format: str = "zarr", worker: int = 0, *,
-                 max_shard_frames: int = DEFAULT_MAX_SHARD_FRAMES, max_shard_bytes: int | None = DEFAULT_MAX_SHARD_BYTES,
+                 max_shard_frames: int = DEFAULT_MAX_SHARD_FRAMES,
+                 max_shard_bytes: int | None = DEFAULT_MAX_SHARD_BYTES,
                  teacher_sha256: str | None = None, teacher: dict | None = None, sim: dict | None = None,
                  collector: dict | None = None, fps: float = 2.0, description: str = "", threaded: bool = False,
                  max_queued_frames: int = 32, shard_options: dict | None = None, finalize_on_close: bool = True,

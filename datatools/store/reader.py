@@ -19,7 +19,7 @@ from schemas import FrameSchema, SchemaError
 from .formats import open_shard
 from .index import build_tables, read_tables, trim_mask
 from .location import DatasetLocation
-from .zarr_shard import BLOCK_ROWS, IMAGE_CODECS, _gather, alloc_output
+from .zarr_shard import BLOCK_ROWS, IMAGE_CODECS, _check_field_list, alloc_output, run_tasks
 
 
 @functools.cache
@@ -47,6 +47,7 @@ class Dataset:
         self.root = self.loc.url
         self.manifest = self.loc.read_manifest()
         self.schema: FrameSchema = self.manifest.frame_schema
+        _check_field_list(self.manifest.schema, self.schema, f"{self.root}/dataset.json")
         episodes, index = read_tables(self.loc)
         shards = self.loc.committed_shards()
         if _stale(episodes, index, shards):
@@ -62,7 +63,8 @@ class Dataset:
         self.index: pa.Table = index
         shard_col = index["shard"].combine_chunks().dictionary_encode() if index.num_rows else None
         self.shard_names: list[str] = shard_col.dictionary.to_pylist() if shard_col is not None else []
-        self.shard_of = shard_col.indices.to_numpy().astype(np.int32) if shard_col is not None else np.zeros(0, np.int32)
+        self.shard_of = (shard_col.indices.to_numpy().astype(np.int32) if shard_col is not None
+                         else np.zeros(0, np.int32))
         self.row = index["row"].to_numpy()
         self.frame = index["frame"].to_numpy()
         self.frames_to_end = index["frames_to_end"].to_numpy()
@@ -116,12 +118,12 @@ class Dataset:
         rows = self._check_rows(rows)
         shards = self.shard_of[rows]
         groups = [(int(s), np.flatnonzero(shards == s)) for s in np.unique(shards)]
-        coros = []
+        tasks = []
         for s, pos in groups:
             r = self.reader(s)
-            if hasattr(r, "fetch_coros"):
-                coros += r.fetch_coros(names, self.row[rows[pos]])
-        _gather(coros)  # every shard's missing chunks in one concurrent trip
+            if hasattr(r, "chunk_tasks"):
+                tasks += r.chunk_tasks(names, self.row[rows[pos]])
+        run_tasks(tasks)  # every shard's missing chunks, decoded concurrently
         out = {spec.name: alloc_output(spec, len(rows), keep_float16=keep_float16) for spec in specs}
         for s, pos in groups:
             r, shard_rows = self.reader(s), self.row[rows[pos]]

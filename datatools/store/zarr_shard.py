@@ -19,11 +19,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import math
 import os
 import shutil
 import warnings
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -32,7 +34,8 @@ import zarr
 from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, VLenBytesCodec, VLenUTF8Codec, ZstdCodec
 from zarr.core.sync import sync
 
-from schemas import SHARD_VERSION, CorruptShardError, FieldSpec, FrameSchema, FrameValueError, SchemaError, UnknownVersionError
+from schemas import (SHARD_VERSION, CorruptShardError, FieldSpec, FrameSchema, FrameValueError, SchemaError,
+                     UnknownVersionError)
 
 from .base import EncodedImage, EpisodeMeta, EpisodeOutcome, EpisodeRecord, ShardInfo
 from .formats import tmp_name
@@ -97,6 +100,10 @@ def stored_shape(spec: FieldSpec) -> tuple[int, ...]:
     return () if spec.codec in IMAGE_CODECS else spec.shape
 
 
+def fill_value(spec: FieldSpec):
+    return b"" if spec.codec in IMAGE_CODECS else ("" if spec.dtype == "str" else 0)
+
+
 def frame_nbytes(spec: FieldSpec) -> int:
     """Decoded bytes of one frame of a field (what a chunk's size is measured in)."""
     n = math.prod(spec.shape)
@@ -136,13 +143,17 @@ def encode_image(image: np.ndarray, codec: str, jpeg_quality: int = 90, png_comp
     return buf.tobytes()
 
 
-def decode_image(data: bytes, shape: tuple[int, ...]) -> np.ndarray:
+def decode_image(data: bytes, shape: tuple[int, ...], out: np.ndarray | None = None) -> np.ndarray:
+    """RGB pixels of encoded image bytes (into `out` when given, saving a copy)."""
     if not data:  # an optional image never written
-        return np.zeros(shape, np.uint8)
+        if out is None:
+            return np.zeros(shape, np.uint8)
+        out[...] = 0
+        return out
     bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None or bgr.shape != tuple(shape):
         raise CorruptShardError(f"stored image does not decode to {tuple(shape)}")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out)
 
 
 def _copy_into(dst: np.ndarray, pos, vals: np.ndarray) -> None:
@@ -151,10 +162,13 @@ def _copy_into(dst: np.ndarray, pos, vals: np.ndarray) -> None:
         dst[pos] = vals
         return
     import torch  # only readers that cast pay for the import
+    with warnings.catch_warnings():  # decoded chunks are read-only buffers; torch only reads them here
+        warnings.simplefilter("ignore", UserWarning)
+        src = torch.from_numpy(np.ascontiguousarray(vals))
     if isinstance(pos, slice):
-        torch.from_numpy(dst[pos]).copy_(torch.from_numpy(np.ascontiguousarray(vals)))
+        torch.from_numpy(dst[pos]).copy_(src)
     else:
-        dst[pos] = torch.from_numpy(np.ascontiguousarray(vals)).to(torch.from_numpy(dst[:0]).dtype).numpy()
+        dst[pos] = src.to(torch.from_numpy(dst[:0]).dtype).numpy()
 
 
 def _consecutive(a: np.ndarray) -> bool:
@@ -246,7 +260,7 @@ class ZarrShardWriter:
                 arrays = _gather(self._group._async_group.create_array(
                     spec.name, shape=(0,) + stored_shape(spec),
                     chunks=(chunk_rows(spec, chunk_bytes, block_rows),) + stored_shape(spec),
-                    dtype=stored_dtype(spec), fill_value=b"" if spec.codec in IMAGE_CODECS else ("" if spec.dtype == "str" else 0),
+                    dtype=stored_dtype(spec), fill_value=fill_value(spec),
                     attributes={ATTR_KEY: self._field_attrs(spec)}, config={"write_empty_chunks": True},
                     **field_codecs(spec)) for spec in specs)
             self._cols = {spec.name: _Column(spec, zarr.Array(a)) for spec, a in zip(specs, arrays)}
@@ -380,6 +394,82 @@ class ZarrShardWriter:
 
 
 # ------------------------------------------------------------------------------------------ reader
+class _ChunkDecoder:
+    """One field's chunks, decoded without zarr's event loop: read the chunk file, then run the array's
+    codec chain backwards with each zarr codec's synchronous decode. Falls back to zarr's own (async)
+    read if this zarr version does not offer that."""
+
+    def __init__(self, array: zarr.Array):
+        self.array = array
+        aa = array._async_array
+        self.md = aa.metadata
+        self.ndim = len(array.shape)
+        self.chunk_shape = array.chunks
+        try:
+            from zarr.abc.codec import ArrayBytesCodec, BytesBytesCodec
+            from zarr.core.buffer import default_buffer_prototype
+            self.prototype = default_buffer_prototype()
+            self.spec = self.md.get_chunk_spec((0,) * self.ndim, aa.config, self.prototype)
+            codecs = list(self.md.codecs)
+            self.array_bytes = next(c for c in codecs if isinstance(c, ArrayBytesCodec))
+            self.bytes_bytes = [c for c in codecs if isinstance(c, BytesBytesCodec)][::-1]
+            self.sync = all(hasattr(c, "_decode_sync") for c in [self.array_bytes, *self.bytes_bytes]) and \
+                len(codecs) == 1 + len(self.bytes_bytes) and isinstance(aa.store_path.store, zarr.storage.LocalStore)
+            self.dir = Path(aa.store_path.store.root) / aa.store_path.path if self.sync else None
+        except Exception:  # an API this code does not know: use zarr's public path
+            self.sync = False
+
+    def decode(self, c: int) -> np.ndarray:
+        if not self.sync:
+            r = self.chunk_shape[0]
+            return self.array[c * r:(c + 1) * r]
+        key = self.md.encode_chunk_key((c,) + (0,) * (self.ndim - 1))
+        try:
+            raw = (self.dir / key).read_bytes()
+        except FileNotFoundError:  # never written: the fill value, as zarr would return
+            out = np.empty(self.chunk_shape, dtype=object if self.spec.dtype.to_native_dtype() == object
+                           else self.spec.dtype.to_native_dtype())
+            out.fill(self.spec.fill_value)
+            return out
+        buf = self.prototype.buffer.from_bytes(raw)
+        for codec in self.bytes_bytes:
+            buf = codec._decode_sync(buf, self.spec)
+        return self.array_bytes._decode_sync(buf, self.spec).as_numpy_array()
+
+
+_POOL: tuple[int, ThreadPoolExecutor] | None = None
+
+
+def run_tasks(tasks: list, return_exceptions: bool = False) -> list:
+    """Run chunk loads on a small thread pool (the codecs release the GIL); every task finishes before
+    this returns, and the first error is raised after (unless return_exceptions)."""
+    global _POOL
+    if not tasks:
+        return []
+    if len(tasks) == 1:
+        try:
+            return [tasks[0]()]
+        except Exception as e:
+            if return_exceptions:
+                return [e]
+            raise
+    if _POOL is None or _POOL[0] != os.getpid():  # a forked DataLoader worker makes its own
+        _POOL = (os.getpid(), ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1),
+                                                 thread_name_prefix="drivekit-chunks"))
+    futures = [_POOL[1].submit(t) for t in tasks]
+    results = []
+    for f in futures:
+        try:
+            results.append(f.result())
+        except Exception as e:
+            results.append(e)
+    if not return_exceptions:
+        for r in results:
+            if isinstance(r, Exception):
+                raise r
+    return results
+
+
 class ZarrShardReader:
     """Reads a committed shard (or, for salvage, the complete episodes of a temp one).
 
@@ -410,6 +500,7 @@ class ZarrShardReader:
         if not self.complete and not allow_incomplete:
             raise CorruptShardError(f"{p}: shard was never committed (writer interrupted); run `drivekit repair`")
         stored = FrameSchema.from_dict(meta["schema"])
+        _check_field_list(meta["schema"], stored, str(p))
         if schema is not None and [f.to_dict() for f in schema] != [f.to_dict() for f in stored]:
             raise SchemaError(f"{p}: shard fields differ from the dataset schema")
         self.schema = stored
@@ -419,6 +510,7 @@ class ZarrShardReader:
         self._arrays: dict[str, zarr.Array] = {}
         self._cache: dict[str, OrderedDict] = {}
         self._cache_bytes = cache_bytes_per_field
+        self._decoders: dict[str, _ChunkDecoder] = {}
 
     @property
     def num_frames(self) -> int:
@@ -470,9 +562,12 @@ class ZarrShardReader:
             out += [(name, int(c)) for c in np.unique(rows // self.chunk_rows(name)) if int(c) not in cache]
         return out
 
-    async def _fetch(self, name: str, c: int) -> None:
+    def _load(self, name: str, c: int) -> None:
+        """Decode chunk c of a field into the cache: the chunk file read and the array's own zarr codecs
+        run synchronously (zarr's async path costs about as much again as the decoding itself)."""
         try:
-            data = await self.array(name)._async_array.getitem(self._chunk_slice(name, c))
+            decoder = self._decoders.get(name) or self._decoders.setdefault(name, _ChunkDecoder(self.array(name)))
+            data = decoder.decode(c)[: self._chunk_slice(name, c).stop - c * self.chunk_rows(name)]
         except CorruptShardError:
             raise
         except Exception as e:  # crc32c mismatch, truncated chunk, codec error
@@ -480,9 +575,9 @@ class ZarrShardReader:
                                     f"({type(e).__name__}: {e})") from None
         self._cache.setdefault(name, OrderedDict())[c] = data
 
-    def fetch_coros(self, names, rows) -> list:
-        """Coroutines that load the chunks `rows` need into the cache (gather them across shards)."""
-        return [self._fetch(n, c) for n, c in self.missing_chunks(names, rows)]
+    def chunk_tasks(self, names, rows) -> list:
+        """Callables that load the chunks `rows` need into the cache (run them together across shards)."""
+        return [functools.partial(self._load, n, c) for n, c in self.missing_chunks(names, rows)]
 
     def _evict(self, name: str) -> None:
         cache = self._cache.get(name)
@@ -504,7 +599,7 @@ class ZarrShardReader:
         """
         names = list(names)
         rows = self._rows(rows)
-        _gather(self.fetch_coros(names, rows))
+        run_tasks(self.chunk_tasks(names, rows))
         if out is None:
             out = {n: alloc_output(self.schema[n], len(rows), encoded) for n in names}
             out_pos = np.arange(len(rows))
@@ -533,7 +628,7 @@ class ZarrShardReader:
                     dst[p] = EncodedImage(bytes(v), spec.codec)
                     continue
                 try:
-                    dst[p] = decode_image(bytes(v), spec.shape)
+                    decode_image(bytes(v), spec.shape, out=dst[p])
                 except CorruptShardError as e:
                     raise CorruptShardError(f"{self.path}: field {spec.name!r}: {e}") from None
         elif spec.dtype == "str":
@@ -589,7 +684,8 @@ class ZarrShardReader:
         expect = 0
         for rec in self.episodes:
             if rec.start_row != expect:
-                problems.append(f"{name}: episode {rec.meta.episode_id} starts at row {rec.start_row}, expected {expect}")
+                problems.append(f"{name}: episode {rec.meta.episode_id} starts at row {rec.start_row}, "
+                                f"expected {expect}")
             expect = rec.start_row + rec.num_frames
         if expect != n:
             problems.append(f"{name}: episodes cover {expect} rows but the shard records {n} frames")
@@ -609,8 +705,8 @@ class ZarrShardReader:
                                 f"of {nchunks} chunks")
             per_trip = max(1, (64 << 20) // max(1, arr.chunks[0] * frame_nbytes(spec)))
             for first in range(0, nchunks, per_trip):
-                got = _gather((self._fetch(spec.name, c) for c in range(first, min(first + per_trip, nchunks))),
-                              return_exceptions=True)
+                got = run_tasks([functools.partial(self._load, spec.name, c)
+                                 for c in range(first, min(first + per_trip, nchunks))], return_exceptions=True)
                 problems += [f"{name}: {str(e).split(': ', 1)[-1]}" for e in got if isinstance(e, Exception)]
                 self._cache.pop(spec.name, None)
         if not any("episode_id" in p for p in problems) and "episode_id" in self.schema:
@@ -627,12 +723,25 @@ class ZarrShardReader:
     def close(self) -> None:
         self._cache.clear()
         self._arrays.clear()
+        self._decoders.clear()
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _check_field_list(stored_dict: dict, schema: FrameSchema, source: str) -> None:
+    """The frame schema is rebuilt from its config; data written when that config built other fields
+    (same schema version, older code) cannot be read field by field, so say so instead of failing later."""
+    written = [f["name"] for f in stored_dict.get("fields", [])]
+    if written and written != schema.names:
+        missing = sorted(set(schema.names) - set(written))
+        extra = sorted(set(written) - set(schema.names))
+        raise SchemaError(f"{source}: written with another field list than this drivekit builds for frame schema "
+                          f"v{stored_dict.get('version')} (not written: {', '.join(missing) or '-'}; "
+                          f"unknown: {', '.join(extra) or '-'}); re-collect or convert with the drivekit that wrote it")
 
 
 def open_zarr_shard(path, schema: FrameSchema | None = None) -> ZarrShardReader:
