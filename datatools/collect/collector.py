@@ -59,6 +59,24 @@ def rule_changed_action(policy_native: np.ndarray, final_native: np.ndarray) -> 
     return not np.allclose(np.asarray(policy_native, np.float32), np.asarray(final_native, np.float32), atol=1e-6)
 
 
+class BevOnlySensors:
+    """Sensors of a `sensors=False` run: the cheap ego sensors (IMU, GNSS, speedometer) and an empty LiDAR
+    sweep, so a stored frame still holds every field the schema requires while camera rendering and LiDAR
+    ray casting are skipped (fast privileged-only data for teacher training)."""
+
+    def __init__(self, schema_config: FrameSchemaConfig, seed: int):
+        from datatools.sensors import EgoSensors
+
+        self.ego = EgoSensors(seed=np.random.SeedSequence(seed).spawn(3)[2])  # SensorSuite's ego stream
+        self.max_points = schema_config.lidar_max_points
+
+    def read(self, scene, prev_action) -> dict[str, np.ndarray]:
+        out = self.ego.read(scene)
+        out["lidar.points"] = np.zeros((self.max_points, 5), np.float32)
+        out["lidar.num_points"] = np.int32(0)
+        return out
+
+
 class EpisodeRunner:
     """Drives one episode at a time in one simulator process; owns the BEV rasteriser and sensors."""
 
@@ -87,7 +105,7 @@ class EpisodeRunner:
         try:
             scene = sim.reset(plan.seed)
             history = BevHistory(self.schema.layout)
-            sensors = SensorSuite(cfg.schema, seed=plan.seed) if cfg.sensors else None
+            sensors = SensorSuite(cfg.schema, seed=plan.seed) if cfg.sensors else BevOnlySensors(cfg.schema, plan.seed)
             rng = np.random.default_rng([plan.seed, plan.repeat, 7])
             noisy = cfg.noise_std > 0 and rng.random() < cfg.noise_episode_fraction
             self.policy.reset(plan.seed)
