@@ -140,6 +140,31 @@ def field_bytes_folder(root: Path, schema: FrameSchema) -> dict[str, int]:
     return out
 
 
+def codec_table(episodes: list[list[dict]]) -> None:
+    """The codec alternatives for the big fields, measured on these frames (what zarr_shard.py chose from)."""
+    from numcodecs import Blosc, Zstd
+    frames = episodes[0][:16]
+    fields = {"bev.masks": np.stack([f["bev.masks"] for f in frames[:4]]),
+              "teacher.cnn0 (f16)": np.stack([f["teacher.cnn0"] for f in frames]).astype(np.float16),
+              "lidar.points": np.stack([f["lidar.points"] for f in frames])}
+    codecs = {"zstd": Zstd(3), "blosc zstd bitshuffle": Blosc("zstd", 3, Blosc.BITSHUFFLE),
+              "blosc zstd shuffle": Blosc("zstd", 3, Blosc.SHUFFLE),
+              "blosc lz4 shuffle": Blosc("lz4", 5, Blosc.SHUFFLE)}
+    chosen = {"bev.masks": "zstd", "teacher.cnn0 (f16)": "blosc zstd shuffle", "lidar.points": "blosc zstd shuffle"}
+    print("\n1b. codec alternatives (decode time per frame, median of 5; * = used)")
+    print(f"{'field':20s} {'codec':24s} {'ratio':>8s} {'decode ms':>10s}")
+    for name, x in fields.items():
+        for cname, c in codecs.items():
+            enc = c.encode(x)
+            times = []
+            for _ in range(5):
+                t = time.perf_counter()
+                c.decode(enc)
+                times.append(time.perf_counter() - t)
+            mark = "*" if chosen[name] == cname else " "
+            print(f"{name:20s} {mark}{cname:23s} {x.nbytes / len(enc):7.1f}x {np.median(times) / len(x) * 1e3:10.3f}")
+
+
 def write_dataset(root: str, schema, episodes, fmt: str) -> float:
     t = time.perf_counter()
     with DatasetWriter(root, schema, format=fmt, max_shard_frames=4096) as w:
@@ -243,6 +268,7 @@ def main(argv=None):
     print(f"{'total (all files)':32s} {f_total / n:12,.0f} {z_total / n:12,.0f} {f_total / z_total:8.1f}x")
     if mb_total is not None:
         print(f"{'total mcap':32s} {f_total / n:12,.0f} {mb_total / n:12,.0f} {f_total / mb_total:8.1f}x")
+    codec_table(episodes)
 
     # --- 2. random reads
     torch.set_num_threads(1)

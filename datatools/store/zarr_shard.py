@@ -13,7 +13,8 @@ Chunks hold several frames: about `chunk_bytes` of decoded data, at most `block_
 fields (the random-read unit; see datatools.read.ChunkBatchSampler) and up to 1024 frames for small ones.
 The writer buffers frames and writes whole chunks (each zarr call costs about a millisecond); at every
 episode end it flushes what it holds and records the episode in the group attributes, so a killed writer
-leaves a temp shard whose complete episodes `salvage_zarr_shard` can recover.
+leaves a temp shard whose complete episodes `salvage_zarr_shard` can recover. The reader decodes whole
+chunks with the arrays' own zarr codecs, called synchronously, and keeps the last ones per field.
 """
 from __future__ import annotations
 
@@ -41,6 +42,14 @@ from .base import EncodedImage, EpisodeMeta, EpisodeOutcome, EpisodeRecord, Shar
 from .formats import tmp_name
 from .transfer import copy_episode
 
+FORMAT = "zarr"
+ATTR_KEY = "drivekit"
+IMAGE_CODECS = ("jpeg", "png")
+CHUNK_BYTES = 2 << 20
+BLOCK_ROWS = 16
+MAX_CHUNK_ROWS = 1024
+HEAVY_FRAME_BYTES = 4096  # fields with at least this much per frame chunk at most block_rows frames
+CACHE_BYTES_PER_FIELD = 4 << 20
 
 
 @contextlib.contextmanager
@@ -52,15 +61,6 @@ def _extensions_ok():
         warnings.filterwarnings("ignore", message=r".*does not have a Zarr V3 specification.*")
         warnings.filterwarnings("ignore", message=r".*Consolidated metadata is currently not part.*")
         yield
-
-FORMAT = "zarr"
-ATTR_KEY = "drivekit"
-IMAGE_CODECS = ("jpeg", "png")
-CHUNK_BYTES = 2 << 20
-BLOCK_ROWS = 16
-MAX_CHUNK_ROWS = 1024
-HEAVY_FRAME_BYTES = 4096  # fields with at least this much per frame chunk at most block_rows frames
-CACHE_BYTES_PER_FIELD = 4 << 20
 
 
 def _gather(coros, return_exceptions: bool = False):
