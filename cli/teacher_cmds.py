@@ -1,8 +1,113 @@
-"""CLI commands: teacher."""
+"""CLI commands: `teacher train`, `teacher dagger` (behaviour cloning + DAgger of the Roach teacher) and `featurize`."""
 from __future__ import annotations
+
+from typing import List, Optional
 
 import typer
 
+from cli.common import console, handle_errors
+
+teacher_app = typer.Typer(help="Train the privileged Roach teacher: behaviour cloning of the expert, DAgger.",
+                          no_args_is_help=True)
+
+
+def _config(path: Optional[str]):
+    from distill.teacher.config import TeacherTrainConfig
+
+    return TeacherTrainConfig.from_yaml(path)
+
+
+def _figures(summary: dict) -> str:
+    return (f"DS {100 * summary['driving_score']:.1f}  RC {100 * summary['route_completion']:.1f}  "
+            f"collisions {100 * summary['collision_rate']:.1f}%  rule share {100 * summary['rule_fired_frac']:.1f}%")
+
+
+@teacher_app.command("train")
+@handle_errors
+def train(
+    data: List[str] = typer.Option(..., "--data", help="dataset root with expert actions (repeat for several)"),
+    out: str = typer.Option(..., "--out", help="teacher checkpoint to write (PATH.pt)"),
+    config: Optional[str] = typer.Option(None, "--config", help="teacher recipe YAML (default configs/teacher/default.yaml)"),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help="epochs (default: the recipe's)"),
+    init: Optional[str] = typer.Option(None, "--init", help="start from this teacher checkpoint (warm start)"),
+    resume: bool = typer.Option(True, "--resume/--no-resume", help="continue from OUT.state when it exists"),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="stop after this many optimizer steps"),
+    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+) -> None:
+    """Behaviour cloning of the expert on privileged BEV + measurements (resumable)."""
+    from distill.teacher.train import train_teacher
+
+    r = train_teacher(data, out, _config(config), epochs=epochs, init_from=init, resume=resume, max_steps=max_steps,
+                      progress=not quiet, num_threads=threads)
+    state = "finished" if r.finished else f"stopped at step {r.steps} (run again to resume)"
+    console.print(f"teacher {state}: {r.checkpoint} (sha256 {r.sha256[:12]}), {r.steps} steps, "
+                  f"{r.train_frames} train / {r.val_frames} validation frames, {r.seconds:.0f} s", highlight=False)
+    if r.final:
+        console.print("validation: " + ", ".join(f"{k} {v:.4f}" for k, v in r.final.items() if k.startswith("val")),
+                      highlight=False)
+    console.print(f"metrics {r.metrics}\ncurves  {r.curves}", highlight=False)
+
+
+@teacher_app.command("dagger")
+@handle_errors
+def dagger(
+    out: str = typer.Option(..., "--out", help="run folder (data, checkpoints, curves, figures)"),
+    rounds: Optional[int] = typer.Option(None, "--rounds", help="DAgger rounds after the BC round (default: recipe)"),
+    episodes_per_round: Optional[int] = typer.Option(None, "--episodes-per-round", help="episodes per DAgger round"),
+    expert_episodes: Optional[int] = typer.Option(None, "--expert-episodes", help="expert episodes of round 0"),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help="epochs of every round's training"),
+    benchmark: str = typer.Option("default", "--benchmark", help="benchmark whose train split is driven"),
+    eval_episodes: int = typer.Option(18, "--eval-episodes",
+                                      help="eval-split episodes (spread over scenarios) per round's figures; 0: none"),
+    config: Optional[str] = typer.Option(None, "--config", help="teacher recipe YAML"),
+    workers: int = typer.Option(2, "--workers", help="simulator processes"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
+) -> None:
+    """From scratch: expert data (BEV-only), behaviour cloning, then DAgger rounds; prints per-round figures."""
+    from pathlib import Path
+
+    from rich.table import Table
+
+    from distill.teacher.dagger import run_dagger
+
+    log = (lambda s: None) if quiet else (lambda s: console.print(s, highlight=False))
+    results = run_dagger(out, _config(config), rounds=rounds, episodes_per_round=episodes_per_round,
+                         expert_episodes=expert_episodes, epochs=epochs, benchmark=benchmark, workers=workers,
+                         eval_episodes=eval_episodes or None, progress=not quiet, log=log)
+    t = Table(title=f"teacher DAgger: {out}")
+    for c in ("round", "expert p", "episodes", "frames", "val accel L1", "val steer L1", "teacher DS", "teacher RC",
+              "teacher coll.", "+rule DS", "+rule RC", "+rule coll.", "rule share"):
+        t.add_column(c, justify="right")
+    for r in results:
+        d, dr, v = r.driving.get("teacher", {}), r.driving.get("teacher+rule", {}), r.final_val
+        pct = lambda m, k: f"{100 * m[k]:.1f}" if k in m else "-"  # noqa: E731
+        t.add_row(str(r.round), f"{r.expert_prob:.2f}", str(r.episodes), str(r.frames),
+                  f"{v.get('val_accel_l1', float('nan')):.3f}", f"{v.get('val_steer_l1', float('nan')):.3f}",
+                  pct(d, "driving_score"), pct(d, "route_completion"), pct(d, "collision_rate"),
+                  pct(dr, "driving_score"), pct(dr, "route_completion"), pct(dr, "collision_rate"),
+                  pct(dr, "rule_fired_frac"))
+    console.print(t)
+    final = Path(out) / "teacher.pt"
+    console.print(f"checkpoint {final}\ncurves     {final}.curves.png (per round: {out}/round*/teacher.pt.curves.png)\n"
+                  f"figures    {out}/rounds.json, {out}/round*/eval-*/summary.md", highlight=False)
+
 
 def register(app: typer.Typer) -> None:
-    pass
+    app.add_typer(teacher_app, name="teacher")
+
+    @app.command()
+    @handle_errors
+    def featurize(
+        root: str = typer.Argument(..., help="dataset root whose teacher features to recompute"),
+        teacher: str = typer.Option(..., "--teacher", help="teacher checkpoint PATH.pt"),
+        out: Optional[str] = typer.Option(None, "--out", help="new dataset root (default: ROOT-teacher-<sha12>)"),
+        batch: int = typer.Option(64, "--batch", help="frames per teacher forward pass"),
+        threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads"),
+        quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+    ) -> None:
+        """Recompute the teacher taps + alpha/beta/value of a dataset with another teacher, into a new root."""
+        from distill.teacher.featurize import featurize as run
+
+        rep = run(root, teacher, out, batch=batch, progress=not quiet, num_threads=threads)
+        console.print(rep.summary(), highlight=False)

@@ -7,7 +7,7 @@ The BC loss is the negative log-likelihood of the expert's native action under t
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from schemas.paths import configs_dir
@@ -31,6 +31,18 @@ class TeacherTrainConfig:
     entropy_weight: float = 1e-3  # keeps the Beta from collapsing onto the expert's deterministic action
     scenarios: list = field(default_factory=lambda: ["highway", "merge", "intersection", "roundabout"])
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=3e-4, weight_decay=1e-5))
+    # --- BC loss and data (distill/teacher/train.py)
+    loss: str = "nll"  # "nll": -log Beta(expert action); "kl": KL(target Beta around the expert action || Beta)
+    target_concentration: float = 20.0  # alpha + beta of the KL target Beta (its mode is the expert action)
+    val_fraction: float = 0.1  # share of episodes held out for validation (split by episode id)
+    trim: bool = True  # train on outcome-trimmed rows only (FACTS.md: before collisions, stuck tails)
+    checkpoint_every: int = 200  # optimizer steps between resumable training-state saves (and every epoch end)
+    log_every: int = 10  # optimizer steps between train-loss records in metrics.jsonl
+    # --- collection of teacher data (distill/teacher/dagger.py)
+    expert_episodes: int = 40  # round 0: expert-driven episodes
+    dagger_epochs: int | None = None  # epochs of each warm-started DAgger retrain (None: epochs)
+    store_every: int = 2  # store every k-th policy step of teacher data (10 Hz policy: 5 Hz)
+    max_episode_steps: int | None = None  # cap on policy steps per collected episode (None: the scenario's)
 
     def __post_init__(self):
         if self.batch_size < 1 or self.epochs < 1:
@@ -41,10 +53,26 @@ class TeacherTrainConfig:
             raise ConfigError(f"teacher config {self.name!r}: expert_prob and expert_prob_decay must lie in [0, 1]")
         if not 0.0 < self.action_eps < 0.5:
             raise ConfigError(f"teacher config {self.name!r}: action_eps must lie in (0, 0.5)")
+        if self.loss not in ("nll", "kl"):
+            raise ConfigError(f"teacher config {self.name!r}: loss must be nll or kl, got {self.loss!r}")
+        if self.target_concentration <= 2.0:
+            raise ConfigError(f"teacher config {self.name!r}: target_concentration must be > 2 (a unimodal Beta)")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ConfigError(f"teacher config {self.name!r}: val_fraction must lie in [0, 1)")
+        if min(self.checkpoint_every, self.log_every, self.store_every, self.expert_episodes) < 1:
+            raise ConfigError(f"teacher config {self.name!r}: checkpoint_every, log_every, store_every and "
+                              "expert_episodes must be >= 1")
 
     def expert_prob_at(self, round_index: int) -> float:
         """Probability that the expert drives a step during round `round_index` (round 0: always)."""
         return 1.0 if round_index == 0 else self.expert_prob * self.expert_prob_decay ** (round_index - 1)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict, source: str = "teacher config") -> "TeacherTrainConfig":
+        return _build(TeacherTrainConfig, d, source)
 
     @staticmethod
     def from_yaml(path: str | Path | None = None) -> "TeacherTrainConfig":

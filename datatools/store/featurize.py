@@ -1,0 +1,158 @@
+"""featurize_dataset: recompute the teacher's features of an existing dataset into a new root.
+
+The teacher reads only what every frame stores, `bev.masks` (lossless) and `measurements`, so features of
+another teacher never force a re-collection. Shard by shard and episode by episode, every field is copied
+as stored (camera images as their encoded bytes, the rest value for value) except the teacher fields
+(taps, alpha, beta, value), which come from `features`. The new manifest records the new teacher's sha256.
+
+datatools never imports distill: the teacher comes in as a callable, e.g. ``TeacherPolicy(path).act_batch``:
+``features(bev (B, C, H, W) uint8, measurements (B, 6) float32) -> {"alpha": (B, 2), "beta": (B, 2),
+"value": (B,), "taps": {tap: (B, ...)}}``.
+"""
+from __future__ import annotations
+
+import shutil
+import tempfile
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from schemas import SHARDS_DIR, DatasetNotFoundError, FrameSchema, FrameValueError, SchemaError
+from schemas.taps import ALL_TAPS
+
+from .dataset import finalize_dataset
+from .formats import FORMATS, open_shard
+from .location import DatasetLocation, remove_path
+from .transfer import COPY_BLOCK_ROWS, read_block
+
+FeatureFn = Callable[[np.ndarray, np.ndarray], dict]
+TEACHER_VALUES = ("teacher.alpha", "teacher.beta", "teacher.value")
+
+
+@dataclass
+class FeaturizeReport:
+    src: str
+    dst: str
+    teacher_sha256: str
+    taps: tuple
+    shards: int = 0
+    episodes: int = 0
+    frames: int = 0
+    seconds: float = 0.0
+
+    def summary(self) -> str:
+        fps = self.frames / self.seconds if self.seconds > 0 else 0.0
+        return (f"featurized {self.src} -> {self.dst} with teacher {self.teacher_sha256[:12]}: {self.shards} shards, "
+                f"{self.episodes} episodes, {self.frames} frames ({fps:.1f} frames/s), taps {', '.join(self.taps)}")
+
+
+def default_featurized_root(src: str, teacher_sha256: str) -> str:
+    """Where `drivekit featurize ROOT` writes without --out: beside ROOT, named after the teacher."""
+    return f"{str(src).rstrip('/')}-teacher-{teacher_sha256[:12]}"
+
+
+def featurized_schema(schema: FrameSchema, taps: tuple[str, ...] = ALL_TAPS) -> FrameSchema:
+    """The source schema with teacher taps `taps` (every other field unchanged)."""
+    return FrameSchema(schema.config.with_(taps=tuple(taps)))
+
+
+def _teacher_fields(out: dict, schema: FrameSchema, n: int) -> dict[str, np.ndarray]:
+    """The callable's answer as frame fields, checked against the schema (shape, finite)."""
+    try:
+        vals = {"teacher.alpha": out["alpha"], "teacher.beta": out["beta"], "teacher.value": out["value"],
+                **{f"teacher.{t}": out["taps"][t] for t in schema.config.taps}}
+    except KeyError as e:
+        raise FrameValueError(f"the teacher gave no {e.args[0]!r}; featurize needs alpha, beta, value and every "
+                              f"tap of {', '.join(schema.config.taps)}") from None
+    res = {}
+    for name, v in vals.items():
+        v = np.asarray(v, dtype=np.float32)
+        spec = schema[name]
+        if v.shape != (n, *spec.shape):
+            raise FrameValueError(f"teacher field {name!r} has shape {v.shape[1:]}, the schema says {spec.shape}")
+        if not np.isfinite(v).all():
+            raise FrameValueError(f"teacher field {name!r} holds NaN/inf; the checkpoint is not usable")
+        res[name] = v
+    return res
+
+
+def featurize_dataset(src, dst, features: FeatureFn, teacher_sha256: str, teacher_info: dict | None = None, *,
+                      taps: tuple[str, ...] = ALL_TAPS, block: int = COPY_BLOCK_ROWS,
+                      progress: Callable[[int], None] | None = None) -> FeaturizeReport:
+    """Write `dst`: `src` with every teacher field recomputed by `features`; `progress(frames)` after each block."""
+    import time
+
+    t0 = time.perf_counter()
+    s_loc, d_loc = DatasetLocation(src), DatasetLocation(dst)
+    if s_loc.url.rstrip("/") == d_loc.url.rstrip("/"):
+        raise SchemaError(f"featurize writes a new dataset; --out must differ from {src}")
+    m = s_loc.read_manifest()
+    src_schema = m.frame_schema
+    schema = featurized_schema(src_schema, taps)
+    try:
+        d_loc.read_manifest()
+        raise SchemaError(f"{dst}: already holds a dataset; featurize into a new folder")
+    except DatasetNotFoundError:
+        pass
+    if d_loc.committed_shards() or d_loc.temp_shards():
+        raise SchemaError(f"{dst}: shards/ is not empty; featurize into a new folder")
+    created = d_loc.is_local and not d_loc.local_root.exists()
+    d_loc.makedirs(SHARDS_DIR)
+    teacher = {**(teacher_info or {}), "sha256": teacher_sha256, "featurized_from": s_loc.url}
+    d_loc.write_manifest(replace(m, schema=schema.to_dict(), teacher_sha256=teacher_sha256, teacher=teacher,
+                                 counts={"episodes": 0, "frames": 0, "shards": 0}))
+    staging = None if d_loc.is_local else Path(tempfile.mkdtemp(prefix="drivekit-featurize-"))
+    shards_dir = d_loc.local_root / SHARDS_DIR if d_loc.is_local else staging
+    rep = FeaturizeReport(s_loc.url, d_loc.url, teacher_sha256, tuple(taps))
+    copied = [n for n in src_schema.names if not n.startswith("teacher.")]
+    Writer = FORMATS[m.format].writer
+    try:
+        for name in s_loc.committed_shards():
+            with open_shard(s_loc.shard_path(name), src_schema) as reader:
+                writer = Writer(shards_dir, name, schema)
+                try:
+                    for rec in reader.episodes:
+                        _featurize_episode(reader, rec, writer, src_schema, schema, copied, features, block, progress)
+                        rep.frames += rec.num_frames
+                    info = writer.commit()
+                except BaseException:
+                    writer.abort()
+                    raise
+            if staging is not None:
+                d_loc.upload_shard(staging / name, name)
+            rep.shards += 1
+            rep.episodes += len(info.episodes)
+        finalize_dataset(d_loc.url)
+    except BaseException:
+        if created:  # a folder this call made holds nothing of anyone else's: leave no half dataset behind
+            remove_path(d_loc.local_root)
+        raise
+    finally:
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+    rep.seconds = time.perf_counter() - t0
+    return rep
+
+
+def _featurize_episode(reader, rec, writer, src_schema, schema, copied, features, block, progress) -> None:
+    writer.begin_episode(rec.meta)
+    try:
+        stop = rec.start_row + rec.num_frames
+        for start in range(rec.start_row, stop, block):
+            rows = np.arange(start, min(start + block, stop))
+            vals = read_block(reader, src_schema, rows)
+            bev = np.ascontiguousarray(np.asarray(vals["bev.masks"]))
+            meas = np.asarray(vals["measurements"], dtype=np.float32)
+            new = _teacher_fields(features(bev, meas), schema, len(rows))
+            for i in range(len(rows)):
+                frame = {k: vals[k][i] for k in copied}
+                frame.update({k: v[i] for k, v in new.items()})
+                writer.write_frame(frame)
+            if progress is not None:
+                progress(len(rows))
+    except BaseException:
+        writer.abort_episode()
+        raise
+    writer.end_episode(rec.outcome)
