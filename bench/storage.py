@@ -147,22 +147,25 @@ def codec_table(episodes: list[list[dict]]) -> None:
     fields = {"bev.masks": np.stack([f["bev.masks"] for f in frames[:4]]),
               "teacher.cnn0 (f16)": np.stack([f["teacher.cnn0"] for f in frames]).astype(np.float16),
               "lidar.points": np.stack([f["lidar.points"] for f in frames])}
-    codecs = {"zstd": Zstd(3), "blosc zstd bitshuffle": Blosc("zstd", 3, Blosc.BITSHUFFLE),
+    codecs = {"zstd 1": Zstd(1), "zstd 3": Zstd(3), "blosc zstd bitshuffle": Blosc("zstd", 3, Blosc.BITSHUFFLE),
               "blosc zstd shuffle": Blosc("zstd", 3, Blosc.SHUFFLE),
               "blosc lz4 shuffle": Blosc("lz4", 5, Blosc.SHUFFLE)}
-    chosen = {"bev.masks": "zstd", "teacher.cnn0 (f16)": "blosc zstd shuffle", "lidar.points": "blosc zstd shuffle"}
-    print("\n1b. codec alternatives (decode time per frame, median of 5; * = used)")
-    print(f"{'field':20s} {'codec':24s} {'ratio':>8s} {'decode ms':>10s}")
+    chosen = {"bev.masks": "zstd 3", "teacher.cnn0 (f16)": "zstd 1", "lidar.points": "zstd 1"}
+    print("\n1b. codec alternatives (encode and decode time per frame, median of 5; * = used)")
+    print(f"{'field':20s} {'codec':24s} {'ratio':>8s} {'encode ms':>10s} {'decode ms':>10s}")
     for name, x in fields.items():
         for cname, c in codecs.items():
-            enc = c.encode(x)
-            times = []
+            t_enc, t_dec = [], []
             for _ in range(5):
                 t = time.perf_counter()
+                enc = c.encode(x)
+                t_enc.append(time.perf_counter() - t)
+                t = time.perf_counter()
                 c.decode(enc)
-                times.append(time.perf_counter() - t)
+                t_dec.append(time.perf_counter() - t)
             mark = "*" if chosen[name] == cname else " "
-            print(f"{name:20s} {mark}{cname:23s} {x.nbytes / len(enc):7.1f}x {np.median(times) / len(x) * 1e3:10.3f}")
+            print(f"{name:20s} {mark}{cname:23s} {x.nbytes / len(enc):7.1f}x "
+                  f"{np.median(t_enc) / len(x) * 1e3:10.3f} {np.median(t_dec) / len(x) * 1e3:10.3f}")
 
 
 def write_dataset(root: str, schema, episodes, fmt: str) -> float:

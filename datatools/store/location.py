@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import os
 import posixpath
 import shutil
@@ -69,7 +70,6 @@ class DatasetLocation:
             raise DatasetNotFoundError(f"no dataset at {self.url}: path does not exist")
         if not self.exists(MANIFEST_NAME):
             raise DatasetNotFoundError(f"no dataset at {self.url}: {MANIFEST_NAME} not found")
-        import json
         try:
             d = json.loads(self.read_bytes(MANIFEST_NAME))
         except (json.JSONDecodeError, UnicodeDecodeError) as e:

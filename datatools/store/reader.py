@@ -19,6 +19,7 @@ from schemas import FrameSchema, SchemaError
 from .formats import open_shard
 from .index import build_tables, read_tables, trim_mask
 from .location import DatasetLocation
+from .transfer import read_fields_any
 from .zarr_shard import BLOCK_ROWS, IMAGE_CODECS, _check_field_list, alloc_output, run_tasks
 
 
@@ -130,8 +131,7 @@ class Dataset:
             if _fills_outputs(r):
                 r.read_fields(names, shard_rows, out=out, out_pos=pos)
                 continue
-            part = r.read_fields(names, shard_rows) if hasattr(r, "read_fields") else \
-                {n: r.read_field(n, shard_rows) for n in names}
+            part = read_fields_any(r, names, shard_rows)
             for spec in specs:
                 vals = part[spec.name]
                 if isinstance(out[spec.name], list):

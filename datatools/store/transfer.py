@@ -11,6 +11,13 @@ COPY_BLOCK_ROWS = 64
 IMAGE_CODECS = ("jpeg", "png")
 
 
+def read_fields_any(reader: ShardReader, names: list[str], rows: np.ndarray, **kw) -> dict:
+    """{name: values} from any ShardReader: one batched call where the reader has one."""
+    if hasattr(reader, "read_fields"):
+        return reader.read_fields(names, rows, **kw)
+    return {n: reader.read_field(n, rows) for n in names}
+
+
 def read_block(reader: ShardReader, schema: FrameSchema, rows: np.ndarray) -> dict:
     """Every field for `rows`, image fields as their stored bytes when the reader can hand them out."""
     if hasattr(reader, "read_fields"):

@@ -1,12 +1,14 @@
 """Zarr v3 shards: one group per shard, one array per field with a leading frame axis.
 
 Per-field encoding (chosen by measurement, see bench/storage.py, which prints the alternatives):
-  mask   uint8 masks        zstd: on BEV masks it decodes ~4x faster than blosc bitshuffle+zstd for ~75%
-                            of its ratio (both are >1000x smaller than the float32 .npy they replace)
-  f16    float features     stored as float16, blosc(zstd, byte shuffle)
+  mask   uint8 masks        zstd level 3: on BEV masks it decodes ~4x faster than blosc bitshuffle+zstd for
+                            ~75% of its ratio (both are >1000x smaller than the float32 .npy they replace)
+  f16    float features     stored as float16, zstd level 1: the ratio of blosc shuffle+zstd-3 (or better)
+                            at a quarter of its encoding time
   jpeg   images             cv2-encoded bytes in a variable-length bytes array, no second compression
   png    images             same, lossless
-  raw    everything else    blosc(zstd, byte shuffle); strings as vlen-utf8 + zstd
+  raw    everything else    zstd level 1 (LiDAR: 7% larger than level 3, 10x faster to encode); strings
+                            as vlen-utf8 + zstd
 Every array ends its codec chain with crc32c, so a flipped bit in any chunk is caught on read.
 
 Chunks hold several frames: about `chunk_bytes` of decoded data, at most `block_rows` frames for the big
@@ -32,7 +34,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, VLenBytesCodec, VLenUTF8Codec, ZstdCodec
+from zarr.codecs import BytesCodec, Crc32cCodec, VLenBytesCodec, VLenUTF8Codec, ZstdCodec
 from zarr.core.sync import sync
 
 from schemas import (SHARD_VERSION, CorruptShardError, FieldSpec, FrameSchema, FrameValueError, SchemaError,
@@ -123,13 +125,9 @@ def field_codecs(spec: FieldSpec) -> dict:
     crc = Crc32cCodec()
     if spec.codec in IMAGE_CODECS:
         return {"serializer": VLenBytesCodec(), "compressors": [crc]}
-    if spec.dtype == "str":
-        return {"serializer": VLenUTF8Codec(), "compressors": [ZstdCodec(level=3), crc]}
-    if spec.codec == "mask":
-        return {"serializer": BytesCodec(), "compressors": [ZstdCodec(level=3), crc]}
-    itemsize = stored_dtype(spec).itemsize
-    shuffle = "bitshuffle" if itemsize == 1 else "shuffle"
-    return {"serializer": BytesCodec(), "compressors": [BloscCodec(cname="zstd", clevel=3, shuffle=shuffle), crc]}
+    level = 3 if spec.codec == "mask" else 1
+    serializer = VLenUTF8Codec() if spec.dtype == "str" else BytesCodec()
+    return {"serializer": serializer, "compressors": [ZstdCodec(level=level), crc]}
 
 
 def encode_image(image: np.ndarray, codec: str, jpeg_quality: int = 90, png_compression: int = 3) -> bytes:
