@@ -1,0 +1,128 @@
+"""Collector benchmark: logging overhead, worker scaling, memory over run length. Ratios from one run.
+
+    python bench/collect.py [--episodes 4] [--steps 60]
+
+1. Logging overhead: the same episodes through EpisodeRunner into a DatasetWriter (threaded encoding) vs a
+   NullSink, in this process. Goal: at most 10% slower.
+2. Scaling: the same plan with --workers 1 and --workers 2 (process pool, writer on). Goal: >= 1.7x.
+3. Memory: peak RSS of a 50-episode run vs a 10-episode run (each in a fresh process). Goal: within 10%.
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _cfg(steps: int):
+    from datatools.collect import CollectConfig
+    return CollectConfig(max_steps=steps)
+
+
+def _plans(n: int, families=("highway", "merge")):
+    from datatools.collect import plan_episodes
+    pairs = [(families[i % len(families)], 100 + i) for i in range(n)]
+    return plan_episodes(pairs)
+
+
+def logging_overhead(episodes: int, steps: int) -> dict:
+    from datatools.collect import EpisodeRunner, NullSink
+    from datatools.sim.expert import RuleBasedExpert
+    from datatools.store.dataset import DatasetWriter
+
+    cfg = _cfg(steps)
+    plans = [p for p in _plans(episodes, ("highway",))]
+    runner = EpisodeRunner(cfg, RuleBasedExpert())
+    runner.run(plans[0], NullSink())  # warm caches (maps, imports)
+    times = {}
+    for mode in ("null", "writer", "null", "writer"):  # interleaved to spread machine noise
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.perf_counter()
+            if mode == "null":
+                sink = NullSink()
+                for p in plans:
+                    runner.run(p, sink)
+            else:
+                with DatasetWriter(d, runner.schema, threaded=True, finalize_on_close=True) as w:
+                    for p in plans:
+                        runner.run(p, w)
+            times.setdefault(mode, []).append(time.perf_counter() - t0)
+    null, writer = min(times["null"]), min(times["writer"])
+    return {"null_s": null, "writer_s": writer, "overhead": writer / null - 1}
+
+
+def scaling(episodes: int, steps: int) -> dict:
+    from datatools.collect import collect
+    from datatools.sim.expert import RuleBasedExpert
+
+    out = {}
+    for workers in (1, 2):
+        with tempfile.TemporaryDirectory() as d:
+            s = collect(d, _plans(episodes), _cfg(steps), functools.partial(RuleBasedExpert), workers=workers,
+                        progress=False)
+            out[workers] = s.seconds
+    return {"one_worker_s": out[1], "two_workers_s": out[2], "speedup": out[1] / out[2]}
+
+
+MEMORY_CHILD = r"""
+import functools, json, resource, sys, tempfile
+sys.path.insert(0, sys.argv[3])
+from datatools.collect import EpisodeRunner, CollectConfig, plan_episodes
+from datatools.sim.expert import RuleBasedExpert
+from datatools.store.dataset import DatasetWriter
+n, steps = int(sys.argv[1]), int(sys.argv[2])
+runner = EpisodeRunner(CollectConfig(max_steps=steps), RuleBasedExpert())
+plans = plan_episodes([("highway", 200 + i) for i in range(n)])
+with tempfile.TemporaryDirectory() as d:
+    with DatasetWriter(d, runner.schema, threaded=True, max_shard_frames=64) as w:
+        for p in plans:
+            runner.run(p, w)
+print(json.dumps({"peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def memory(steps: int) -> dict:
+    root = str(Path(__file__).resolve().parents[1])
+    res = {}
+    for n in (10, 50):
+        r = subprocess.run([sys.executable, "-c", MEMORY_CHILD, str(n), str(steps), root], capture_output=True,
+                           text=True, check=True)
+        res[n] = json.loads(r.stdout.strip().splitlines()[-1])["peak_rss_mib"]
+    return {"rss_10_mib": res[10], "rss_50_mib": res[50], "growth": res[50] / res[10] - 1}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--memory-steps", type=int, default=20)
+    ap.add_argument("--skip", nargs="*", default=[])
+    a = ap.parse_args()
+    rows = []
+    if "overhead" not in a.skip:
+        o = logging_overhead(a.episodes, a.steps)
+        rows.append(("logging overhead (writer vs null sink)", f"{o['writer_s']:.2f} s vs {o['null_s']:.2f} s",
+                     f"{100 * o['overhead']:+.1f}%", "<= +10%"))
+    if "scaling" not in a.skip:
+        s = scaling(a.episodes * 2, a.steps)
+        rows.append(("2 workers vs 1 worker", f"{s['two_workers_s']:.2f} s vs {s['one_worker_s']:.2f} s",
+                     f"{s['speedup']:.2f}x", ">= 1.7x"))
+    if "memory" not in a.skip:
+        m = memory(a.memory_steps)
+        rows.append(("peak RSS 50 vs 10 episodes", f"{m['rss_50_mib']:.0f} MiB vs {m['rss_10_mib']:.0f} MiB",
+                     f"{100 * m['growth']:+.1f}%", "within 10%"))
+    w = max(len(r[0]) for r in rows)
+    print(f"{'measure':<{w}}  {'figures':<28}  {'ratio':>8}  goal")
+    for r in rows:
+        print(f"{r[0]:<{w}}  {r[1]:<28}  {r[2]:>8}  {r[3]}")
+
+
+if __name__ == "__main__":
+    main()
