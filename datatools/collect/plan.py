@@ -23,6 +23,7 @@ def plan_episodes(pairs: list[tuple[str, int]], num_episodes: int | None = None,
     """
     if not pairs:
         return []
+    pairs = interleave_scenarios(pairs)
     n = len(pairs) if num_episodes is None else num_episodes
     out = []
     for i in range(n):
@@ -30,6 +31,19 @@ def plan_episodes(pairs: list[tuple[str, int]], num_episodes: int | None = None,
         rep = i // len(pairs)
         eid = f"{prefix}{scenario}-s{seed}" + (f"-r{rep}" if rep else "")
         out.append(EpisodePlan(eid, scenario, int(seed), rep))
+    return out
+
+
+def interleave_scenarios(pairs: list[tuple[str, int]]) -> list[tuple[str, int]]:
+    """Round-robin over scenarios (each keeping its seed order), so the first N episodes of a plan cover every
+    scenario instead of N seeds of the first one."""
+    by_scenario: dict[str, list[tuple[str, int]]] = {}
+    for sc, seed in pairs:
+        by_scenario.setdefault(sc, []).append((sc, seed))
+    queues = list(by_scenario.values())
+    out = []
+    for i in range(max(len(q) for q in queues)):
+        out += [q[i] for q in queues if i < len(q)]
     return out
 
 
