@@ -288,6 +288,8 @@ class DrivingSim:
         collision = bool(ego.crashed)
         off_road = self._off_road(ego)
         success = self._progress >= route.length_m - ROUTE_END_TOL_M
+        if success:
+            self._progress = route.length_m  # within tolerance of the end counts as the whole route
         stuck = t - self._last_progress_t >= cfg.stuck_s
         timeout = self._step >= cfg.max_steps
         outcome = ("collision" if collision else "off_road" if off_road else "success" if success

@@ -280,8 +280,10 @@ class RuleBasedExpert:
             gap = s_virtual - s_e - 0.5 * (ego.length + l_a)
             if gap > 0:
                 return Constraint("merge", aid, gap, speed)  # it gets in first: follow it already
-            if s_e - s_virtual >= ego.length + 2.0 + 2.0 * max(0.0, speed - v) + 0.8 * speed:
-                return None  # far enough behind to merge after us
+            t_them = max(u[i0] - 0.5 * l_a, 0.0) / max(speed, 0.1)
+            t_clear = self._arrival(s_merge - s_e + 0.5 * ego.length + 1.0, v, v0)
+            if t_them >= t_clear:
+                return None  # we are through the merge point before it arrives: it follows us (it sees us there)
             # about level with us: let it in, waiting short of the merge point if need be
             return Constraint("yield", aid, s_merge - s_e - 0.5 * ego.length - 1.0, 0.0)
         # crossing: compare the time windows in which each of us occupies the shared stretch

@@ -1,0 +1,95 @@
+"""The TCP/DriveAdapter safety rule on hand-built scenes and on a real highway-env episode."""
+import numpy as np
+import pytest
+
+from datatools.sim.safety_rule import (RULE_IMMINENT, RULE_NONE, RULE_PEDESTRIAN, RULE_VEHICLE, SafetyRule,
+                                       SafetyRuleParams, only_ap_brake)
+from datatools.sim.state import Actors, EgoState, MapGeometry, SceneState, actors_to_ego
+from schemas import RULE_IDS
+
+
+def scene_with(actors: list[tuple], speed: float = 5.0, ego_pose=(0.0, 0.0, 0.0)) -> SceneState:
+    """actors: (x, y, yaw, speed, kind) in the world frame; the ego drives along its yaw."""
+    ex, ey, eyaw = ego_pose
+    ego = EgoState(x=ex, y=ey, yaw=eyaw, speed=speed, vx=speed, vy=0.0, ax=0.0, ay=0.0, yaw_rate=0.0)
+    n = len(actors)
+    a = np.array(actors, dtype=np.float64).reshape(n, 5)
+    walker = a[:, 4] == 1
+    world = Actors(np.arange(1, n + 1, dtype=np.int64), a[:, 4].astype(np.int8), a[:, 0], a[:, 1], a[:, 2],
+                   np.where(walker, 0.5, 5.0), np.where(walker, 0.5, 2.0), np.full(n, 1.5), a[:, 3] * np.cos(a[:, 2]),
+                   a[:, 3] * np.sin(a[:, 2]), "world")
+    return SceneState(step=0, t_ns=0, ego=ego, actors=actors_to_ego(world, ex, ey, eyaw), actors_world=world,
+                      map=MapGeometry([]), route_world=np.zeros((2, 2)), route=np.zeros((2, 2)), route_length_m=0.0,
+                      route_progress_m=0.0, command=0, target_point=np.zeros(2))
+
+
+rule = SafetyRule()
+
+
+def test_fires_for_a_car_ahead_in_the_cone_not_behind():
+    final, fired, rid = rule.apply(scene_with([(9.0, 0.5, 0.0, 3.0, 0)]), [0.6, 0.4])
+    assert fired and rid == RULE_VEHICLE and RULE_IDS[rid] == "vehicle_ahead"
+    assert final[0] == -1.0 and final[1] == pytest.approx(0.2)  # throttle 0, brake 1, steer x 0.5
+    final, fired, rid = rule.apply(scene_with([(-9.0, 0.5, 0.0, 3.0, 0)]), [0.6, 0.4])
+    assert not fired and rid == RULE_NONE and np.allclose(final, [0.6, 0.4])
+
+
+def test_cone_lookahead_grows_with_speed():
+    far = [(25.0, 0.0, 0.0, 0.0, 0)]
+    assert rule.check(scene_with(far, speed=3.0))[0] == RULE_NONE  # look-ahead max(10, 9) = 10 m
+    assert rule.check(scene_with(far, speed=9.0))[0] == RULE_VEHICLE  # 27 m
+    # outside the 30 deg cone
+    assert rule.check(scene_with([(8.0, 6.0, 0.0, 0.0, 0)], speed=9.0))[0] == RULE_NONE
+    # the rule works in the ego frame: same geometry with the ego rotated and moved
+    yaw = 2.0
+    pos = np.array([3.0, -4.0]) + 9.0 * np.array([np.cos(yaw), np.sin(yaw)])
+    assert rule.check(scene_with([(pos[0], pos[1], yaw, 0.0, 0)], ego_pose=(3.0, -4.0, yaw)))[0] == RULE_VEHICLE
+
+
+def test_heading_difference_filter_for_vehicles():
+    # a car crossing our path at 90 deg, 17 deg off our heading line: filtered out
+    crossing = (8.0, 8.0 * np.tan(np.radians(17)), np.pi / 2, 5.0, 0)
+    assert rule.check(scene_with([crossing]))[0] == RULE_NONE
+    # the same car nearly dead ahead (within 15 deg) fires whatever its heading
+    assert rule.check(scene_with([(8.0, 1.0, np.pi / 2, 5.0, 0)]))[0] == RULE_VEHICLE
+    # a static obstacle is not filtered by heading
+    assert rule.check(scene_with([crossing[:4] + (2,)]))[0] == RULE_VEHICLE
+
+
+def test_pedestrian_line_test_and_imminent_collision():
+    walker = (6.0, -3.0, np.pi / 2, 1.4, 1)  # walking towards our heading ray from the right
+    assert rule.check(scene_with([walker]))[0] == RULE_PEDESTRIAN
+    away = (6.0, -4.0, -np.pi / 2, 1.4, 1)  # walking away from it, its segment starts 1 m off our ray
+    assert rule.check(scene_with([away]))[0] == RULE_NONE
+    # a car touching our front corner from the side, outside the cone: collision imminent
+    side = (3.0, 2.2, np.pi / 2, 2.0, 0)
+    assert rule.check(scene_with([side]))[0] == RULE_IMMINENT
+    assert SafetyRule(SafetyRuleParams(imminent_horizon_s=None)).check(scene_with([side]))[0] == RULE_NONE
+
+
+def test_lateral_limit_is_the_only_deviation_from_tcp():
+    next_lane = [(30.0, 4.0, 0.0, 25.0, 0)]  # a car in the next lane at highway speed
+    assert rule.check(scene_with(next_lane, speed=25.0))[0] == RULE_NONE
+    tcp = SafetyRule(SafetyRuleParams(lateral_limit_m=None))
+    assert tcp.check(scene_with(next_lane, speed=25.0))[0] == RULE_VEHICLE
+
+
+def test_only_ap_brake():
+    assert only_ap_brake([0.3, 0.0], True) and only_ap_brake([0.0, 0.0], True)
+    assert not only_ap_brake([-0.2, 0.0], True)  # the policy was braking already
+    assert not only_ap_brake([0.3, 0.0], False)
+
+
+def test_rule_on_a_real_episode():
+    from datatools.sim.scenarios import make_scenario
+    sim = make_scenario("highway", 4)
+    s = sim.reset()
+    fired_any = False
+    for _ in range(40):
+        final, fired, rid = rule.apply(s, [1.0, 0.0])  # full throttle into the traffic ahead
+        fired_any |= fired
+        assert rid in RULE_IDS and (fired == (rid != RULE_NONE))
+        s = sim.step(final)
+        if s.done:
+            break
+    assert fired_any and not s.collision
