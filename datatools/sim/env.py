@@ -286,6 +286,13 @@ class DrivingSim:
         target = world_to_ego(point_at(pts, s_cum, s + cfg.target_ahead_m), x, y, yaw)
 
         collision = bool(ego.crashed)
+        extras = {}
+        if collision:
+            hit = [o for o in env.road.vehicles + env.road.objects if o is not ego and o.crashed]
+            if hit:
+                other = min(hit, key=lambda o: float(np.linalg.norm(o.position - ego.position)))
+                extras["collided_with"] = "obstacle" if isinstance(other, Obstacle) else "vehicle"
+                extras["collided_with_id"] = self._actor_id(other)
         off_road = self._off_road(ego)
         success = self._progress >= route.length_m - ROUTE_END_TOL_M
         if success:
@@ -301,4 +308,4 @@ class DrivingSim:
             route_length_m=route.length_m, route_progress_m=float(min(self._progress, route.length_m)),
             command=route.command_at(s), target_point=target, collision=collision, off_road=off_road,
             stuck=stuck, done=outcome != "running", scenario=cfg.name, seed=self.seed,
-            speed_limit=float(cfg.target_speed), outcome=outcome, actor_paths=paths, route_junctions=route.junctions)
+            extras=extras, speed_limit=float(cfg.target_speed), outcome=outcome, actor_paths=paths, route_junctions=route.junctions)

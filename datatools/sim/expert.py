@@ -43,6 +43,7 @@ class ExpertParams:
     corridor_margin_m: float = 0.5  # clearance kept to a standing car's body beside our route
     align_cos: float = 0.7  # paths closer than ~45 deg are 'merging/following', others 'crossing'
     horizon_s: float = 6.0
+    yielding: bool = True  # False: follow the leader on the route only (the bench's baseline)
 
 
 @dataclass
@@ -218,7 +219,7 @@ class RuleBasedExpert:
             c = self._interaction(scene, i, path, speed, r, s_e, v, v0)
             if c is not None:
                 out.append(c)
-        return out + self._keep_junction_clear(scene, out, s_e, v)
+        return out + (self._keep_junction_clear(scene, out, s_e, v) if p.yielding else [])
 
     def _keep_junction_clear(self, scene: SceneState, cons: list[Constraint], s_e: float, v: float) -> list[Constraint]:
         """Do not enter a junction whose exit is blocked: a slow car ahead would leave us standing inside
@@ -250,8 +251,14 @@ class RuleBasedExpert:
         idx, dist = nearest_vertices(r.pts, path)
         inz = near & (dist < d_c)
         if not inz.any():
-            return self._body_in_corridor(scene, i, r, s_e)
+            return self._body_in_corridor(scene, i, r, s_e) if p.yielding else None
         sig = r.s[idx]  # route arc length beside each path point
+        if not p.yielding:
+            if len(path) > 1 and inz[0] and np.cos(headings(path)[0] - r.h[idx[0]]) > p.align_cos:
+                s_a, _, _ = project(r.pts, r.s, path[0])
+                if s_a > s_e:
+                    return Constraint("leader", aid, s_a - s_e - 0.5 * (ego.length + l_a), speed)
+            return None
         body = self._body_in_corridor(scene, i, r, s_e)
         if body is not None and (len(path) == 1 or speed < 0.3):
             return body  # standing with part of its body in our way
