@@ -21,13 +21,15 @@ def policy_factory(spec: str):
     path = Path(spec)
     if not path.is_file():
         fail(f"--policy: {spec} is neither 'expert' nor a teacher checkpoint file", 2)
-    from distill.teacher.checkpoint import checkpoint_sha256, load_checkpoint
+    from distill.teacher.checkpoint import load_teacher
     from distill.teacher.policy import TeacherPolicy
+    from schemas import FrameSchemaConfig, get_layout
 
-    ckpt = load_checkpoint(path)  # refuses a wrong layout with a clear message before any worker starts
-    sha = checkpoint_sha256(path)
+    # refuses a wrong layout with a clear message before any worker starts
+    ckpt = load_teacher(path, expected_layout=get_layout(FrameSchemaConfig().bev_layout))
+    sha = ckpt.sha256
     return functools.partial(TeacherPolicy, str(path)), sha, {"path": str(path), "sha256": sha,
-                                                              "provenance": ckpt.get("provenance", {})}
+                                                              "provenance": ckpt.provenance}
 
 
 def register(app: typer.Typer) -> None:
