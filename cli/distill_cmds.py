@@ -1,8 +1,54 @@
-"""CLI commands: distill."""
+"""CLI commands: distill (train a student + adapters on a featurized dataset)."""
 from __future__ import annotations
+
+from typing import Optional
 
 import typer
 
+from cli.common import console, handle_errors
+
 
 def register(app: typer.Typer) -> None:
-    pass
+    distill = typer.Typer(help="Distillation: train a sensor-only student + adapters against a frozen teacher.",
+                          no_args_is_help=True)
+    app.add_typer(distill, name="distill")
+
+    @distill.command("train")
+    @handle_errors
+    def train_cmd(
+        config: str = typer.Argument(..., help="distillation recipe (configs/distill/NAME.yaml)"),
+        data: str = typer.Option(..., "--data", help="dataset root with teacher features"),
+        teacher: str = typer.Option(..., "--teacher", help="the teacher checkpoint PATH.pt that featurized it"),
+        out: str = typer.Option(..., "--out", help="run folder: checkpoints, metrics.jsonl, curves/"),
+        epochs: Optional[int] = typer.Option(None, help="epochs (default: the config's)"),
+        max_steps: Optional[int] = typer.Option(None, "--max-steps", help="stop after this many steps in all"),
+        resume: bool = typer.Option(False, help="continue the run in --out from its last checkpoint"),
+        batch_size: Optional[int] = typer.Option(None, "--batch-size", help="global batch (default: the config's)"),
+        workers: int = typer.Option(2, help="data loader worker processes per training process"),
+        val_fraction: float = typer.Option(0.1, "--val-fraction", help="share of episodes held out for validation"),
+        eval_every: Optional[int] = typer.Option(None, "--eval-every", help="validate every N steps (default: epoch)"),
+        trim: bool = typer.Option(True, "--trim/--no-trim", help="train on outcome-trimmed frames (FACTS.md)"),
+        device: str = typer.Option("cpu", help="cpu or cuda"),
+        threads: Optional[int] = typer.Option(None, help="torch threads per process (default: torch's own)"),
+        quiet: bool = typer.Option(False, help="no progress bar"),
+    ) -> None:
+        """Train CONFIG on --data with the frozen --teacher; under torchrun, every process trains a share."""
+        from distill.config import DistillConfig
+        from distill.train import train
+
+        if max_steps is not None and max_steps < 1:
+            raise typer.BadParameter("must be >= 1", param_hint="--max-steps")
+        if not 0.0 <= val_fraction < 1.0:
+            raise typer.BadParameter("must be in [0, 1)", param_hint="--val-fraction")
+        s = train(DistillConfig.from_yaml(config), data, teacher, out, epochs=epochs, max_steps=max_steps,
+                  resume=resume, workers=workers, batch_size=batch_size, val_fraction=val_fraction,
+                  eval_every=eval_every, trimmed=trim, device=device, threads=threads,
+                  progress=not quiet)
+        import os
+
+        if os.environ.get("RANK", "0") != "0":
+            return
+        val = f", validation {s.last_val['total']:.4g}" if s.last_val else ""
+        console.print(f"trained {s.step} steps ({s.steps_per_epoch}/epoch, {s.world_size} process(es)) into {out}: "
+                      f"loss {s.last_train.get('total', float('nan')):.4g}{val}; {s.samples_per_s:.1f} samples/s, "
+                      f"{100 * s.data_wait_share:.1f}% of step time waiting for data", highlight=False)

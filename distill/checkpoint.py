@@ -1,0 +1,101 @@
+"""Distillation checkpoints: one self-contained file per save (the trained student + adapters, the teacher they
+adapt, the frame schema the student reads, the optimizer, scheduler and RNG states a resume needs).
+
+Written atomically (temp file, fsync, rename) and loaded with ``torch.load(weights_only=True)``, so a checkpoint
+can never run code. A run folder holds last.pt (the latest) and best.pt (lowest validation loss).
+"""
+from __future__ import annotations
+
+import io
+import os
+import pickle
+import random
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from schemas.errors import DrivekitError
+from schemas.manifest import atomic_write_bytes
+
+from .config import DistillConfig
+from .model import DistillModel, build_distill_model
+
+CHECKPOINT_FORMAT = "drivekit.distill"
+CHECKPOINT_VERSION = 1
+LAST, BEST = "last.pt", "best.pt"
+
+
+class DistillCheckpointError(DrivekitError):
+    """A path holds no readable distillation checkpoint."""
+
+    exit_code = 4
+
+
+def rng_state() -> dict:
+    """torch, python and numpy RNG states in types weights_only loading accepts."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    return {"torch": torch.get_rng_state(), "python": list(random.getstate()),
+            "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, gauss]}
+
+
+def set_rng_state(s: dict) -> None:
+    torch.set_rng_state(s["torch"])
+    version, internal, gauss = s["python"]
+    random.setstate((version, tuple(internal), gauss))
+    kind, keys, pos, has_gauss, gauss = s["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
+
+
+def save_checkpoint(path: str | os.PathLike, payload: dict) -> None:
+    buf = io.BytesIO()
+    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **payload}, buf)
+    atomic_write_bytes(Path(path), buf.getvalue())
+
+
+def checkpoint_path(path: str | os.PathLike) -> Path:
+    """A checkpoint file, or a run folder's best.pt (last.pt when no validation ran)."""
+    path = Path(path)
+    if path.is_dir():
+        path = next((path / n for n in (BEST, LAST) if (path / n).is_file()), path / LAST)
+    if not path.is_file():
+        raise DistillCheckpointError(f"no distillation checkpoint at {path}")
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    path = checkpoint_path(path)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as e:
+        raise DistillCheckpointError(f"{path} is not a readable distillation checkpoint ({type(e).__name__}: "
+                                     f"{str(e).splitlines()[0] if str(e) else 'truncated'})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise DistillCheckpointError(f"{path} is not a drivekit distillation checkpoint "
+                                     f"(no '{CHECKPOINT_FORMAT}' header)")
+    if ckpt.get("version") != CHECKPOINT_VERSION:
+        raise DistillCheckpointError(f"{path}: distillation checkpoint version {ckpt.get('version')!r} is not "
+                                     f"known (this drivekit reads version {CHECKPOINT_VERSION})")
+    ckpt["path"] = str(path)
+    return ckpt
+
+
+def model_from_checkpoint(ckpt: dict) -> DistillModel:
+    """The trained DistillModel (student, adapters and the teacher they adapt), in eval mode."""
+    from schemas.bev import BevLayout
+    from schemas.frame import FrameSchema
+
+    from .teacher.model import RoachConfig, RoachNet
+
+    schema = FrameSchema.from_dict(ckpt["frame_schema"])
+    teacher = RoachNet(BevLayout.from_dict(ckpt["teacher"]["bev_layout"]),
+                       RoachConfig(**ckpt["teacher"]["model_config"]))
+    model = build_distill_model(DistillConfig.from_dict(ckpt["config"], source=ckpt.get("path", "checkpoint")),
+                                teacher, schema)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        raise DistillCheckpointError(f"{ckpt.get('path', 'checkpoint')}: weights do not fit the stored config "
+                                     f"({str(e).splitlines()[0]})") from None
+    return model.eval()

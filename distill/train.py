@@ -1,0 +1,430 @@
+"""Distillation training: a student + adapters on a featurized dataset (nanoGPT style, one readable file).
+
+Per batch (paper Sec. 3, losses in distill/losses.py):
+    seg, F                   = Student(cameras, LiDAR, odometry)                 frames [-1, 0]
+    alpha, beta, {H_i^Adpt}  = DriveAdapter(merge(seg) + route, measurements, F)  frozen teacher + adapters
+    L = sum_i w_i sum_n (1 - o_n) SmoothL1(H_i^Adpt[n], H_i^gt[n]) / sum_n (1 - o_n)   masked feature alignment
+      + 2.0 mean_n (1 + |s_n|)^3 / 2 KL(Beta_target[n] || Beta_pred[n])                action, through the teacher
+      + BCE + dice(seg, ground-truth BEV classes)                                      student BEV
+    AdamW(lr 1e-4, weight decay 1e-7), cosine decay over the configured epochs, grad-norm clip 35.
+
+    drivekit distill train CONFIG --data ROOT --teacher PATH.pt --out DIR [--epochs N] [--max-steps N] [--resume]
+    torchrun --nproc-per-node 2 -m cli.main distill train CONFIG ...      DDP (gloo on CPU): each rank trains on
+                                                                          its share of the batches
+
+The output folder holds last.pt (everything a resume needs: model, optimizer, scheduler, step, RNG states,
+config, teacher sha256, frame schema), best.pt (lowest validation loss), config.yaml, metrics.jsonl (one
+record per step, plus validation records) and curves/<term>.png. Checkpoints are written atomically.
+The schedule follows the configured epochs; --max-steps only stops early, so a run stopped by --max-steps
+and resumed takes exactly the steps of an uninterrupted one.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import random
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Sampler
+
+from datatools.read import DriveDataset
+from datatools.read.samplers import ChunkBatchSampler
+from datatools.store import open_dataset
+from schemas.errors import DrivekitError
+from schemas.manifest import atomic_write_bytes
+
+from .checkpoint import BEST, LAST, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from .config import DistillConfig
+from .curves import MetricsLog, plot_curves
+from .inputs import TrainCollate, batch_to, input_fields, model_inputs, target_fields
+from .losses import distill_loss
+from .model import DistillModel, build_distill_model
+from .teacher.checkpoint import check_teacher_matches, load_teacher
+
+METRICS = "metrics.jsonl"
+
+
+class TrainError(DrivekitError):
+    """A training run cannot start or continue as asked (out folder in use, resume mismatch, no data)."""
+
+    exit_code = 2
+
+
+@dataclass
+class TrainSummary:
+    out: str
+    step: int
+    epochs: int
+    steps_per_epoch: int
+    world_size: int
+    train_episodes: list = field(default_factory=list)
+    val_episodes: list = field(default_factory=list)
+    train_samples: int = 0
+    last_train: dict = field(default_factory=dict)  # loss terms of the last step
+    last_val: dict = field(default_factory=dict)
+    best_val: float | None = None
+    samples_per_s: float = 0.0
+    data_wait_share: float = 0.0  # share of step time spent waiting for the next batch (first step excluded)
+    rank_weight_sha256: list = field(default_factory=list)  # every rank's weights at the end (DDP: all equal)
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def split_episodes(episode_ids, val_fraction: float) -> tuple[list[str], list[str]]:
+    """Deterministic split by episode: an episode is validation when its id's hash falls below `val_fraction`
+    (stable as a dataset grows); at least one of each when there are two or more episodes."""
+    ids = sorted(set(episode_ids))
+    if val_fraction <= 0 or len(ids) < 2:
+        return ids, []
+    u = {e: int.from_bytes(hashlib.sha256(e.encode()).digest()[:8], "big") / 2.0 ** 64 for e in ids}
+    val = {e for e in ids if u[e] < val_fraction}
+    if not val:
+        val = {min(ids, key=u.get)}
+    if len(val) == len(ids):
+        val.discard(max(val, key=u.get))
+    return [e for e in ids if e not in val], sorted(val)
+
+
+def weights_sha256(model: torch.nn.Module) -> str:
+    """Fingerprint of every parameter and buffer (DDP ranks must end with the same one)."""
+    h = hashlib.sha256()
+    for name, t in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def cosine_lr_factor(step: int, total: int, warmup: int = 0, schedule: str = "cosine") -> float:
+    """lr multiplier: linear warmup, then cosine from 1 to 0 over the remaining steps (or constant)."""
+    if warmup and step < warmup:
+        return (step + 1) / warmup
+    if schedule == "constant":
+        return 1.0
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+class EpochBatches(Sampler[list[int]]):
+    """One epoch of a rank's batches: equal counts on every rank (DDP needs it) and `skip` first batches
+    (a resumed run starts mid-epoch without reading the batches it already trained on)."""
+
+    def __init__(self, sampler: ChunkBatchSampler, take: int):
+        self.sampler, self.take, self.skip = sampler, take, 0
+
+    def set_epoch(self, epoch: int, skip: int = 0) -> None:
+        self.sampler.set_epoch(epoch)
+        self.skip = skip
+
+    def __iter__(self):
+        for i, b in enumerate(self.sampler):
+            if i >= self.take:
+                return
+            if i >= self.skip:
+                yield b
+
+    def __len__(self) -> int:
+        return self.take - self.skip
+
+
+def trained_taps(model: DistillModel) -> list[str]:
+    """Taps the model outputs from a trainable module: the feature-alignment targets."""
+    target = [model.config.target_tap] if model.config.target_tap else []
+    return list(dict.fromkeys([*target, *model.drive.adapted]))
+
+
+class _Progress:
+    """rich progress bar on rank 0: step, loss, samples/s."""
+
+    def __init__(self, enabled: bool, total: int, start: int):
+        self.bar = None
+        if enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.bar = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                                TextColumn("{task.fields[info]}"))
+            self.task = self.bar.add_task("train", total=total, completed=start, info="")
+
+    def __enter__(self):
+        if self.bar is not None:
+            self.bar.start()
+        return self
+
+    def update(self, info: str) -> None:
+        if self.bar is not None:
+            self.bar.update(self.task, advance=1, info=info)
+
+    def __exit__(self, *exc):
+        if self.bar is not None:
+            self.bar.stop()
+
+
+# ---------------------------------------------------------------------------------------------- training
+def train(config: DistillConfig, data: str | os.PathLike, teacher: str | os.PathLike, out: str | os.PathLike, *,
+          epochs: int | None = None, max_steps: int | None = None, resume: bool = False, workers: int = 2,
+          batch_size: int | None = None, val_fraction: float = 0.1, eval_every: int | None = None,
+          checkpoint_every: int | None = None, trimmed: bool = True, device: str = "cpu",
+          threads: int | None = None, progress: bool = True) -> TrainSummary:
+    """Train `config` on the dataset at `data` with the frozen `teacher` checkpoint; write into `out`.
+
+    Under torchrun (WORLD_SIZE > 1) every rank runs this function; the global batch (config.batch_size) is
+    split between the ranks and rank 0 writes every file. `threads`: torch intra-op threads for the run (on a
+    shared or oversubscribed CPU, 1 per process is often several times faster than the default)."""
+    if epochs is not None:
+        config = replace(config, epochs=epochs)
+    if batch_size is not None:
+        config = replace(config, batch_size=batch_size)
+    config.validate()
+    out = Path(out)
+
+    # ----------------------------------------------------------------- processes
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    own_group = world > 1 and not dist.is_initialized()
+    if own_group:
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    rank = dist.get_rank() if world > 1 else 0
+    main = rank == 0
+    dev = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if device == "cuda" and world > 1 else device)
+    threads_before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        return _train(config, Path(data), Path(teacher), out, epochs=config.epochs, max_steps=max_steps,
+                      resume=resume, workers=workers, val_fraction=val_fraction, eval_every=eval_every,
+                      checkpoint_every=checkpoint_every, trimmed=trimmed, dev=dev, progress=progress and main,
+                      world=world, rank=rank)
+    finally:
+        torch.set_num_threads(threads_before)
+        if own_group and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train(config, data: Path, teacher_path: Path, out: Path, *, epochs, max_steps, resume, workers, val_fraction,
+           eval_every, checkpoint_every, trimmed, dev, progress, world, rank) -> TrainSummary:
+    main = rank == 0
+
+    # ----------------------------------------------------------------- refuse what cannot work, before writing
+    teacher_sha = check_teacher_matches(teacher_path, data)  # one line naming `drivekit featurize` on mismatch
+    ckpt = None
+    if (out / LAST).exists():
+        if not resume:
+            raise TrainError(f"{out} already holds a training run ({LAST}); pass --resume to continue it or "
+                             "choose another --out")
+        ckpt = load_checkpoint(out / LAST)
+        if ckpt["config"] != config.to_dict():
+            diff = sorted(k for k in config.to_dict() if ckpt["config"].get(k) != config.to_dict()[k])
+            raise TrainError(f"{out} holds a run of another config (differs in {', '.join(diff)}); resume with "
+                             "the same config and --epochs, or choose another --out")
+        if ckpt["teacher_sha256"] != teacher_sha:
+            raise TrainError(f"{out} was trained with teacher sha256 {ckpt['teacher_sha256'][:12]}..., not "
+                             f"{teacher_sha[:12]}... ({teacher_path}); resume with that teacher")
+        if ckpt["world_size"] != world:
+            raise TrainError(f"{out} was trained with {ckpt['world_size']} process(es); resume it with the same "
+                             f"number (got {world}) so the batches follow the same order")
+    elif resume and main:
+        print(f"nothing to resume in {out}: starting a new run")
+
+    dataset = open_dataset(data)
+    schema = dataset.schema
+    loaded = load_teacher(teacher_path, expected_layout=schema.layout)
+
+    # ----------------------------------------------------------------- model and data
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    random.seed(config.seed)
+    model = build_distill_model(config, loaded.model, schema).to(dev)
+    fields = input_fields(model.student.fields)
+    fields += [n for n in target_fields(config, trained_taps(model), schema) if n not in fields]
+    history = model.student.history_request()
+    train_eps, val_eps = split_episodes(dataset.episodes["episode_id"].to_pylist(), val_fraction)
+    if ckpt is not None:
+        train_eps, val_eps = ckpt["dataset"]["train_episodes"], ckpt["dataset"]["val_episodes"]
+    train_ds = DriveDataset(dataset, fields=fields, history=history, trimmed=trimmed, episodes=train_eps)
+    val_ds = DriveDataset(dataset, fields=fields, history=history, trimmed=trimmed, episodes=val_eps)
+    if len(train_ds) == 0:
+        raise TrainError(f"{data}: no training frames ({len(train_eps)} training episodes"
+                         f"{', after outcome trimming' if trimmed else ''})")
+    rank_batch = max(1, config.batch_size // world)
+    sampler = ChunkBatchSampler(train_ds, rank_batch, shuffle=True, seed=config.seed, num_replicas=world, rank=rank)
+    steps_per_epoch = len(ChunkBatchSampler(train_ds, rank_batch, shuffle=True, seed=config.seed)) // world
+    if steps_per_epoch == 0:
+        raise TrainError(f"{data}: {len(train_ds)} training frames make fewer batches than the {world} processes")
+    epoch_batches = EpochBatches(sampler, steps_per_epoch)
+    collate = TrainCollate(schema.layout, fields)
+    loader_kw = dict(num_workers=workers, collate_fn=collate, persistent_workers=workers > 0,
+                     prefetch_factor=4 if workers > 0 else None)
+    loader = DataLoader(train_ds, batch_sampler=epoch_batches, **loader_kw)
+    val_loader = None
+    if len(val_ds):
+        val_loader = DataLoader(val_ds, batch_sampler=ChunkBatchSampler(val_ds, rank_batch, shuffle=False,
+                                                                        num_replicas=world, rank=rank), **loader_kw)
+
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=config.optim.lr, weight_decay=config.optim.weight_decay)
+    total_steps = epochs * steps_per_epoch
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: cosine_lr_factor(s, total_steps, config.optim.warmup_steps, config.optim.schedule))
+    net = model
+    if world > 1:
+        # not every trainable module feeds every recipe's loss (e.g. the seg head when seg_loss is off)
+        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+
+    step, best_val = 0, None
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        set_rng_state(ckpt["rng"][rank] if isinstance(ckpt["rng"], list) else ckpt["rng"])
+        step, best_val = int(ckpt["step"]), ckpt.get("best_val")
+    stop = total_steps if max_steps is None else min(total_steps, max_steps)
+
+    if world > 1:
+        dist.barrier()  # every rank has passed the checks above before rank 0 writes anything
+    log = MetricsLog(out / METRICS, enabled=main)
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+        import yaml
+
+        atomic_write_bytes(out / "config.yaml", yaml.safe_dump(config.to_dict(), sort_keys=False).encode())
+    log.open(keep_until_step=step if ckpt is not None else -1)
+
+    def payload() -> dict:
+        rngs = rng_state()
+        if world > 1:
+            gathered = [None] * world
+            dist.all_gather_object(gathered, rngs)
+            rngs = gathered
+        return {"step": step,
+                "epoch": step // steps_per_epoch, "config": config.to_dict(),
+                "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "rng": rngs,
+                "teacher_sha256": teacher_sha,
+                "teacher": {"path": str(teacher_path), "model_config": loaded.model.config.to_dict(),
+                            "bev_layout": loaded.layout.to_dict()},
+                "frame_schema": schema.to_dict(), "world_size": world, "best_val": best_val,
+                "dataset": {"root": str(data), "fps": float(dataset.manifest.fps), "train_episodes": train_eps,
+                            "val_episodes": val_eps}}
+
+    def checkpoint(best: bool = False) -> None:
+        p = payload()  # a collective under DDP: every rank takes part
+        if main:
+            save_checkpoint(out / LAST, p)
+            if best:
+                save_checkpoint(out / BEST, p)
+
+    def mean_over_ranks(values: dict, weight: float = 1.0) -> dict:
+        if world == 1:
+            return values
+        keys = sorted(values)
+        t = torch.tensor([values[k] * weight for k in keys] + [weight], dtype=torch.float64)
+        dist.all_reduce(t)
+        return {k: float(v) for k, v in zip(keys, (t[:-1] / t[-1]).tolist())}
+
+    @torch.no_grad()
+    def validate() -> dict:
+        if val_loader is None:
+            return {}
+        model.eval()  # the bare module: ranks hold different numbers of validation batches, so no collectives
+        sums: dict = {}
+        n = 0
+        for batch in val_loader:
+            batch = batch_to(batch, dev)
+            terms = distill_loss(model(model_inputs(batch, model.student.fields)), batch, config)
+            b = len(batch["rule_override"])
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * b
+            n += b
+        model.train()
+        if world > 1:
+            keys = sorted(sums)
+            t = torch.tensor([sums[k] for k in keys] + [n], dtype=torch.float64)
+            dist.all_reduce(t)
+            sums, n = dict(zip(keys, t[:-1].tolist())), float(t[-1])
+        return {k: v / max(n, 1) for k, v in sums.items()}
+
+    # ----------------------------------------------------------------- the loop
+    eval_every = eval_every or steps_per_epoch
+    checkpoint_every = checkpoint_every or min(steps_per_epoch, 1000)
+    last_train, last_val = {}, {}
+    wait_s = busy_s = 0.0
+    timed_samples = 0
+    first_batch = True
+    plotted_at = time.monotonic()
+    net.train()
+    with _Progress(progress, stop, step) as bar:
+        while step < stop:
+            epoch, skip = divmod(step, steps_per_epoch)
+            epoch_batches.set_epoch(epoch, skip)
+            it = iter(loader)
+            t_ready = time.perf_counter()
+            for batch in it:
+                t_data = time.perf_counter()
+                batch = batch_to(batch, dev)
+                out_ = net(model_inputs(batch, model.student.fields))
+                terms = distill_loss(out_, batch, config)
+                optimizer.zero_grad(set_to_none=True)
+                terms["total"].backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(params, config.optim.grad_clip) if params else torch.zeros(())
+                lr = scheduler.get_last_lr()[0]
+                optimizer.step()
+                scheduler.step()
+                step += 1
+                t_done = time.perf_counter()
+                b = len(batch["rule_override"])
+                rec_terms = mean_over_ranks({f"loss/{k}": float(v.detach()) for k, v in terms.items()})
+                data_s, step_s = t_data - t_ready, t_done - t_ready
+                if not first_batch:  # the run's first batch waits for the loader's workers to start
+                    wait_s += data_s
+                    busy_s += step_s
+                    timed_samples += b * world
+                first_batch = False
+                last_train = {k.split("/", 1)[1]: v for k, v in rec_terms.items()}
+                log.write({"split": "train", "step": step, "epoch": epoch, "lr": lr, **rec_terms,
+                           "grad_norm": float(grad_norm), "batch": b * world, "data_s": data_s, "step_s": step_s,
+                           "samples_per_s": b * world / step_s})
+                bar.update(f"loss {last_train['total']:.4g}  {b * world / step_s:.1f} samples/s")
+                end_of_epoch = step % steps_per_epoch == 0
+                finished = step >= stop
+                improved = False
+                if step % eval_every == 0 or end_of_epoch or finished:
+                    last_val = validate()
+                    if last_val:
+                        log.write({"split": "val", "step": step, "epoch": epoch,
+                                   **{f"loss/{k}": v for k, v in last_val.items()}})
+                        improved = best_val is None or last_val["total"] < best_val
+                        best_val = last_val["total"] if improved else best_val
+                if step % checkpoint_every == 0 or end_of_epoch or finished or improved:
+                    checkpoint(best=improved)
+                    # plotting costs about a second: at the end, and at checkpoints a minute apart
+                    if main and (finished or time.monotonic() - plotted_at > 60):
+                        plot_curves(out / METRICS, out / "curves")
+                        plotted_at = time.monotonic()
+                if finished:
+                    break
+                t_ready = time.perf_counter()
+            del it
+    log.close()
+
+    # ----------------------------------------------------------------- every rank ends with the same weights
+    hashes = [weights_sha256(model)]
+    if world > 1:
+        hashes = [None] * world
+        dist.all_gather_object(hashes, weights_sha256(model))
+    summary = TrainSummary(out=str(out), step=step, epochs=epochs, steps_per_epoch=steps_per_epoch,
+                           world_size=world, train_episodes=train_eps, val_episodes=val_eps,
+                           train_samples=len(train_ds), last_train=last_train, last_val=last_val, best_val=best_val,
+                           samples_per_s=timed_samples / busy_s if busy_s else 0.0,
+                           data_wait_share=wait_s / busy_s if busy_s else 0.0, rank_weight_sha256=hashes)
+    if main:
+        atomic_write_bytes(out / "summary.json", json.dumps(summary.to_dict(), indent=2).encode())
+    if len(set(hashes)) != 1:
+        raise TrainError(f"DDP ranks ended with different weights ({', '.join(h[:12] for h in hashes)})")
+    return summary

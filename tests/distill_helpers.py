@@ -1,0 +1,82 @@
+"""Shared by the training, agent and DDP tests: a small real collection driven by a random teacher, tiny recipes.
+
+The collection is real: highway-env episodes through the collector (sensors, BEV, the safety rule, teacher taps)
+into Zarr shards. It is written once per pytest session (under the session's base temp folder) and reused.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from datatools.collect import CollectConfig, EpisodeRunner, plan_episodes
+from datatools.store.dataset import DatasetWriter, finalize_dataset
+from distill.config import DistillConfig, load_yaml_with_base
+from distill.teacher import RoachNet, save_teacher
+from distill.teacher.policy import TeacherPolicy
+from schemas import ALL_TAPS, CameraConfig, FrameSchema, FrameSchemaConfig, configs_dir
+
+SMALL = FrameSchemaConfig(cameras=(CameraConfig("front", width=64, height=48, x=1.5),
+                                   CameraConfig("back", width=64, height=48, x=-1.6, yaw_deg=180.0)),
+                          lidar_max_points=512, taps=ALL_TAPS)
+EPISODES = [("highway", 3), ("merge", 4)]
+
+# channel counts small enough for ~0.5 s CPU steps; every module of the recipe is still there
+TINY = {"batch_size": 4, "optim": {"lr": 1e-3},
+        "student": {"lidar_channels": 8, "camera_channels": 8, "raw_channels": 8},
+        "adapter": {"raw_stack_channels": [4, 4, 8, 8, 8, 8], "raw_proj_dim": 64, "head_hidden": 32}}
+
+
+@dataclass
+class Collection:
+    root: Path
+    teacher: Path
+    schema: FrameSchema
+    frames: int
+
+
+def tiny_config(recipe: str = "driveadapter", **over) -> DistillConfig:
+    d = load_yaml_with_base(configs_dir() / "distill" / f"{recipe}.yaml")
+    for k, v in {**TINY, **over}.items():
+        d[k] = {**d[k], **v} if isinstance(v, dict) and isinstance(d.get(k), dict) else v
+    return DistillConfig.from_dict(d, source=f"tiny {recipe}")
+
+
+def write_tiny_yaml(path: Path, recipe: str = "driveadapter", **over) -> Path:
+    import yaml
+
+    path.write_text(yaml.safe_dump({"base": str(configs_dir() / "distill" / f"{recipe}.yaml"), **TINY, **over}))
+    return path
+
+
+def random_teacher(path: Path, seed: int = 0) -> str:
+    schema = FrameSchema(SMALL)
+    torch.manual_seed(seed)
+    return save_teacher(path, RoachNet(schema.layout), schema.layout, {"data": f"random init, seed {seed}"})
+
+
+def collect_small(root: Path, teacher: Path, episodes=EPISODES) -> int:
+    """Drive `episodes` with the teacher + the safety rule, in this process, into Zarr shards; frames written."""
+    from schemas.manifest import read_manifest
+    from distill.teacher import checkpoint_sha256
+
+    cfg = CollectConfig(schema=SMALL, max_steps=60)
+    runner = EpisodeRunner(cfg, TeacherPolicy(teacher, num_threads=1))
+    with DatasetWriter(root, runner.schema, format="zarr", teacher_sha256=checkpoint_sha256(teacher),
+                       fps=10.0 / cfg.store_every, collector=cfg.to_dict(), finalize_on_close=False) as w:
+        for plan in plan_episodes(episodes):
+            runner.run(plan, w)
+    finalize_dataset(root)
+    return int(read_manifest(root).counts["frames"])
+
+
+def shared_collection(tmp_path_factory) -> Collection:
+    base = tmp_path_factory.getbasetemp() / "distill-collection"
+    done = base / "DONE"
+    if not done.exists():
+        base.mkdir(exist_ok=True)
+        random_teacher(base / "teacher.pt")
+        frames = collect_small(base / "ds", base / "teacher.pt")
+        done.write_text(str(frames))
+    return Collection(base / "ds", base / "teacher.pt", FrameSchema(SMALL), int(done.read_text()))

@@ -1,0 +1,135 @@
+"""distill.train on a small real collection (highway-env, random teacher, safety rule, teacher taps in Zarr)."""
+import json
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from distill.checkpoint import load_checkpoint, model_from_checkpoint
+from distill.curves import read_metrics
+from distill.teacher import load_teacher
+from distill.train import TrainError, cosine_lr_factor, split_episodes, train, weights_sha256
+from schemas.errors import TeacherMismatchError
+
+from distill_helpers import random_teacher, shared_collection, tiny_config, write_tiny_yaml
+
+FAST = dict(workers=1, threads=1, progress=False)
+
+
+@pytest.fixture(scope="module")
+def collection(tmp_path_factory):
+    return shared_collection(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def trained(collection, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "run"
+    summary = train(tiny_config(epochs=20), collection.root, collection.teacher, out, max_steps=16,
+                    val_fraction=0.0, **FAST)
+    return out, summary
+
+
+def test_a_short_real_run_lowers_the_loss_and_writes_its_records(trained, collection):
+    out, s = trained
+    assert s.step == 16 and s.train_samples == collection.frames  # episodes ended off the road: nothing trimmed
+    train_recs = [r for r in read_metrics(out / "metrics.jsonl") if r["split"] == "train"]
+    assert [r["step"] for r in train_recs] == list(range(1, 17))
+    total = np.array([r["loss/total"] for r in train_recs])
+    assert total[-4:].mean() < 0.8 * total[:4].mean(), total
+    # every term of the recipe is logged, and they add up to the total
+    for r in train_recs:
+        assert r["loss/align"] + r["loss/action"] + r["loss/seg"] == pytest.approx(r["loss/total"], rel=1e-5)
+    # cosine decay from the configured lr over epochs * steps_per_epoch, gradient norms recorded
+    lrs = np.array([r["lr"] for r in train_recs])
+    assert lrs[0] == pytest.approx(1e-3) and (np.diff(lrs) < 0).all()
+    assert lrs[-1] == pytest.approx(1e-3 * cosine_lr_factor(15, 20 * s.steps_per_epoch))
+    assert all(np.isfinite(r["grad_norm"]) and r["grad_norm"] > 0 for r in train_recs)
+    for term in ("total", "align", "action", "seg"):
+        png = iio.imread(out / "curves" / f"{term}.png")
+        assert png.ndim == 3 and png.shape[0] > 100
+    assert 0.0 <= s.data_wait_share < 1.0 and s.samples_per_s > 0
+
+
+def test_the_checkpoint_holds_the_run_and_the_untouched_teacher(trained, collection):
+    out, s = trained
+    ckpt = load_checkpoint(out / "last.pt")
+    assert ckpt["step"] == 16 and ckpt["teacher_sha256"] == load_teacher(collection.teacher).sha256
+    assert {"optimizer", "scheduler", "rng", "config", "frame_schema"} <= set(ckpt)
+    model = model_from_checkpoint(ckpt)
+    assert weights_sha256(model) == s.rank_weight_sha256[0]
+    frozen = load_teacher(collection.teacher).model.state_dict()
+    for k, v in model.teacher.state_dict().items():
+        torch.testing.assert_close(v, frozen[k], rtol=0, atol=0)  # frozen: the action loss only flowed through it
+    assert ckpt["model"]["student.fuse.0.0.weight"].shape[0] == 8  # the tiny recipe was trained, not a default
+
+
+def test_an_existing_run_is_not_overwritten_and_resume_checks_the_config(trained, collection):
+    out, _ = trained
+    before = (out / "last.pt").read_bytes()
+    with pytest.raises(TrainError, match="--resume"):
+        train(tiny_config(epochs=20), collection.root, collection.teacher, out, max_steps=1, **FAST)
+    with pytest.raises(TrainError, match="another config.*epochs"):
+        train(tiny_config(epochs=3), collection.root, collection.teacher, out, resume=True, **FAST)
+    assert (out / "last.pt").read_bytes() == before
+
+
+def test_resume_takes_the_same_next_step_as_an_uninterrupted_run(collection, tmp_path):
+    cfg = tiny_config(epochs=4, batch_size=2)
+    kw = dict(val_fraction=0.4, **FAST)
+    full = train(cfg, collection.root, collection.teacher, tmp_path / "full", max_steps=4, **kw)
+    assert full.val_episodes and 3 % full.steps_per_epoch != 0  # the resumed step starts mid-epoch
+    train(cfg, collection.root, collection.teacher, tmp_path / "cut", max_steps=3, **kw)
+    resumed = train(cfg, collection.root, collection.teacher, tmp_path / "cut", max_steps=4, resume=True, **kw)
+    a = [r for r in read_metrics(tmp_path / "full" / "metrics.jsonl") if r["split"] == "train"]
+    b = [r for r in read_metrics(tmp_path / "cut" / "metrics.jsonl") if r["split"] == "train"]
+    assert [r["step"] for r in b] == [1, 2, 3, 4]
+    for key in ("loss/total", "loss/align", "loss/action", "loss/seg", "lr", "grad_norm"):
+        assert a[3][key] == b[3][key], key  # bit-identical step 4
+    assert resumed.rank_weight_sha256 == full.rank_weight_sha256
+    assert (tmp_path / "cut" / "best.pt").exists()
+    val = [r for r in read_metrics(tmp_path / "cut" / "metrics.jsonl") if r["split"] == "val"]
+    assert val and all(np.isfinite(r["loss/total"]) for r in val)
+
+
+def test_a_teacher_other_than_the_datasets_is_refused_with_the_featurize_command(collection, tmp_path):
+    other = tmp_path / "other.pt"
+    random_teacher(other, seed=1)
+    with pytest.raises(TeacherMismatchError) as e:
+        train(tiny_config(), collection.root, other, tmp_path / "run", max_steps=1, **FAST)
+    msg = str(e.value)
+    assert "\n" not in msg and f"drivekit featurize {collection.root} --teacher {other}" in msg
+    assert not (tmp_path / "run").exists()
+
+    from cli.main import app
+
+    cfg = write_tiny_yaml(tmp_path / "tiny.yaml")
+    r = CliRunner().invoke(app, ["distill", "train", str(cfg), "--data", str(collection.root), "--teacher",
+                                 str(other), "--out", str(tmp_path / "run"), "--max-steps", "1"])
+    assert r.exit_code == 5 and "drivekit featurize" in r.output and "Traceback" not in r.output
+
+
+def test_validation_split_is_by_episode_deterministic_and_stable():
+    ids = [f"ep-{i:03d}" for i in range(200)]
+    tr, va = split_episodes(ids, 0.1)
+    assert (tr, va) == split_episodes(list(reversed(ids)), 0.1)
+    assert not set(tr) & set(va) and set(tr) | set(va) == set(ids)
+    assert 5 <= len(va) <= 40
+    _, va_more = split_episodes(ids + [f"new-{i}" for i in range(50)], 0.1)
+    assert set(va) <= set(va_more)  # growing a dataset never moves a validation episode into training
+    assert [len(x) for x in split_episodes(["a", "b"], 0.1)] == [1, 1]
+    assert split_episodes(["a", "b"], 0.0) == (["a", "b"], [])
+
+
+def test_cli_trains_and_prints_a_summary(collection, tmp_path):
+    from cli.main import app
+
+    cfg = write_tiny_yaml(tmp_path / "tiny.yaml", name="tiny_cli")
+    r = CliRunner().invoke(app, ["distill", "train", str(cfg), "--data", str(collection.root), "--teacher",
+                                 str(collection.teacher), "--out", str(tmp_path / "run"), "--max-steps", "2",
+                                 "--workers", "0", "--threads", "1", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert "trained 2 steps" in r.output
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["step"] == 2 and load_checkpoint(tmp_path / "run")["config"]["name"] == "tiny_cli"
