@@ -11,6 +11,8 @@ from cli.common import console, handle_errors
 def register(app: typer.Typer) -> None:
     from cli.agents import AGENT_HELP
 
+    register_study(app)
+
     @app.command("eval")
     @handle_errors
     def eval_cmd(
@@ -46,3 +48,41 @@ def register(app: typer.Typer) -> None:
                 for f in r.failures[:5]:
                     console.print(f"[yellow]failed:[/] {r.agent}: {f}", highlight=False)
             raise typer.Exit(1)
+
+
+def _print_study(r) -> None:
+    from pathlib import Path
+
+    lines = [f"done in {r.seconds / 60:.1f} min",
+             "  datasets:   " + ", ".join(f"{k} {v}" for k, v in r.datasets.items()),
+             f"  teacher:    {r.teacher}  (curves {r.teacher}.curves.png)"]
+    for name, run in r.runs.items():
+        lines.append(f"  agent {name}: {run}  (checkpoints last.pt/best.pt, curves {run}/curves/)")
+    if r.preview:
+        lines.append(f"  preview:    {r.preview}")
+    lines += [f"  frame grid: {r.out}/frame.png", f"  results:    {r.results_md}", "", Path(r.results_md).read_text()]
+    typer.echo("\n".join(lines))  # plain echo: paths must not be wrapped
+
+
+def register_study(app: typer.Typer) -> None:
+    @app.command()
+    @handle_errors
+    def demo(out: str = typer.Option("demo-out", help="folder for everything the demo writes"),
+             scale: float = typer.Option(1.0, help="multiply episode counts and training steps"),
+             workers: Optional[int] = typer.Option(None, help="simulator processes"),
+             quiet: bool = typer.Option(False, help="no progress bars")) -> None:
+        """The main job end to end at tiny size: expert data, teacher, distillation data (Zarr + MCAP),
+        DriveAdapter training, closed-loop evaluation; prints where everything is."""
+        from distill.pipeline import run_study
+        _print_study(run_study("demo", out, scale=scale, workers=workers, progress=not quiet))
+
+    @app.command()
+    @handle_errors
+    def study(out: str = typer.Option("runs/study", help="folder for everything the study writes"),
+              experiment: str = typer.Option("study", help="configs/experiments/NAME.yaml or a YAML path"),
+              scale: float = typer.Option(1.0, help="multiply episode counts and training steps (bigger machines)"),
+              workers: Optional[int] = typer.Option(None, help="simulator processes"),
+              quiet: bool = typer.Option(False, help="no progress bars")) -> None:
+        """The paper's Tables 1, 4 and 5 on our benchmark: every agent trained and evaluated closed loop."""
+        from distill.pipeline import run_study
+        _print_study(run_study(experiment, out, scale=scale, workers=workers, progress=not quiet))

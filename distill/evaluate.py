@@ -44,7 +44,10 @@ def evaluate_policy(policy_factory, benchmark: str, split: str = "eval", *, use_
                     agent_name: str | None = None) -> EvalResult:
     probe = policy_factory()
     name = agent_name or getattr(probe, "name", "agent")
-    schema_cfg = getattr(probe, "schema_config", None) or FrameSchemaConfig()
+    schema_cfg = getattr(probe, "schema_config", None)
+    if schema_cfg is None and getattr(probe, "schema", None) is not None:
+        schema_cfg = probe.schema.config  # a sensor-only agent drives with the sensors it was trained on
+    schema_cfg = schema_cfg or FrameSchemaConfig()
     schema_cfg = schema_cfg.with_(taps=())
     cfg = CollectConfig(store_every=EVAL_STORE_EVERY, max_steps=max_steps, use_rule=use_rule,
                         sensors=not probe.privileged, schema=schema_cfg)

@@ -1,0 +1,37 @@
+# The paper's Tables 1, 4 and 5 on our benchmark, sized to finish in about an hour on a 2-core CPU.
+# `drivekit study --scale K` multiplies episode counts and training steps for bigger machines.
+name: study
+benchmark: default
+workers: 2
+teacher:
+  expert_episodes: 27
+  dagger_rounds: 1
+  dagger_episodes: 18
+  epochs: 6
+  max_episode_steps: 300
+distill_data:
+  episodes: 27
+  max_steps: 300
+  store_every: 5
+  formats: [zarr]
+  cameras: {width: 64, height: 48}
+  lidar_max_points: 2048
+train:
+  max_steps: 150
+  batch_size: 8
+  student: {use_cameras: true}
+agents:                       # configs/distill/<name>.yaml
+  - bc_student
+  - student_frozen_teacher
+  - driveadapter
+  - wo_feature_alignment
+  - wo_mask
+  - wo_action_loss
+  - wo_raw_bev_feature
+  - unfrozen_teacher
+eval:
+  split: eval
+  episodes: 18
+  max_steps: 300
+  reference_agents: [expert, teacher, teacher+rule]
+preview: {scenario: intersection-left, seed: 3, max_steps: 300, every: 2}
