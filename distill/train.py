@@ -113,6 +113,19 @@ def cosine_lr_factor(step: int, total: int, warmup: int = 0, schedule: str = "co
     return 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
+def parameters_without_gradient(model: DistillModel, batch: dict, config: DistillConfig) -> list[str]:
+    """Trainable parameters the recipe's loss never reaches (e.g. the seg head when seg_loss is off): DDP must
+    look for unused parameters every step exactly when there are some. Probed in eval mode, so no BatchNorm
+    statistic moves."""
+    was_training = model.training
+    model.eval()
+    distill_loss(model(model_inputs(batch, model.student.fields)), batch, config)["total"].backward()
+    unused = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    model.zero_grad(set_to_none=True)
+    model.train(was_training)
+    return unused
+
+
 class EpochBatches(Sampler[list[int]]):
     """One epoch of a rank's batches: equal counts on every rank (DDP needs it) and `skip` first batches
     (a resumed run starts mid-epoch without reading the batches it already trained on)."""
@@ -274,8 +287,9 @@ def _train(config, data: Path, teacher_path: Path, out: Path, *, epochs, max_ste
         optimizer, lambda s: cosine_lr_factor(s, total_steps, config.optim.warmup_steps, config.optim.schedule))
     net = model
     if world > 1:
-        # not every trainable module feeds every recipe's loss (e.g. the seg head when seg_loss is off)
-        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+        probe = collate(train_ds.__getitems__(next(iter(sampler))))
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, find_unused_parameters=bool(parameters_without_gradient(model, batch_to(probe, dev), config)))
 
     step, best_val = 0, None
     if ckpt is not None:
@@ -328,27 +342,34 @@ def _train(config, data: Path, teacher_path: Path, out: Path, *, epochs, max_ste
         dist.all_reduce(t)
         return {k: float(v) for k, v in zip(keys, (t[:-1] / t[-1]).tolist())}
 
+    def sync_buffers() -> None:
+        # DDP broadcasts rank 0's buffers (BatchNorm statistics) before each forward; every rank's own last
+        # update is dropped here the same way, so validation and the final weights agree on every rank
+        if world > 1:
+            for b in model.buffers():
+                dist.broadcast(b, 0)
+
     @torch.no_grad()
-    def validate() -> dict:
+    def validate(term_names) -> dict:
+        sync_buffers()
         if val_loader is None:
             return {}
-        model.eval()  # the bare module: ranks hold different numbers of validation batches, so no collectives
-        sums: dict = {}
+        model.eval()  # the bare module: ranks may hold different numbers of validation batches
+        sums = dict.fromkeys(sorted(term_names), 0.0)  # the same keys on every rank, even one with no batch
         n = 0
         for batch in val_loader:
             batch = batch_to(batch, dev)
             terms = distill_loss(model(model_inputs(batch, model.student.fields)), batch, config)
             b = len(batch["rule_override"])
             for k, v in terms.items():
-                sums[k] = sums.get(k, 0.0) + float(v) * b
+                sums[k] += float(v) * b
             n += b
         model.train()
         if world > 1:
-            keys = sorted(sums)
-            t = torch.tensor([sums[k] for k in keys] + [n], dtype=torch.float64)
+            t = torch.tensor([*sums.values(), n], dtype=torch.float64)
             dist.all_reduce(t)
-            sums, n = dict(zip(keys, t[:-1].tolist())), float(t[-1])
-        return {k: v / max(n, 1) for k, v in sums.items()}
+            sums, n = dict(zip(sums, t[:-1].tolist())), float(t[-1])
+        return {k: v / n for k, v in sums.items()} if n else {}
 
     # ----------------------------------------------------------------- the loop
     eval_every = eval_every or steps_per_epoch
@@ -395,7 +416,7 @@ def _train(config, data: Path, teacher_path: Path, out: Path, *, epochs, max_ste
                 finished = step >= stop
                 improved = False
                 if step % eval_every == 0 or end_of_epoch or finished:
-                    last_val = validate()
+                    last_val = validate(terms)
                     if last_val:
                         log.write({"split": "val", "step": step, "epoch": epoch,
                                    **{f"loss/{k}": v for k, v in last_val.items()}})
@@ -414,6 +435,7 @@ def _train(config, data: Path, teacher_path: Path, out: Path, *, epochs, max_ste
     log.close()
 
     # ----------------------------------------------------------------- every rank ends with the same weights
+    sync_buffers()
     hashes = [weights_sha256(model)]
     if world > 1:
         hashes = [None] * world

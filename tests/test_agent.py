@@ -23,7 +23,7 @@ from distill_helpers import SMALL, shared_collection, tiny_config
 FAST = dict(workers=0, threads=1, progress=False, val_fraction=0.0)
 RECIPES = sorted(p.stem for p in (configs_dir() / "distill").glob("*.yaml"))
 # one recipe per code path of the agent (what feeds the teacher, which adapters, raw feature); the others only
-# change loss switches and run with --runslow-style `-m slow`
+# change loss switches or freezing and run under `-m slow`
 DEFAULT_RECIPES = {"driveadapter", "bc_student", "student_frozen_teacher", "target_cnn4", "target_latent",
                    "adapters_late", "wo_raw_bev_feature"}
 

@@ -26,16 +26,16 @@ def collection(tmp_path_factory):
 @pytest.fixture(scope="module")
 def trained(collection, tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "run"
-    summary = train(tiny_config(epochs=20), collection.root, collection.teacher, out, max_steps=16,
+    summary = train(tiny_config(epochs=20), collection.root, collection.teacher, out, max_steps=12,
                     val_fraction=0.0, **FAST)
     return out, summary
 
 
 def test_a_short_real_run_lowers_the_loss_and_writes_its_records(trained, collection):
     out, s = trained
-    assert s.step == 16 and s.train_samples == collection.frames  # episodes ended off the road: nothing trimmed
+    assert s.step == 12 and s.train_samples == collection.frames  # episodes ended off the road: nothing trimmed
     train_recs = [r for r in read_metrics(out / "metrics.jsonl") if r["split"] == "train"]
-    assert [r["step"] for r in train_recs] == list(range(1, 17))
+    assert [r["step"] for r in train_recs] == list(range(1, 13))
     total = np.array([r["loss/total"] for r in train_recs])
     assert total[-4:].mean() < 0.8 * total[:4].mean(), total
     # every term of the recipe is logged, and they add up to the total
@@ -44,7 +44,7 @@ def test_a_short_real_run_lowers_the_loss_and_writes_its_records(trained, collec
     # cosine decay from the configured lr over epochs * steps_per_epoch, gradient norms recorded
     lrs = np.array([r["lr"] for r in train_recs])
     assert lrs[0] == pytest.approx(1e-3) and (np.diff(lrs) < 0).all()
-    assert lrs[-1] == pytest.approx(1e-3 * cosine_lr_factor(15, 20 * s.steps_per_epoch))
+    assert lrs[-1] == pytest.approx(1e-3 * cosine_lr_factor(11, 20 * s.steps_per_epoch))
     assert all(np.isfinite(r["grad_norm"]) and r["grad_norm"] > 0 for r in train_recs)
     for term in ("total", "align", "action", "seg"):
         png = iio.imread(out / "curves" / f"{term}.png")
@@ -55,7 +55,7 @@ def test_a_short_real_run_lowers_the_loss_and_writes_its_records(trained, collec
 def test_the_checkpoint_holds_the_run_and_the_untouched_teacher(trained, collection):
     out, s = trained
     ckpt = load_checkpoint(out / "last.pt")
-    assert ckpt["step"] == 16 and ckpt["teacher_sha256"] == load_teacher(collection.teacher).sha256
+    assert ckpt["step"] == 12 and ckpt["teacher_sha256"] == load_teacher(collection.teacher).sha256
     assert {"optimizer", "scheduler", "rng", "config", "frame_schema"} <= set(ckpt)
     model = model_from_checkpoint(ckpt)
     assert weights_sha256(model) == s.rank_weight_sha256[0]

@@ -1,0 +1,43 @@
+"""`torchrun --nproc-per-node 2` DDP training on CPU (gloo): both ranks end with the same weights."""
+import json
+import os
+import subprocess
+import sys
+
+import torch
+
+from distill.checkpoint import load_checkpoint, model_from_checkpoint
+from distill.curves import read_metrics
+from distill.model import build_distill_model
+from distill.teacher import load_teacher
+from distill.train import weights_sha256
+
+from distill_helpers import shared_collection, tiny_config, write_tiny_yaml
+
+
+def test_two_process_ddp_ends_with_identical_weights_on_both_ranks(tmp_path_factory, tmp_path):
+    c = shared_collection(tmp_path_factory)
+    cfg = write_tiny_yaml(tmp_path / "tiny.yaml", epochs=2)
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "cli.main", "distill", "train", str(cfg), "--data", str(c.root), "--teacher", str(c.teacher),
+           "--out", str(out), "--max-steps", "3", "--workers", "0", "--threads", "1", "--quiet",
+           "--val-fraction", "0.4"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "trained 3 steps" in r.stdout and r.stdout.count("trained") == 1  # rank 0 alone reports
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["step"] == 3
+    hashes = summary["rank_weight_sha256"]
+    assert len(hashes) == 2 and hashes[0] == hashes[1]
+    trained = model_from_checkpoint(load_checkpoint(out / "last.pt"))
+    assert weights_sha256(trained) == hashes[0]  # what rank 0 saved is what both ranks hold
+
+    # the run moved the weights away from the seeded initialisation every rank started from
+    torch.manual_seed(0)
+    initial = build_distill_model(tiny_config(epochs=2), load_teacher(c.teacher).model, trained.student.schema)
+    assert weights_sha256(initial) != hashes[0]
+    recs = [x for x in read_metrics(out / "metrics.jsonl") if x["split"] == "train"]
+    assert [x["batch"] for x in recs] == [4, 4, 4]  # the global batch: 2 samples on each rank
+    assert summary["steps_per_epoch"] == summary["train_samples"] // 4
