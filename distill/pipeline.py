@@ -97,7 +97,8 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     teacher = teacher_dir / "teacher.pt"
     if not teacher.exists():
         tcfg = TeacherTrainConfig.from_yaml()
-        tcfg = replace(tcfg, max_episode_steps=tcfg_d.get("max_episode_steps"))
+        tcfg = replace(tcfg, max_episode_steps=tcfg_d.get("max_episode_steps"),
+                       store_every=int(tcfg_d.get("store_every", tcfg.store_every)))
         log(f"[1/5] teacher: expert data, behaviour cloning and {tcfg_d.get('dagger_rounds', 0)} DAgger round(s)")
         run_dagger(teacher_dir, tcfg, rounds=int(tcfg_d.get("dagger_rounds", 0)),
                    episodes_per_round=_scaled(tcfg_d.get("dagger_episodes", 0), scale),

@@ -4,20 +4,21 @@ name: study
 benchmark: default
 workers: 2
 teacher:
-  expert_episodes: 27
+  expert_episodes: 18
   dagger_rounds: 1
-  dagger_episodes: 18
-  epochs: 6
-  max_episode_steps: 300
+  dagger_episodes: 9
+  epochs: 3
+  store_every: 5
+  max_episode_steps: 250
 distill_data:
-  episodes: 27
-  max_steps: 300
+  episodes: 18
+  max_steps: 250
   store_every: 5
   formats: [zarr]
   cameras: {width: 64, height: 48}
   lidar_max_points: 2048
 train:
-  max_steps: 150
+  max_steps: 60
   batch_size: 8
   student: {use_cameras: true}
 agents:                       # configs/distill/<name>.yaml
@@ -31,7 +32,7 @@ agents:                       # configs/distill/<name>.yaml
   - unfrozen_teacher
 eval:
   split: eval
-  episodes: 18
-  max_steps: 300
+  episodes: 9
+  max_steps: 250
   reference_agents: [expert, teacher, teacher+rule]
-preview: {scenario: intersection-left, seed: 3, max_steps: 300, every: 2}
+preview: {scenario: intersection-left, seed: 3, max_steps: 250, every: 2}
