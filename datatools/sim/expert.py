@@ -89,8 +89,9 @@ class RuleBasedExpert:
         route = self._route_for(scene)
         ego = scene.ego
         pos = np.array([ego.x, ego.y])
-        k0 = int(scene.route_progress_m)  # the route is sampled at ~1 m
-        s_e, _, _ = project(route.pts, route.s_cum, pos, lo=k0 - 15, hi=k0 + 40)
+        # search near the progress the simulator reports, so a route passing near itself cannot confuse us
+        lo, hi = np.searchsorted(route.s_cum, [scene.route_progress_m - 15.0, scene.route_progress_m + 40.0])
+        s_e, _, _ = project(route.pts, route.s_cum, pos, lo=int(lo) - 1, hi=int(hi) + 1)
         steer = self._steer(scene, route, s_e)
         accel = self._accel(scene, route, s_e)
         return np.array([np.clip(accel / MAX_ACCEL, -1.0, 1.0), steer], dtype=np.float32)
@@ -163,14 +164,16 @@ class RuleBasedExpert:
         hit &= (idx > 0) & (idx < len(r.pts) - 1)  # beside the window's ends is not beside the route
         if not hit.any():
             return None
-        s_hit = float(r.s[idx[hit]].min())
-        along = float(np.hypot(aw.vx[i], aw.vy[i]) * max(np.cos(aw.yaw[i] - r.h[idx[hit]].min()), 0.0))
-        return Constraint("leader", int(aw.ids[i]), s_hit - s_e - 0.5 * ego.length, along)
+        k = idx[hit][np.argmin(r.s[idx[hit]])]  # the route vertex beside its nearest intruding point
+        along = float(np.hypot(aw.vx[i], aw.vy[i]) * max(np.cos(aw.yaw[i] - r.h[k]), 0.0))
+        return Constraint("leader", int(aw.ids[i]), float(r.s[k]) - s_e - 0.5 * ego.length, along)
 
-    def _junction_line(self, scene: SceneState, s_in: float, s_e: float, stop_dist: float) -> float | None:
-        """Gap to the entry of the junction holding route position s_in, if we can still stop there."""
+    def _junction_line(self, scene: SceneState, s_in: float, s_e: float, stop_dist: float,
+                       beyond_m: float = 0.0) -> float | None:
+        """Gap to the entry of the junction holding route position s_in (or up to beyond_m past its exit),
+        if we can still stop there."""
         for j0, j1 in scene.route_junctions:
-            if j0 <= s_in <= j1:
+            if j0 <= s_in <= j1 + beyond_m:
                 gap = j0 - s_e - 0.5 * scene.ego.length + self.p.stop_gap_m
                 if gap > 0.0 and gap - self.p.stop_gap_m >= stop_dist:
                     return float(gap)
@@ -281,8 +284,8 @@ class RuleBasedExpert:
             return Constraint("leader", aid, s_a - s_e - 0.5 * (ego.length + l_a), speed * cos_in)
         if cos_out > p.align_cos:  # joins our route (at any angle) and drives along it
             s_merge = float(sig[i0])
-            if s_e + 0.5 * ego.length > s_merge - 1.0 or u[i0] / max(speed, 0.1) > p.horizon_s:
-                return None  # we are already at the merge point, or it is far off
+            if u[i0] / max(speed, 0.1) > p.horizon_s:
+                return None  # far off
             s_virtual = s_merge - u[i0]  # where it would be on our route at its own distance to the merge
             gap = s_virtual - s_e - 0.5 * (ego.length + l_a)
             if gap > 0:
@@ -291,8 +294,15 @@ class RuleBasedExpert:
             t_clear = self._arrival(s_merge - s_e + 0.5 * ego.length + 1.0, v, v0)
             if t_them >= t_clear:
                 return None  # we are through the merge point before it arrives: it follows us (it sees us there)
-            # about level with us: let it in, waiting short of the merge point if need be
-            return Constraint("yield", aid, s_merge - s_e - 0.5 * ego.length - 1.0, 0.0)
+            # it arrives while we are at the merge point: let it in, from the junction's entry if we can still
+            # stop there (waiting inside leaves us across everyone else's paths), else short of the merge point
+            line = self._junction_line(scene, s_merge, s_e, v * v / (2.0 * 0.8 * p.decel_max), beyond_m=ego.length)
+            if line is not None:
+                return Constraint("yield", aid, line, 0.0)
+            stop_gap = s_merge - s_e - 0.5 * ego.length - 1.0
+            if stop_gap > 0:
+                return Constraint("yield", aid, stop_gap, 0.0)
+            return Constraint("merge", aid, 0.1, 0.0)  # already at it: stand, rather than drive into its side
         # crossing: compare the time windows in which each of us occupies the shared stretch
         s_in, s_out = float(sig[i0:i1 + 1].min()), float(sig[i0:i1 + 1].max())
         d_in = s_in - s_e - 0.5 * ego.length
