@@ -48,6 +48,7 @@ class DistillAgent:
         self.layout = self.model.layout
         self.use_predicted_bev = use_predicted_bev
         self.privileged = not use_predicted_bev
+        self.needs_sensors = True  # the student reads sensors even when the ground-truth BEV feeds the teacher
         if not use_predicted_bev and self.config.target != "bev":
             raise ConfigError(f"{ckpt['path']}: recipe {self.config.name!r} (target {self.config.target}) feeds no "
                               "BEV to the teacher, so there is no predicted BEV to replace; use_predicted_bev=False "

@@ -50,7 +50,7 @@ def evaluate_policy(policy_factory, benchmark: str, split: str = "eval", *, use_
     schema_cfg = schema_cfg or FrameSchemaConfig()
     schema_cfg = schema_cfg.with_(taps=())
     cfg = CollectConfig(store_every=EVAL_STORE_EVERY, max_steps=max_steps, use_rule=use_rule,
-                        sensors=not probe.privileged, schema=schema_cfg)
+                        sensors=bool(getattr(probe, "needs_sensors", not probe.privileged)), schema=schema_cfg)
     del probe
     plans = plan_episodes(load_benchmark(benchmark).split(split), episodes, prefix=f"{benchmark}-{split}-")
     s = drive(plans, cfg, policy_factory, root=None, workers=workers, progress=progress, label=f"eval {name}")

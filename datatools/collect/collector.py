@@ -92,6 +92,7 @@ class EpisodeRunner:
             from datatools.sim.safety_rule import SafetyRule
             self.rule = SafetyRule()
         self.rasterizer = BevRasterizer(self.schema.layout)
+        self.needs_sensors = bool(getattr(policy, "needs_sensors", not policy.privileged))
         self.tap_fields = [n for n in self.schema.names if n.startswith("teacher.") and n.split(".", 1)[1] in cfg.schema.taps]
 
     def run(self, plan: EpisodePlan, sink: FrameSink, worker: int = 0,
@@ -121,7 +122,7 @@ class EpisodeRunner:
             while True:
                 history.push(scene)
                 store = step % cfg.store_every == 0
-                obs = self._observe(scene, history, sensors, prev_triple, need_sensors=store or not self.policy.privileged)
+                obs = self._observe(scene, history, sensors, prev_triple, need_sensors=store or self.needs_sensors)
                 out = self.policy.act(obs if self.policy.privileged else sensor_only(obs))
                 policy_native = np.clip(np.asarray(out.native, np.float32), -1, 1)
                 if cfg.use_rule:

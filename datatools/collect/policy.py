@@ -35,6 +35,8 @@ class PolicyOutput:
 class Policy(Protocol):
     name: str
     privileged: bool  # True: needs obs.bev / obs.scene; False: sensors only
+    # optional attribute `needs_sensors` (default: not privileged): the collector renders cameras / LiDAR at
+    # every step for such a policy, not only on stored frames
 
     def reset(self, seed: int) -> None: ...
 

@@ -1,0 +1,29 @@
+# The smallest run of the whole pipeline: what the end-to-end test drives (tests/test_demo.py).
+name: tiny
+benchmark: smoke
+workers: 2
+teacher:
+  expert_episodes: 2
+  dagger_rounds: 0
+  dagger_episodes: 0
+  epochs: 1
+  store_every: 5
+  max_episode_steps: 40
+distill_data:
+  episodes: 2
+  max_steps: 30
+  store_every: 5
+  formats: [zarr, mcap]
+  cameras: {width: 32, height: 24}
+  lidar_max_points: 256
+train:
+  max_steps: 3
+  batch_size: 4
+  student: {use_cameras: true}
+agents: [driveadapter]
+eval:
+  split: eval
+  episodes: 2
+  max_steps: 30
+  reference_agents: [teacher+rule]
+preview: {scenario: highway, seed: 0, max_steps: 12, every: 2}
