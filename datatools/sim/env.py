@@ -4,6 +4,12 @@ The wrapped environments are highway-env's own, made quiet: continuous control w
 never reverses, no rewards (roundabout-v0's reward crashes under continuous actions), no observation
 work, no termination of their own. Episode ends, route, command and every coordinate of the
 ``SceneState`` are decided here, in the ISO frame.
+
+Traffic changes against stock highway-env, each for a failure seen in its episodes: IDM drivers see
+leaders on the next lane (else they rear-end a car entering a junction), never reverse, and other cars
+that crashed among themselves or stand gridlocked in a junction are taken off the road after a few
+seconds (ScenarioConfig.clear_crashed_s / clear_stalled_s). The intersection's spawn chance is per second,
+not per policy step.
 """
 from __future__ import annotations
 
