@@ -92,6 +92,10 @@ def test_route_reaches_destination(family):
     expected = {"intersection-left": {CMD_LEFT}, "intersection-right": {CMD_RIGHT},
                 "intersection-straight": {CMD_STRAIGHT}, "roundabout": {CMD_STRAIGHT}}.get(family, set())
     assert commands == expected
+    for (j0, j1), (_, _, cmd) in zip(s.route_junctions, route.maneuvers):
+        # the command is given before the junction, held through it, and dropped after it
+        assert route.command_at(j0 - 5.0) == route.command_at(j1 - 1.0) == cmd
+        assert route.command_at(j1 + 5.0) == 0
     # the turn goes the way the command says, in the ISO frame (left = counter-clockwise)
     h = np.unwrap(np.arctan2(*np.diff(s.route_world, axis=0)[:, ::-1].T))
     turn = np.degrees(h[-1] - h[0])
@@ -184,6 +188,14 @@ def test_outcomes_timeout_stuck_offroad_collision():
         s = sim.step([1.0, 0.0])
     assert s.outcome == "collision" and s.collision and s.step < 20
     assert set(o for o in ("timeout", "stuck", "off_road", "collision")) <= set(OUTCOMES)
+
+
+def test_every_scenario_file_loads():
+    from datatools.sim.scenarios import list_scenarios
+    names = list_scenarios()
+    cfgs = [load_scenario(n) for n in names]
+    assert {c.family for c in cfgs} == set(FAMILIES) and all(c.name == n for c, n in zip(cfgs, names))
+    assert all(c.policy_hz == 10 and c.max_steps == round(c.duration_s * 10) for c in cfgs)
 
 
 def test_bad_input_gives_clear_errors(tmp_path):
