@@ -23,7 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def _cfg(steps: int):
     from datatools.collect import CollectConfig
-    return CollectConfig(max_steps=steps)
+    from schemas import FrameSchemaConfig
+    return CollectConfig(max_steps=steps, schema=FrameSchemaConfig(taps=()))  # the expert has no taps
 
 
 def _plans(n: int, families=("highway", "merge")):
@@ -78,7 +79,8 @@ from datatools.collect import EpisodeRunner, CollectConfig, plan_episodes
 from datatools.sim.expert import RuleBasedExpert
 from datatools.store.dataset import DatasetWriter
 n, steps = int(sys.argv[1]), int(sys.argv[2])
-runner = EpisodeRunner(CollectConfig(max_steps=steps), RuleBasedExpert())
+from schemas import FrameSchemaConfig
+runner = EpisodeRunner(CollectConfig(max_steps=steps, schema=FrameSchemaConfig(taps=())), RuleBasedExpert())
 plans = plan_episodes([("highway", 200 + i) for i in range(n)])
 with tempfile.TemporaryDirectory() as d:
     with DatasetWriter(d, runner.schema, threaded=True, max_shard_frames=64) as w:

@@ -54,7 +54,9 @@ def split_by_family(plans: list[EpisodePlan], workers: int) -> list[list[Episode
     for p in plans:
         by_family.setdefault(p.family, []).append(p)
     total = len(plans)
-    target = max(1, -(-total // max(1, workers * 2)))  # about two tasks per worker for balance
+    # one task per worker where the families allow: every task is a fresh process (imports, map caches), so
+    # fewer, longer tasks spend less time starting up
+    target = max(1, -(-total // max(1, workers)))
     tasks: list[list[EpisodePlan]] = []
     for fam_plans in by_family.values():
         for i in range(0, len(fam_plans), target):
