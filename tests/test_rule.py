@@ -50,8 +50,11 @@ def test_heading_difference_filter_for_vehicles():
     # a car crossing our path at 90 deg, 17 deg off our heading line: filtered out
     crossing = (8.0, 8.0 * np.tan(np.radians(17)), np.pi / 2, 5.0, 0)
     assert rule.check(scene_with([crossing]))[0] == RULE_NONE
-    # the same car nearly dead ahead (within 15 deg) fires whatever its heading
+    # the same car nearly dead ahead (within 15 deg) fires whatever its heading, if it moves
     assert rule.check(scene_with([(8.0, 1.0, np.pi / 2, 5.0, 0)]))[0] == RULE_VEHICLE
+    assert rule.check(scene_with([(8.0, 1.0, np.pi, 0.0, 0)]))[0] == RULE_NONE  # stopped, facing us
+    tcp = SafetyRule(SafetyRuleParams(lateral_limit_m=None, dead_ahead_min_speed=0.0, imminent_horizon_s=None))
+    assert tcp.check(scene_with([(8.0, 1.0, np.pi, 0.0, 0)]))[0] == RULE_VEHICLE
     # a static obstacle is not filtered by heading
     assert rule.check(scene_with([crossing[:4] + (2,)]))[0] == RULE_VEHICLE
 
@@ -65,6 +68,8 @@ def test_pedestrian_line_test_and_imminent_collision():
     side = (3.0, 2.2, np.pi / 2, 2.0, 0)
     assert rule.check(scene_with([side]))[0] == RULE_IMMINENT
     assert SafetyRule(SafetyRuleParams(imminent_horizon_s=None)).check(scene_with([side]))[0] == RULE_NONE
+    # standing still, the same car beside our bumper is no hazard (it would hold us while it waits for us)
+    assert rule.check(scene_with([side], speed=0.0))[0] == RULE_NONE
 
 
 def test_lateral_limit_is_the_only_deviation_from_tcp():

@@ -2,6 +2,9 @@
 
 Vehicles: hazard when within max(10 m, 3 |v|) of the ego, inside a 30 deg cone around its heading, and
 heading within 60 deg of ours (unless very close to dead ahead: inside 15 deg and the look-ahead).
+drivekit's deviations, each from a failure measured on highway-env (SafetyRuleParams restores TCP):
+a lateral limit of 2.5 m, the dead-ahead exception only for moving cars, and a 'collision_imminent'
+check of the strip our bumper sweeps in 0.5 s.
 Pedestrians: hazard when the ego's 10 m heading ray crosses the pedestrian's walking segment (from 3 m
 behind it to 8 m ahead). When it fires: steer x 0.5, throttle 0, brake 1 (native accel -1).
 Everything is read in the ego frame of the SceneState, so the rule needs no map.
@@ -24,14 +27,17 @@ class SafetyRuleParams:
     lookahead_time_s: float = 3.0
     cone_deg: float = 30.0
     heading_diff_deg: float = 60.0
-    dead_ahead_deg: float = 15.0  # any heading counts this close to dead ahead
+    dead_ahead_deg: float = 15.0  # any heading counts this close to dead ahead ...
+    # ... if it moves (drivekit): in a turn our heading line sweeps over the oncoming lane, where
+    # highway-env's IDM cars stop for us; TCP's rule then waits for them as they wait for us, forever
+    dead_ahead_min_speed: float = 0.5
     walker_ray_m: float = 10.0
     walker_back_m: float = 3.0
     walker_ahead_m: float = 8.0
-    # drivekit addition: a box about to touch ours (ego box grown forward by v * this) fires
+    # drivekit addition: a box inside the strip our front bumper sweeps in this many seconds fires
     # "collision_imminent" whatever the cone says; None turns it off
     imminent_horizon_s: float | None = 0.5
-    imminent_margin_m: float = 0.3
+    imminent_margin_m: float = 0.0
     # drivekit addition: ignore vehicles further than this to the side of our heading line. TCP's cone
     # alone reaches 3 s ahead, i.e. 75 m and every car in the next lanes at highway speed, and fired on
     # 100% of the expert's highway steps (bench/sim.py); None gives TCP's rule exactly
@@ -81,6 +87,7 @@ class SafetyRule:
         dist = np.hypot(a.x, a.y)
         angle_to = np.degrees(np.abs(np.arctan2(a.y, a.x)))
         heading_diff = np.degrees(np.abs(np.arctan2(np.sin(a.yaw), np.cos(a.yaw))))
+        moving = np.hypot(a.vx, a.vy) >= p.dead_ahead_min_speed
         for i in np.argsort(dist):
             kind = int(a.kind[i])
             if kind == KIND_PEDESTRIAN:
@@ -90,7 +97,7 @@ class SafetyRule:
             if dist[i] > reach or angle_to[i] > p.cone_deg:
                 continue
             if kind == KIND_VEHICLE and heading_diff[i] > p.heading_diff_deg and not (
-                    angle_to[i] < p.dead_ahead_deg and dist[i] < reach):
+                    angle_to[i] < p.dead_ahead_deg and dist[i] < reach and moving[i]):
                 continue
             if p.lateral_limit_m is not None and abs(a.y[i]) > p.lateral_limit_m:
                 continue
@@ -107,16 +114,19 @@ class SafetyRule:
         return _segments_intersect(np.zeros(2), np.array([p.walker_ray_m, 0.0]), start, p.walker_ahead_m * d)
 
     def _imminent(self, scene: SceneState) -> int:
+        """An actor's box inside the strip our front bumper sweeps in the next imminent_horizon_s.
+
+        The strip starts at the bumper and grows with our speed, so two cars standing close never fire
+        it (a stopped car beside our bumper would otherwise hold us forever while it waits for us)."""
         ego, a, p = scene.ego, scene.actors, self.p
-        grow = max(0.0, ego.speed) * p.imminent_horizon_s
-        m = p.imminent_margin_m
-        hl, hw = 0.5 * ego.length + m, 0.5 * ego.width + m
-        # the front half only: braking for a car about to touch our rear would only make it worse
-        box = np.array([[hl + grow, hw], [hl + grow, -hw], [0.0, -hw], [0.0, hw]])
-        reach = hl + grow + 8.0
+        reach = max(0.0, ego.speed) * p.imminent_horizon_s
+        if reach < 0.05:
+            return -1
+        front, hw = 0.5 * ego.length, 0.5 * ego.width + p.imminent_margin_m
+        strip = np.array([[front + reach, hw], [front + reach, -hw], [front, -hw], [front, hw]])
         corners = a.corners()
-        for i in np.flatnonzero(np.hypot(a.x, a.y) < reach):
-            if _boxes_overlap(box, corners[i]):
+        for i in np.flatnonzero(np.hypot(a.x, a.y) < front + reach + 8.0):
+            if _boxes_overlap(strip, corners[i]):
                 return int(i)
         return -1
 
