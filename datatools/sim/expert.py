@@ -283,40 +283,51 @@ class RuleBasedExpert:
                 return None  # a follower: its job
             return Constraint("leader", aid, s_a - s_e - 0.5 * (ego.length + l_a), speed * cos_in)
         if cos_out > p.align_cos:  # joins our route (at any angle) and drives along it
-            s_merge = float(sig[i0])
-            if u[i0] / max(speed, 0.1) > p.horizon_s:
-                return None  # far off
-            s_virtual = s_merge - u[i0]  # where it would be on our route at its own distance to the merge
-            gap = s_virtual - s_e - 0.5 * (ego.length + l_a)
-            if gap > 0:
-                return Constraint("merge", aid, gap, speed)  # it gets in first: follow it already
-            t_them = max(u[i0] - 0.5 * l_a, 0.0) / max(speed, 0.1)
-            t_clear = self._arrival(s_merge - s_e + 0.5 * ego.length + 1.0, v, v0)
-            if t_them >= t_clear:
-                return None  # we are through the merge point before it arrives: it follows us (it sees us there)
-            # it arrives while we are at the merge point: let it in, from the junction's entry if we can still
-            # stop there (waiting inside leaves us across everyone else's paths), else short of the merge point
-            line = self._junction_line(scene, s_merge, s_e, v * v / (2.0 * 0.8 * p.decel_max), beyond_m=ego.length)
-            if line is not None:
-                return Constraint("yield", aid, line, 0.0)
-            stop_gap = s_merge - s_e - 0.5 * ego.length - 1.0
-            if stop_gap > 0:
-                return Constraint("yield", aid, stop_gap, 0.0)
-            return Constraint("merge", aid, 0.1, 0.0)  # already at it: stand, rather than drive into its side
-        # crossing: compare the time windows in which each of us occupies the shared stretch
+            return self._merge(scene, aid, l_a, float(sig[i0]), float(u[i0]), speed, s_e, v, v0)
         s_in, s_out = float(sig[i0:i1 + 1].min()), float(sig[i0:i1 + 1].max())
+        return self._crossing(scene, aid, l_a, s_in, s_out, float(u[i0]), float(u[i1]), speed, s_e, v, v0)
+
+    def _merge(self, scene: SceneState, aid: int, l_a: float, s_merge: float, u_in: float, speed: float,
+               s_e: float, v: float, v0: float) -> Constraint | None:
+        """A car whose path joins our route at s_merge, u_in metres ahead of it."""
+        p, ego = self.p, scene.ego
+        if u_in / max(speed, 0.1) > p.horizon_s:
+            return None  # far off
+        s_virtual = s_merge - u_in  # where it would be on our route at its own distance to the merge
+        gap = s_virtual - s_e - 0.5 * (ego.length + l_a)
+        if gap > 0:
+            return Constraint("merge", aid, gap, speed)  # it gets in first: follow it already
+        t_them = max(u_in - 0.5 * l_a, 0.0) / max(speed, 0.1)
+        t_clear = self._arrival(s_merge - s_e + 0.5 * ego.length + 1.0, v, v0)
+        if t_them >= t_clear:
+            return None  # we are through the merge point before it arrives: it follows us (it sees us there)
+        # it arrives while we are at the merge point: let it in, from the junction's entry if we can still
+        # stop there (waiting inside leaves us across everyone else's paths), else short of the merge point
+        line = self._junction_line(scene, s_merge, s_e, v * v / (2.0 * 0.8 * p.decel_max), beyond_m=ego.length)
+        if line is not None:
+            return Constraint("yield", aid, line, 0.0)
+        stop_gap = s_merge - s_e - 0.5 * ego.length - 1.0
+        if stop_gap > 0:
+            return Constraint("yield", aid, stop_gap, 0.0)
+        return Constraint("merge", aid, 0.1, 0.0)  # already at it: stand, rather than drive into its side
+
+    def _crossing(self, scene: SceneState, aid: int, l_a: float, s_in: float, s_out: float, u_in: float,
+                  u_out: float, speed: float, s_e: float, v: float, v0: float) -> Constraint | None:
+        """A car whose path crosses our route on [s_in, s_out] (its own arc length [u_in, u_out]): compare
+        the time windows in which each of us occupies the shared stretch."""
+        p, ego = self.p, scene.ego
         d_in = s_in - s_e - 0.5 * ego.length
         d_out = s_out - s_e + 0.5 * ego.length
         if d_out < 0:
             return None
-        touching = u[i0] - 0.5 * l_a <= 0.0
+        touching = u_in - 0.5 * l_a <= 0.0
         if speed < 0.3:
             if not touching:
                 return None  # standing still outside our way
             t_a_in, t_a_out = 0.0, np.inf
         else:
-            t_a_in = 0.0 if touching else (u[i0] - 0.5 * l_a) / speed
-            t_a_out = (u[i1] + 0.5 * l_a) / speed
+            t_a_in = 0.0 if touching else (u_in - 0.5 * l_a) / speed
+            t_a_out = (u_out + 0.5 * l_a) / speed
         t_e_in, t_e_out = self._arrival(d_in, v, v0), self._arrival(d_out, v, v0)
         b = p.time_buffer_s
         stop_dist = v * v / (2.0 * 0.8 * p.decel_max)
