@@ -19,6 +19,7 @@ distill_data:                 # collected with the frozen teacher + rule, sensor
 train:                        # distill/train.py, per agent
   max_steps: 20
   batch_size: 8
+  threads: 1
   student: {use_cameras: true}
 agents: [driveadapter]
 eval:

@@ -20,6 +20,7 @@ distill_data:
 train:
   max_steps: 60
   batch_size: 8
+  threads: 1                  # torch intra-op threads per training process: on 2 shared cores 1 is fastest
   student: {use_cameras: true}
 agents:                       # configs/distill/<name>.yaml
   - bc_student
@@ -32,7 +33,7 @@ agents:                       # configs/distill/<name>.yaml
   - unfrozen_teacher
 eval:
   split: eval
-  episodes: 9
-  max_steps: 250
+  episodes: 6
+  max_steps: 200
   reference_agents: [expert, teacher, teacher+rule]
 preview: {scenario: intersection-left, seed: 3, max_steps: 250, every: 2}
