@@ -7,7 +7,11 @@
 - Predictive yielding: each vehicle's planned path (SceneState.actor_paths; a constant-velocity ray when
   unknown) is run a few seconds ahead at its current speed; where it crosses our route we compare the
   time windows in which it and we occupy the crossing and stop short of it when they overlap, unless we
-  can no longer stop, in which case we clear it.
+  can no longer stop, in which case we clear it. Where its path joins our route we place it on the route
+  at its own distance to the merge point and follow it, or let it in when it would catch us there.
+- Junctions (SceneState.route_junctions): we wait at the entry rather than inside, where turning traffic
+  cuts corners, and do not enter while a slow car blocks the exit.
+Which constraint limited the last action is kept in ``expert.constraints`` (kind, actor id, gap, speed).
 """
 from __future__ import annotations
 
