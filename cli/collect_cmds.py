@@ -57,6 +57,7 @@ def register(app: typer.Typer) -> None:
         camera_codec: str = typer.Option("jpeg", help="jpeg (lossy) or png (lossless)"),
         shard_frames: int = typer.Option(256, help="frames per shard (whole episodes only)"),
         quiet: bool = typer.Option(False, help="no progress bar"),
+        backend: str = typer.Option("local", help="local (process pool) or ray (Ray tasks; RAY_ADDRESS picks the cluster)"),
     ) -> None:
         """Drive a benchmark split with a policy + the safety rule and write Zarr or MCAP shards."""
         from rich.table import Table
@@ -87,6 +88,7 @@ def register(app: typer.Typer) -> None:
         plans = plan_episodes(pairs, episodes, prefix=f"{benchmark}-{split}-")
         summary = run_collect(out, plans, cfg, factory, fmt=fmt, workers=workers, resume=resume,
                               expert_factory=expert_factory, max_shard_frames=shard_frames, progress=not quiet,
+                              backend=backend,
                               manifest_extra={"teacher_sha256": sha, "teacher": teacher_info,
                                               "sim": {"benchmark": benchmark, "split": split},
                                               "collector": {"policy": policy if sha is None else "teacher"}})

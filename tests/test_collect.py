@@ -114,3 +114,17 @@ def test_sigkill_then_resume_gives_exactly_the_planned_episodes(tmp_path):
     assert sorted(ids) == sorted(planned)  # no duplicate, no missing episode
     assert not any(n.startswith(".tmp-") for n in os.listdir(shards))
     assert validate_dataset(root).ok
+
+
+def test_ray_backend_runs_the_same_worker_function(tmp_path):
+    ray = pytest.importorskip("ray")  # optional extra: pip install 'drivekit[ray]'
+    plans = plan_episodes([("highway", 11), ("merge", 12)])
+    try:
+        s = collect(tmp_path / "ds", plans, small_cfg(max_steps=10), functools.partial(RuleBasedExpert), workers=2,
+                    progress=False, backend="ray")
+    finally:
+        ray.shutdown()
+    assert s.done == 2
+    ds = open_dataset(tmp_path / "ds")
+    assert sorted(ds.episodes["episode_id"].to_pylist()) == sorted(p.episode_id for p in plans)
+    assert validate_dataset(tmp_path / "ds").ok

@@ -129,7 +129,8 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
 
 def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFactory, *,
             fmt: str = "zarr", workers: int = 1, resume: bool = False, expert_factory: PolicyFactory | None = None,
-            manifest_extra: dict | None = None, max_shard_frames: int = 256, progress: bool = True) -> CollectSummary:
+            manifest_extra: dict | None = None, max_shard_frames: int = 256, progress: bool = True,
+            backend: str = "local") -> CollectSummary:
     """Drive `plans` and write them into the dataset at `root`; with `resume`, finish a killed run."""
     from datatools.store.dataset import finalize_dataset
     from datatools.store.location import DatasetLocation
@@ -154,7 +155,8 @@ def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_fact
         plans = [p for p in plans if p.episode_id not in present]
         skipped = before - len(plans)
     summary = drive(plans, cfg, policy_factory, root=root, fmt=fmt, workers=workers, expert_factory=expert_factory,
-                    manifest_extra=manifest_extra, max_shard_frames=max_shard_frames, progress=progress)
+                    manifest_extra=manifest_extra, max_shard_frames=max_shard_frames, progress=progress,
+                    backend=backend)
     summary.planned += skipped
     summary.skipped = skipped
     finalize_dataset(root)
@@ -165,11 +167,19 @@ def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_fact
 def drive(plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFactory, *, root: str | None = None,
           fmt: str = "zarr", workers: int = 1, expert_factory: PolicyFactory | None = None,
           manifest_extra: dict | None = None, max_shard_frames: int = 256, progress: bool = True,
-          label: str = "collect") -> CollectSummary:
-    """Drive `plans` in fresh worker processes (one env family each); write into `root`, or nowhere if None."""
+          label: str = "collect", backend: str = "local") -> CollectSummary:
+    """Drive `plans` in fresh worker processes (one env family each); write into `root`, or nowhere if None.
+
+    backend "local": a process pool on this machine; "ray": the same worker function as Ray tasks on the
+    cluster of RAY_ADDRESS (or a local Ray), for many machines writing to a shared fsspec URL."""
     t0 = time.perf_counter()
     summary = CollectSummary(str(root), len(plans), 0, 0, 0, 0, 0.0)
     tasks = split_by_family(plans, workers) if plans else []
+    if backend == "ray":
+        return _drive_ray(tasks, summary, t0, cfg, root, fmt, policy_factory, expert_factory, manifest_extra,
+                          max_shard_frames)
+    if backend != "local":
+        raise DrivekitError(f"unknown backend {backend!r}; use local or ray")
     ctx = mp.get_context("spawn")
     manager = ctx.Manager() if progress else None
     events = manager.Queue() if manager is not None else None
@@ -185,20 +195,42 @@ def drive(plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFa
                 _drain(events, bar)
                 for f in [f for f in pending if f.done()]:
                     pending.discard(f)
-                    r = f.result()
-                    summary.done += r["done"]
-                    summary.failed += r["failed"]
-                    summary.frames += r["frames"]
-                    summary.failures += r["failures"]
-                    summary.episodes += r["episodes"]
-                    for k, v in r["outcomes"].items():
-                        summary.outcomes[k] = summary.outcomes.get(k, 0) + v
+                    _merge(summary, f.result())
                 if pending:
                     time.sleep(0.05)
             _drain(events, bar)
     finally:
         if manager is not None:
             manager.shutdown()
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def _merge(summary: CollectSummary, r: dict) -> None:
+    summary.done += r["done"]
+    summary.failed += r["failed"]
+    summary.frames += r["frames"]
+    summary.failures += r["failures"]
+    summary.episodes += r["episodes"]
+    for k, v in r["outcomes"].items():
+        summary.outcomes[k] = summary.outcomes.get(k, 0) + v
+
+
+def _drive_ray(tasks, summary, t0, cfg, root, fmt, policy_factory, expert_factory, manifest_extra, max_shard_frames):
+    try:
+        import ray
+    except ImportError:
+        raise DrivekitError("--backend ray needs Ray: pip install 'drivekit[ray]'") from None
+    ray.init(address=os.environ.get("RAY_ADDRESS"), ignore_reinit_error=True, log_to_driver=False)
+    # max_calls=1: a fresh worker process per task, as the local pool does (one env family per process)
+    remote = ray.remote(num_cpus=1, max_calls=1)(_worker_task)
+    base = _next_worker_index(root) if root is not None else 0
+    refs = [remote.remote(base + i, t, cfg, root, fmt, policy_factory, expert_factory, manifest_extra or {},
+                          max_shard_frames, None) for i, t in enumerate(tasks)]
+    from rich.progress import track
+
+    for ref in track(refs, description="collect (ray)"):
+        _merge(summary, ray.get(ref))
     summary.seconds = time.perf_counter() - t0
     return summary
 
