@@ -3,7 +3,8 @@
 Round 0 trains on expert-driven episodes; each DAgger round r >= 1 collects `dagger_episodes` episodes driven by
 the current teacher (the expert takes the wheel with probability `expert_prob * expert_prob_decay ** r`),
 labels every state with the expert's action (frame field action.expert) and retrains on the aggregate.
-The BC loss is the negative log-likelihood of the expert's native action under the teacher's Beta.
+The BC loss (`loss`) is the KL from a target Beta around the expert's native action to the teacher's Beta,
+or the negative log-likelihood of that action under the teacher's Beta (distill/teacher/train.py).
 """
 from __future__ import annotations
 
@@ -36,6 +37,9 @@ class TeacherTrainConfig:
     target_concentration: float = 20.0  # alpha + beta of the KL target Beta (its mode is the expert action)
     val_fraction: float = 0.1  # share of episodes held out for validation (split by episode id)
     trim: bool = True  # train on outcome-trimmed rows only (FACTS.md: before collisions, stuck tails)
+    # share of samples whose previous action (measurements 0-2) is swapped with another sample's: the expert
+    # does not look at its previous action, and a BC teacher that does copies it (see train.py)
+    prev_action_shuffle: float = 1.0
     checkpoint_every: int = 200  # optimizer steps between resumable training-state saves (and every epoch end)
     log_every: int = 10  # optimizer steps between train-loss records in metrics.jsonl
     # --- collection of teacher data (distill/teacher/dagger.py)
@@ -57,6 +61,8 @@ class TeacherTrainConfig:
             raise ConfigError(f"teacher config {self.name!r}: loss must be nll or kl, got {self.loss!r}")
         if self.target_concentration <= 2.0:
             raise ConfigError(f"teacher config {self.name!r}: target_concentration must be > 2 (a unimodal Beta)")
+        if not 0.0 <= self.prev_action_shuffle <= 1.0:
+            raise ConfigError(f"teacher config {self.name!r}: prev_action_shuffle must lie in [0, 1]")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"teacher config {self.name!r}: val_fraction must lie in [0, 1)")
         if min(self.checkpoint_every, self.log_every, self.store_every, self.expert_episodes) < 1:

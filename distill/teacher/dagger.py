@@ -27,6 +27,7 @@ import yaml
 from datatools.collect import CollectConfig, collect, plan_episodes
 from datatools.sim.benchmarks import load_benchmark
 from datatools.sim.expert import RuleBasedExpert
+from datatools.store import open_dataset
 from schemas import FrameSchemaConfig
 
 from .config import TeacherTrainConfig
@@ -179,7 +180,8 @@ def run_dagger(out_dir, cfg: TeacherTrainConfig | None = None, *, rounds: int | 
             log(f"round {r}: " + "; ".join(f"{k}: DS {100 * v['driving_score']:.1f} RC {100 * v['route_completion']:.1f} "
                                            f"collisions {100 * v['collision_rate']:.1f}% rule {100 * v['rule_fired_frac']:.1f}%"
                                            for k, v in driving.items()))
-        res = RoundResult(r, str(root), str(ckpt), tr.sha256, p, summary.done + summary.skipped, summary.frames,
+        stored = open_dataset(str(root))
+        res = RoundResult(r, str(root), str(ckpt), tr.sha256, p, stored.episodes.num_rows, len(stored),
                           t_collect, tr.seconds, driving, tr.final)
         results = [x for x in results if x.round != r] + [res]
         _write_rounds(out, results)

@@ -47,6 +47,10 @@ from .model import RoachNet
 
 FIELDS = ["bev.masks", "measurements", "action.teacher_native", "action.expert", "action.has_expert"]
 STATE_FORMAT = "drivekit.teacher-train-state"
+# the recipe fields that change what training computes: a resumed run must have the same
+RECIPE_KEYS = ("bev_layout", "batch_size", "seed", "action_eps", "entropy_weight", "optim", "loss",
+               "target_concentration", "val_fraction", "trim", "prev_action_shuffle")
+PREV_ACTION = slice(0, 3)  # measurements 0-2: the previous throttle, steer, brake
 
 
 class TrainStateError(DrivekitError):
@@ -143,6 +147,55 @@ def _prefetched(datasets: list[DriveDataset], batches):
             pending = fut
         if pending is not None:
             yield pending.result()
+
+
+def roach_init(model: RoachNet) -> None:
+    """Roach's own initialisation (stable-baselines3 PPO): orthogonal weights, gain sqrt(2) for every hidden
+    conv and linear, 0.01 for the Beta heads, 1 for the value output; zero biases.
+
+    PyTorch's default init shrinks a ReLU stack's activations about 2x per layer: after Roach's six convs the
+    BEV feature is ~30x smaller than the measurement feature (rms 0.014 vs 0.43 measured on real frames) and
+    BC barely moves the conv stack in the steps a CPU affords; orthogonal sqrt(2) keeps every tap at rms ~0.5."""
+    heads = {id(m) for h in (model.alpha_head, model.beta_head) for m in h.modules()}
+    value_out = model.value_head[-1]
+    for m in model.modules():
+        if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear)):
+            gain = 0.01 if id(m) in heads else 1.0 if m is value_out else math.sqrt(2)
+            torch.nn.init.orthogonal_(m.weight, gain)
+            torch.nn.init.zeros_(m.bias)
+
+
+def scale_measurement_init(model: RoachNet, data: BCData) -> list[float]:
+    """Divide the measurement encoder's first weights by each measurement's spread in the training data.
+
+    The teacher reads raw measurements (speed in m/s up to ~25, previous steer within +-0.2): at the default
+    init the speed alone sets the measurement feature, which then drowns the BEV features in the latent and
+    makes BC learn steering from the route slowly. Scaling the initial weights is input normalisation
+    folded into the first layer, so the network and its inputs stay exactly Roach's."""
+    vals = np.concatenate([d.ds.read_field("measurements", d.anchors) for d in data.train])
+    std = np.clip(vals.std(0), 0.05, None).astype(np.float32)
+    with torch.no_grad():
+        model.measurement_encoder[0].weight.div_(torch.from_numpy(std))
+    return [float(x) for x in std]
+
+
+def shuffle_previous_action(meas: torch.Tensor, share: float, seed: int) -> torch.Tensor:
+    """Give `share` of the samples another sample's previous action (seeded: a resumed run draws the same).
+
+    The rule-based expert never reads its previous action, yet consecutive actions are close, so a BC teacher
+    that sees the previous action learns to copy it and, driving itself, feeds its own steer back until it
+    leaves the road (measured: steer 0.01 -> 0.41 in 12 steps on intersection-left). Swapping the previous
+    action between samples keeps its marginal distribution, so the input stays in range, and removes the
+    information, so the teacher reads the BEV and the speed instead."""
+    if share <= 0:
+        return meas
+    g = torch.Generator().manual_seed(seed)
+    n = meas.shape[0]
+    take = torch.rand(n, generator=g) < share
+    donor = torch.randperm(n, generator=g)
+    out = meas.clone()
+    out[take, PREV_ACTION] = meas[donor[take], PREV_ACTION]
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- loss
@@ -281,16 +334,20 @@ def train_teacher(data_roots, out, cfg: TeacherTrainConfig | None = None, *, epo
     data = BCData.open(data_roots, cfg)
     torch.manual_seed(cfg.seed)
     model = RoachNet(data.layout)
+    meas_scale = None
     if init_from is not None:
         model.load_state_dict(load_teacher(init_from, expected_layout=data.layout).model.state_dict())
+    else:
+        roach_init(model)
+        meas_scale = scale_measurement_init(model, data)
     model.train()
     o = cfg.optim
     opt = torch.optim.AdamW(model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
     steps_per_epoch = len(data.train_batches(0, cfg.batch_size, cfg.seed))
     total = epochs * steps_per_epoch
-    run_key = {"data": [str(Path(r).resolve()) if "://" not in r else r for r in data.roots],
-               "config": json.loads(json.dumps(cfg.to_dict())), "epochs": epochs,
-               "init_from": str(init_from) if init_from else None}
+    recipe = {k: v for k, v in json.loads(json.dumps(cfg.to_dict())).items() if k in RECIPE_KEYS}
+    run_key = {"data": [str(Path(r).resolve()) if "://" not in r else r for r in data.roots], "recipe": recipe,
+               "epochs": epochs, "steps_per_epoch": steps_per_epoch, "init_from": str(init_from) if init_from else None}
     step, resumed_from = 0, 0
     spath, mpath = state_path(out), metrics_path(out)
     if resume and spath.exists():
@@ -298,13 +355,17 @@ def train_teacher(data_roots, out, cfg: TeacherTrainConfig | None = None, *, epo
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         step = resumed_from = int(st["step"])
+        # records a killed run wrote after its last saved state are trained again: drop them
+        kept = [r for r in _read_jsonl(mpath) if r.get("step", 0) <= step]
+        atomic_write_bytes(mpath, "".join(json.dumps(r) + "\n" for r in kept).encode())
     elif mpath.exists():
         mpath.unlink()  # a fresh run: the curves start over
     history = [r for r in _read_jsonl(mpath) if r.get("kind") == "epoch"]
     provenance = {"data_roots": run_key["data"], "epochs": epochs, "steps_per_epoch": steps_per_epoch,
                   "train_frames": data.train_frames, "val_frames": data.val_frames,
                   "train_episodes": data.train_episodes, "val_episodes": data.val_episodes,
-                  "config": run_key["config"], "init_from": run_key["init_from"], "loss": cfg.loss}
+                  "config": json.loads(json.dumps(cfg.to_dict())), "init_from": run_key["init_from"], "loss": cfg.loss,
+                  "measurement_init_scale": meas_scale}
 
     def log(record: dict) -> None:
         with open(mpath, "a") as f:
@@ -322,9 +383,14 @@ def train_teacher(data_roots, out, cfg: TeacherTrainConfig | None = None, *, epo
         for epoch in range(step // steps_per_epoch if steps_per_epoch else 0, epochs):
             batches = data.train_batches(epoch, cfg.batch_size, cfg.seed)[step - epoch * steps_per_epoch:]
             for batch in _prefetched(data.train, batches):
+                if max_steps is not None and step >= max_steps:
+                    stopped = True
+                    break
                 for g in opt.param_groups:
                     g["lr"] = lr_at(step, total, cfg)
-                out_ = model(batch["bev.masks"], batch["measurements"])
+                meas = shuffle_previous_action(batch["measurements"].float(), cfg.prev_action_shuffle,
+                                               cfg.seed * 1_000_003 + step)
+                out_ = model(batch["bev.masks"], meas)
                 terms = bc_loss(out_["alpha"], out_["beta"], expert_labels(batch), cfg)
                 opt.zero_grad(set_to_none=True)
                 terms["loss"].backward()
@@ -344,9 +410,6 @@ def train_teacher(data_roots, out, cfg: TeacherTrainConfig | None = None, *, epo
                     bar.update(step)
                 if step % cfg.checkpoint_every == 0:
                     _save_state(spath, model, opt, step, run_key)
-                if max_steps is not None and step >= max_steps:
-                    stopped = step < total
-                    break
             if stopped:
                 _save_state(spath, model, opt, step, run_key)
                 sha = save_checkpoint(history[-1] if history else None)
@@ -393,8 +456,12 @@ def plot_curves(metrics: Path, png: Path) -> None:
         a.plot([r["step"] for r in ep], [r["val_loss"] for r in ep], "o-", label="validation")
         b.plot([r["step"] for r in ep], [r["val_accel_l1"] for r in ep], "o-", label="accel |mode - expert|")
         b.plot([r["step"] for r in ep], [r["val_steer_l1"] for r in ep], "o-", label="steer |mode - expert|")
-    a.set_xlabel("step"), a.set_ylabel("BC loss"), a.legend(), a.grid(alpha=0.3)
-    b.set_xlabel("step"), b.set_ylabel("validation action error"), b.legend(), b.grid(alpha=0.3)
+    for ax, ylabel in ((a, "BC loss"), (b, "validation action error")):
+        ax.set_xlabel("step")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend()
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)

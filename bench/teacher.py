@@ -1,0 +1,157 @@
+"""CPU figures of the Roach teacher, each beside a trivial baseline measured in the same run.
+
+    python bench/teacher.py [--threads N] [--repeat R] [--data ROOT] [--compare-losses --epochs E]
+
+- forward ms/frame at batch 1 and 64 (all taps returned, as the collector and the featurizer run it) beside a
+  single conv (Roach's first, 15 -> 8, k5 s2: the layer that dominates the teacher's cost) on the same input;
+- training step frames/s (forward + backward + AdamW, batch 64) beside the same single conv + linear head;
+- with --data: end-to-end BC throughput (shard reads on the prefetch thread + steps) over one epoch,
+  beside reading alone (the ceiling the data path sets);
+- with --compare-losses: the two BC losses (Beta NLL vs KL to a target Beta) trained on the same data for
+  the same steps, held-out action error side by side.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from distill.teacher.model import RoachNet, count_parameters  # noqa: E402
+from schemas import FrameSchema, get_layout  # noqa: E402
+from schemas.synthetic import synthetic_frame  # noqa: E402
+
+
+def timed(fn, repeat: int) -> float:
+    """Median seconds of `repeat` calls after one warm-up call."""
+    fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+class SingleConv(nn.Module):
+    """The baseline: Roach's first conv and a linear head to (alpha, beta)."""
+
+    def __init__(self, in_ch: int, size: int):
+        super().__init__()
+        self.conv = nn.Sequential(nn.Conv2d(in_ch, 8, 5, 2), nn.ReLU())
+        self.head = nn.Linear(8, 4)
+
+    def forward(self, bev, meas):
+        x = self.conv(bev.float().mul_(1 / 255.0) if bev.dtype == torch.uint8 else bev)
+        y = nn.functional.softplus(self.head(x.mean((2, 3))))
+        return {"alpha": y[:, :2], "beta": y[:, 2:]}
+
+
+def inputs(batch: int):
+    sch = FrameSchema()
+    frames = [synthetic_frame(sch, "bench", s) for s in range(min(batch, 8))]
+    bev = np.stack([frames[i % len(frames)]["bev.masks"] for i in range(batch)])
+    meas = np.stack([frames[i % len(frames)]["measurements"] for i in range(batch)])
+    return torch.from_numpy(bev), torch.from_numpy(meas)
+
+
+def forward_figures(teacher, base, repeat: int) -> list[tuple]:
+    rows = []
+    for b in (1, 64):
+        bev, meas = inputs(b)
+        with torch.inference_mode():
+            t = timed(lambda: teacher(bev, meas, return_taps=True), repeat) / b
+            s = timed(lambda: base(bev, meas), repeat) / b
+        rows.append((f"forward batch {b} (ms/frame)", s * 1e3, t * 1e3))
+    return rows
+
+
+def train_figures(teacher, base, repeat: int) -> list[tuple]:
+    from distill.teacher.config import TeacherTrainConfig
+    from distill.teacher.train import bc_loss
+
+    cfg = TeacherTrainConfig()
+    bev, meas = inputs(64)
+    label = torch.rand(64, 2) * 2 - 1
+    out = []
+    for model in (base, teacher):
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+
+        def step():
+            o = model(bev, meas)
+            loss = bc_loss(o["alpha"], o["beta"], label, cfg)["loss"]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+        out.append(64 / timed(step, repeat))
+    return [("train step batch 64 (frames/s)", out[0], out[1])]
+
+
+def data_figures(roots: list[str], batch: int) -> list[tuple]:
+    from distill.teacher.config import TeacherTrainConfig
+    from distill.teacher.train import BCData, _prefetched, train_teacher
+
+    cfg = replace(TeacherTrainConfig(), batch_size=batch, val_fraction=0.0, trim=False)
+    data = BCData.open(roots, cfg)
+    batches = data.train_batches(0, batch, 0)
+    t0 = time.perf_counter()
+    n = sum(len(b["measurements"]) for b in _prefetched(data.train, batches))
+    read_fps = n / (time.perf_counter() - t0)
+    with tempfile.TemporaryDirectory() as tmp:
+        r = train_teacher(roots, Path(tmp) / "t.pt", cfg, epochs=1, progress=False)
+    return [(f"BC epoch ({n} frames, frames/s)", read_fps, r.train_frames / r.seconds)]
+
+
+def compare_losses(roots: list[str], epochs: int) -> None:
+    from distill.teacher.config import TeacherTrainConfig
+    from distill.teacher.train import train_teacher
+
+    print(f"\nBC loss comparison on {', '.join(roots)}: {epochs} epochs each, same seed, batches and schedule")
+    print(f"{'loss':<6} {'val accel |mode-expert|':>24} {'val steer |mode-expert|':>24} {'seconds':>8}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for loss in ("nll", "kl"):
+            cfg = replace(TeacherTrainConfig.from_yaml(), loss=loss, val_fraction=0.2)
+            r = train_teacher(roots, Path(tmp) / f"{loss}.pt", cfg, epochs=epochs, progress=False)
+            f = r.final
+            print(f"{loss:<6} {f['val_accel_l1']:>24.4f} {f['val_steer_l1']:>24.4f} {r.seconds:>8.0f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--data", action="append", default=None, help="collected dataset root (BEV-only expert data); "
+                    "repeat for several")
+    ap.add_argument("--compare-losses", action="store_true")
+    ap.add_argument("--epochs", type=int, default=4)
+    a = ap.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    layout = get_layout("roach15")
+    torch.manual_seed(0)
+    teacher, base = RoachNet(layout), SingleConv(layout.num_channels, layout.size_px)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; teacher {count_parameters(teacher):,} "
+          f"parameters, baseline {count_parameters(base):,}")
+    rows = forward_figures(teacher.eval(), base.eval(), a.repeat) + train_figures(teacher.train(), base.train(), a.repeat)
+    print(f"\n{'figure':<44} {'baseline':>12} {'teacher':>12} {'teacher/baseline':>17}")
+    for name, b, t in rows:
+        print(f"{name:<44} {b:>12.3f} {t:>12.3f} {t / b:>17.2f}")
+    if a.data:
+        for name, r, t in data_figures(a.data, 64):
+            print(f"\n{'figure':<44} {'read only':>12} {'read+train':>12} {'ratio':>17}")
+            print(f"{name:<44} {r:>12.1f} {t:>12.1f} {t / r:>17.2f}")
+        if a.compare_losses:
+            compare_losses(a.data, a.epochs)
+
+
+if __name__ == "__main__":
+    main()
