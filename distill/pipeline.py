@@ -164,7 +164,16 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
             specs.append(("teacher+rule", f"teacher:{teacher}", True))
     agent_rule = bool(ev.get("agent_rule", False))
     specs += [(name, f"distill:{runs[name]}", agent_rule) for name in exp["agents"]]
+    from distill.evaluate import EvalResult
+
     for row, spec, rule in specs:
+        done = eval_dir / row / "summary.json"
+        if done.exists():  # a resumed study keeps the rows it already evaluated
+            d = json.loads(done.read_text())
+            if d["summary"].get("episodes") == n_eval:
+                results.append(EvalResult(d["agent"], d["benchmark"], d["split"], d["use_rule"], d["summary"],
+                                          d["per_family"], failures=d.get("failures", [])))
+                continue
         log(f"[4/5] closed loop: {ROW_NAMES.get(row, row)} ({'with' if rule else 'without'} rule), {n_eval} episodes")
         factory, _ = agent_factory(spec)
         r = evaluate_policy(factory, bench, ev.get("split", "eval"), use_rule=rule, workers=workers, episodes=n_eval,
