@@ -52,7 +52,8 @@ def evaluate_policy(policy_factory, benchmark: str, split: str = "eval", *, use_
     cfg = CollectConfig(store_every=EVAL_STORE_EVERY, max_steps=max_steps, use_rule=use_rule,
                         sensors=bool(getattr(probe, "needs_sensors", not probe.privileged)), schema=schema_cfg)
     del probe
-    plans = plan_episodes(load_benchmark(benchmark).split(split), episodes, prefix=f"{benchmark}-{split}-")
+    bench = load_benchmark(benchmark)  # a name or a YAML path; episode ids (file names) use its name
+    plans = plan_episodes(bench.split(split), episodes, prefix=f"{bench.name}-{split}-")
     s = drive(plans, cfg, policy_factory, root=None, workers=workers, progress=progress, label=f"eval {name}")
     scores = [EpisodeScore(e["episode_id"], e["scenario"], e["seed"], e["outcome"], float(e["route_completion"]),
                            infractions_of(e["outcome"], e.get("collided_with", "vehicle")),
