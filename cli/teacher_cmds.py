@@ -17,9 +17,11 @@ def _config(path: Optional[str]):
     return TeacherTrainConfig.from_yaml(path)
 
 
-def _figures(summary: dict) -> str:
-    return (f"DS {100 * summary['driving_score']:.1f}  RC {100 * summary['route_completion']:.1f}  "
-            f"collisions {100 * summary['collision_rate']:.1f}%  rule share {100 * summary['rule_fired_frac']:.1f}%")
+def _figures(summary: dict | None, rule: bool) -> str:
+    if not summary:
+        return "-"
+    keys = ("driving_score", "route_completion", "collision_rate") + (("rule_fired_frac",) if rule else ())
+    return " / ".join(f"{100 * summary[k]:.1f}" for k in keys)
 
 
 @teacher_app.command("train")
@@ -75,18 +77,14 @@ def dagger(
     results = run_dagger(out, _config(config), rounds=rounds, episodes_per_round=episodes_per_round,
                          expert_episodes=expert_episodes, epochs=epochs, benchmark=benchmark, workers=workers,
                          eval_episodes=eval_episodes or None, progress=not quiet, log=log)
-    t = Table(title=f"teacher DAgger: {out}")
-    for c in ("round", "expert p", "episodes", "frames", "val accel L1", "val steer L1", "teacher DS", "teacher RC",
-              "teacher coll.", "+rule DS", "+rule RC", "+rule coll.", "rule share"):
+    t = Table(title=f"teacher DAgger: {out} (closed loop on {eval_episodes} {benchmark} eval episodes)")
+    for c in ("round", "expert p", "episodes", "frames", "teacher: DS / RC / collisions",
+              "teacher + rule: DS / RC / collisions / rule share"):
         t.add_column(c, justify="right")
     for r in results:
-        d, dr, v = r.driving.get("teacher", {}), r.driving.get("teacher+rule", {}), r.final_val
-        pct = lambda m, k: f"{100 * m[k]:.1f}" if k in m else "-"  # noqa: E731
-        t.add_row(str(r.round), f"{r.expert_prob:.2f}", str(r.episodes), str(r.frames),
-                  f"{v.get('val_accel_l1', float('nan')):.3f}", f"{v.get('val_steer_l1', float('nan')):.3f}",
-                  pct(d, "driving_score"), pct(d, "route_completion"), pct(d, "collision_rate"),
-                  pct(dr, "driving_score"), pct(dr, "route_completion"), pct(dr, "collision_rate"),
-                  pct(dr, "rule_fired_frac"))
+        d, dr = r.driving.get("teacher"), r.driving.get("teacher+rule")
+        t.add_row(str(r.round), f"{r.expert_prob:.2f}", str(r.episodes), str(r.frames), _figures(d, False),
+                  _figures(dr, True))
     console.print(t)
     final = Path(out) / "teacher.pt"
     console.print(f"checkpoint {final}\ncurves     {final}.curves.png (per round: {out}/round*/teacher.pt.curves.png)\n"

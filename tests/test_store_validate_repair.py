@@ -77,8 +77,8 @@ def test_counts_index_temp_files_and_duplicates(ds_root):
     m["counts"]["frames"] += 1
     (root / "dataset.json").write_text(json.dumps(m))
     (root / ".tmp-index.parquet.abc").write_bytes(b"half")
+    shard = sorted(p for p in (root / "shards").iterdir() if p.suffix in (".zarr", ".mcap"))[0]
     (root / "shards" / "notes.txt").write_text("hi")
-    shard = next((root / "shards").iterdir())
     shutil.copytree(shard, root / "shards" / shard.name.replace(shard.name[11:19], "0000beef"))
     rep = validate_dataset(root)
     text = "\n".join(rep.problems)

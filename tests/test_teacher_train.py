@@ -14,7 +14,7 @@ from datatools.sim.expert import RuleBasedExpert
 from datatools.store import DatasetWriter, open_dataset
 from distill.teacher import load_teacher
 from distill.teacher.config import TeacherTrainConfig
-from distill.teacher.dagger import run_dagger, spread_pairs, teacher_data_config
+from distill.teacher.dagger import run_dagger, spread_pairs, teacher_data_config, warm_start_config
 from distill.teacher.train import (FIELDS, TrainStateError, bc_loss, expert_labels, shuffle_previous_action,
                                    state_path, train_teacher)
 from schemas.actions import triple_to_native
@@ -52,7 +52,7 @@ def test_bc_run_lowers_the_loss_and_writes_checkpoint_metrics_and_curves(tmp_pat
     after = _dataset_loss(load_teacher(r.checkpoint).model, expert_root, cfg)
     assert after < before - 0.1, (before, after)
     ck = load_teacher(r.checkpoint)
-    assert ck.sha256 == r.sha256 and ck.provenance["epochs"] == 4 and ck.provenance["loss"] == "nll"
+    assert ck.sha256 == r.sha256 and ck.provenance["epochs"] == 4 and ck.provenance["loss"] == "kl"
     assert ck.provenance["data_roots"] == [str(expert_root.resolve())] and ck.provenance["train_frames"] == 54
     recs = [json.loads(x) for x in open(r.metrics)]
     assert [x["step"] for x in recs if x["kind"] == "train"] == list(range(1, 17))
@@ -121,10 +121,14 @@ def test_dagger_round_labels_the_teachers_states_with_the_expert(tmp_path):
     assert not ids0 & ids1
 
 
-def test_spread_pairs_cycles_scenarios_and_moves_on_to_later_seeds():
+def test_spread_pairs_and_the_warm_start_recipe():
     pairs = [("a", 0), ("a", 1), ("b", 0), ("b", 1), ("c", 0)]
     assert spread_pairs(pairs, 4) == [("a", 0), ("b", 0), ("c", 0), ("a", 1)]
     assert spread_pairs(pairs, 3, start=1) == [("a", 1), ("b", 1), ("c", 0)]
+    cfg = TeacherTrainConfig.from_yaml()  # the committed recipe
+    warm = warm_start_config(cfg)
+    assert warm.optim.lr == cfg.dagger_lr < cfg.optim.lr and warm.optim.warmup_steps == 0
+    assert warm_start_config(replace(cfg, dagger_lr=None)) == replace(cfg, dagger_lr=None)
 
 
 def test_cli_train_and_its_one_line_errors(tmp_path, expert_root):

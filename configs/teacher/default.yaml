@@ -20,7 +20,8 @@ action_eps: 1.0e-3
 entropy_weight: 1.0e-3
 batch_size: 32
 epochs: 4                 # round 0, from scratch
-dagger_epochs: 2          # each DAgger round, warm-started on the aggregate
+dagger_epochs: 2          # each DAgger round, warm-started on the aggregate ...
+dagger_lr: 3.0e-4         # ... at a lower peak lr, no warmup (distill/teacher/dagger.py: warm_start_config)
 val_fraction: 0.1
 trim: true
 checkpoint_every: 200

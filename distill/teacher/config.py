@@ -33,7 +33,7 @@ class TeacherTrainConfig:
     scenarios: list = field(default_factory=lambda: ["highway", "merge", "intersection", "roundabout"])
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=3e-4, weight_decay=1e-5))
     # --- BC loss and data (distill/teacher/train.py)
-    loss: str = "nll"  # "nll": -log Beta(expert action); "kl": KL(target Beta around the expert action || Beta)
+    loss: str = "kl"  # "nll": -log Beta(expert action); "kl": KL(target Beta around the expert action || Beta)
     target_concentration: float = 20.0  # alpha + beta of the KL target Beta (its mode is the expert action)
     val_fraction: float = 0.1  # share of episodes held out for validation (split by episode id)
     trim: bool = True  # train on outcome-trimmed rows only (FACTS.md: before collisions, stuck tails)
@@ -45,6 +45,7 @@ class TeacherTrainConfig:
     # --- collection of teacher data (distill/teacher/dagger.py)
     expert_episodes: int = 40  # round 0: expert-driven episodes
     dagger_epochs: int | None = None  # epochs of each warm-started DAgger retrain (None: epochs)
+    dagger_lr: float | None = None  # peak lr of each warm-started DAgger retrain, no warmup (None: optim.lr)
     store_every: int = 2  # store every k-th policy step of teacher data (10 Hz policy: 5 Hz)
     max_episode_steps: int | None = None  # cap on policy steps per collected episode (None: the scenario's)
 

@@ -18,7 +18,7 @@ import functools
 import json
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +63,17 @@ def teacher_data_config(cfg: TeacherTrainConfig, label_with_expert: bool) -> Col
     schema = FrameSchemaConfig(cameras=(), lidar_max_points=1, taps=(), bev_layout=cfg.bev_layout)
     return CollectConfig(store_every=cfg.store_every, max_steps=cfg.max_episode_steps,
                          label_with_expert=label_with_expert, use_rule=True, sensors=False, schema=schema)
+
+
+def warm_start_config(cfg: TeacherTrainConfig) -> TeacherTrainConfig:
+    """The recipe of a DAgger retrain: the previous teacher's weights move less (dagger_lr, no warmup).
+
+    Measured on 36 eval episodes, retraining round 1+2 data: warm start at lr 3e-4 for 2 epochs DS 49.6 alone /
+    69.5 with the rule, from scratch for 4 epochs 48.2 / 63.2, the BC teacher it started from 45.3 / 64.2;
+    a warm start at the BC lr (1e-3 with warmup) for 1 epoch fell to 37.8 / 47.7 (18 episodes)."""
+    if cfg.dagger_lr is None:
+        return cfg
+    return replace(cfg, optim=replace(cfg.optim, lr=cfg.dagger_lr, warmup_steps=0))
 
 
 def spread_pairs(pairs: list[tuple[str, int]], count: int, start: int = 0) -> list[tuple[str, int]]:
@@ -167,7 +178,8 @@ def run_dagger(out_dir, cfg: TeacherTrainConfig | None = None, *, rounds: int | 
         log(f"round {r}: collected {summary.done} episodes ({summary.frames} frames) into {root} "
             f"in {t_collect:.0f} s; outcomes {summary.outcomes}")
         round_epochs = epochs or (cfg.epochs if r == 0 else (cfg.dagger_epochs or cfg.epochs))
-        tr = train_teacher(roots, ckpt, cfg, epochs=round_epochs, init_from=prev_ckpt, progress=progress)
+        tr = train_teacher(roots, ckpt, cfg if r == 0 else warm_start_config(cfg), epochs=round_epochs,
+                           init_from=prev_ckpt, progress=progress)
         log(f"round {r}: trained {tr.steps} steps in {tr.seconds:.0f} s -> {ckpt} "
             f"(validation {', '.join(f'{k} {v:.3f}' for k, v in tr.final.items() if k.startswith('val'))})")
         driving = {}
@@ -188,11 +200,25 @@ def run_dagger(out_dir, cfg: TeacherTrainConfig | None = None, *, rounds: int | 
         prev_ckpt = str(ckpt)
     final = out / "teacher.pt"
     shutil.copyfile(prev_ckpt, final)
-    for suffix in (".metrics.jsonl", ".curves.png"):
-        src = Path(str(prev_ckpt) + suffix)
-        if src.exists():
-            shutil.copyfile(src, str(final) + suffix)
-    return sorted(results, key=lambda x: x.round)
+    results = sorted(results, key=lambda x: x.round)
+    write_round_curves([x.checkpoint for x in results], final)
+    return results
+
+
+def write_round_curves(checkpoints: list[str], final: Path) -> None:
+    """Every round's metrics in one file beside the final checkpoint (steps counted on across rounds), plotted."""
+    from schemas.manifest import atomic_write_bytes
+
+    from .train import _read_jsonl, curves_path, metrics_path, plot_curves
+
+    lines, offset = [], 0
+    for r, ck in enumerate(checkpoints):
+        recs = _read_jsonl(metrics_path(Path(ck)))
+        for rec in recs:
+            lines.append(json.dumps({**rec, "round": r, "round_step": rec["step"], "step": rec["step"] + offset}))
+        offset += max((rec["step"] for rec in recs), default=0)
+    atomic_write_bytes(metrics_path(final), ("\n".join(lines) + "\n").encode())
+    plot_curves(metrics_path(final), curves_path(final))
 
 
 def _read_rounds(out: Path) -> list[RoundResult]:

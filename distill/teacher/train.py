@@ -11,11 +11,23 @@ expert's). With a in [-1, 1]^2 the native (accel, steer) label and (alpha, beta)
            (a target Beta of concentration k whose mode is the label)
     H      = 1/N sum_n sum_d entropy(Beta(alpha_nd, beta_nd))        keeps the Beta from collapsing
 
-Both losses were measured on the same real collection (`bench/teacher.py --compare-losses`): NLL reaches a
-lower held-out action error (the Beta mode the teacher drives with) for the same steps, because KL to a fixed-
-width target caps how sharp the Beta may get and so keeps a bias towards the middle of [0, 1] on the
-saturated accelerations the expert uses most (full throttle to cruise, full brake to yield). NLL is the
-default; `loss: kl` in the YAML switches.
+Both losses were measured on the same real collection (36 expert episodes of the default benchmark's train
+split, 2872 train / 923 held-out frames, 4 epochs, same seed, batches and schedule; then 18 held-out eval
+episodes closed loop):
+
+    loss   val |accel mode - expert|  val |steer mode - expert|  DS teacher  DS teacher + rule
+    kl     0.249 0.251 0.235 0.234    0.062 0.018 0.036 0.023    47.8        35.5
+    nll    0.285 0.267 0.237 0.305    0.047 0.071 0.016 0.013    29.2        50.6
+
+KL is the default (`loss: nll` in the YAML switches): closed loop the two are level within the noise of 18
+episodes (mean DS 41.7 vs 39.9), but NLL's acceleration error jumps between epochs. The likelihood of the
+expert's saturated actions (full brake, clamped to eps) grows without bound as the Beta turns J-shaped
+(alpha < 1), and the mode of a J-shaped Beta is the edge: the teacher then brakes or accelerates fully. KL to a
+target of bounded concentration has no such reward, and matches the KL form of DriveAdapter's action loss.
+
+Three choices make BC learn in the few thousand steps a CPU affords (each measured, see the functions):
+Roach's orthogonal init (`roach_init`), the measurement encoder's first weights scaled by the data's spread
+(`scale_measurement_init`), and the previous action swapped between samples (`shuffle_previous_action`).
 
 Training is nanoGPT style: AdamW, linear warmup + cosine decay, grad-norm clip, seeded, a resumable
 training state (`<out>.state`: weights, optimizer, step) written atomically every `checkpoint_every` steps
