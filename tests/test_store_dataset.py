@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -113,11 +114,12 @@ def test_existing_dataset_must_match(tmp_path):
     assert [s.split("-")[0] for s in ds.shard_names] == ["w00", "w01"]
 
 
-def test_threaded_writer_matches_and_reports_errors(tmp_path):
+@pytest.mark.parametrize("mode", ["thread", "process"])
+def test_threaded_writer_matches_and_reports_errors(tmp_path, mode):
     schema = small_schema()
     eps = episodes(schema, 3, 5)
     buf = {k: np.array(v, copy=True) if isinstance(v, np.ndarray) else v for k, v in eps[0][0].items()}
-    with DatasetWriter(tmp_path / "t", schema, threaded=True, max_shard_frames=6) as w:
+    with DatasetWriter(tmp_path / "t", schema, threaded=mode, max_shard_frames=6) as w:
         for i, ep in enumerate(eps):
             w.begin_episode(EpisodeMeta(ep[0]["episode_id"], "s", i))
             for f in ep:
@@ -136,13 +138,21 @@ def test_threaded_writer_matches_and_reports_errors(tmp_path):
         va, vb = a.read_field(name, rows), b.read_field(name, rows)
         assert (va == vb) if isinstance(va, list) else np.array_equal(va, vb), name
     # an error raised on the writer thread reaches the caller at its next call
-    w = DatasetWriter(tmp_path / "t2", schema, threaded=True)
+    w = DatasetWriter(tmp_path / "t2", schema, threaded=mode)
     for _ in range(2):  # the same episode id twice in one shard: the shard writer refuses the second
         w.begin_episode(EpisodeMeta("twice", "s", 0))
         w.write_frame(dict(eps[0][0], episode_id="twice"))
         w.end_episode(EpisodeOutcome("success", 1.0, 1))
     with pytest.raises(SchemaError, match="already in shard"):
         w.flush()
+    # after the error the writer goes on: a later episode is stored, the first one too
+    w.begin_episode(EpisodeMeta("later", "s", 1))
+    w.write_frame(dict(eps[1][0], episode_id="later"))
+    w.end_episode(EpisodeOutcome("success", 1.0, 1))
+    w.close()
+    assert sorted(open_dataset(tmp_path / "t2").episodes["episode_id"].to_pylist()) == ["later", "twice"]
+    with pytest.raises(SchemaError, match="threaded must be"):
+        DatasetWriter(tmp_path / "t3", schema, threaded="fork")
 
 
 def test_memory_url_round_trip(tmp_path, monkeypatch):
@@ -203,28 +213,45 @@ KILLED_WRITER = textwrap.dedent("""
     from datatools.store import DatasetWriter, EpisodeMeta, EpisodeOutcome
     schema = small_schema()
     eps = episodes(schema, 4, 6)
-    w = DatasetWriter(sys.argv[1], schema, max_shard_frames=10_000)
+    mode = {{"inline": False, "process": "process"}}[sys.argv[2]]
+    w = DatasetWriter(sys.argv[1], schema, max_shard_frames=10_000, threaded=mode)
     for i, ep in enumerate(eps):
         w.begin_episode(EpisodeMeta(ep[0]["episode_id"], "synthetic", i))
         for f in ep[: (len(ep) if i < 3 else 4)]:
             w.write_frame(f)
         if i < 3:
             w.end_episode(EpisodeOutcome("success", 1.0, len(ep)))
-    print("READY", flush=True)
+    w.flush()
+    print("READY", w._thread.proc.pid if mode else 0, flush=True)
     time.sleep(60)
 """)
 
 
-def test_killed_writer_leaves_only_a_temp_shard_that_repair_salvages(tmp_path):
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.parametrize("mode", ["inline", "process"])
+def test_killed_writer_leaves_only_a_temp_shard_that_repair_salvages(tmp_path, mode):
     from datatools.store import repair_dataset, validate_dataset
     root = tmp_path / "ds"
     proc = subprocess.Popen([sys.executable, "-c", KILLED_WRITER.format(root=str(ROOT), tests=str(ROOT / "tests")),
-                             str(root)], stdout=subprocess.PIPE, text=True)
+                             str(root), mode], stdout=subprocess.PIPE, text=True)
     try:
-        assert proc.stdout.readline().strip() == "READY"
+        ready, child = proc.stdout.readline().split()
+        assert ready == "READY"
     finally:
-        proc.kill()  # SIGKILL: no cleanup runs
+        proc.kill()  # SIGKILL of the collector's process only: no cleanup runs
         proc.wait(timeout=30)
+    if mode == "process":  # its encoder process sees the closed pipe and leaves without committing
+        deadline = time.time() + 20
+        while _running(int(child)) and time.time() < deadline:
+            time.sleep(0.1)
+        assert not _running(int(child)), "the writer process outlived its collector"
     entries = [p.name for p in (root / "shards").iterdir()]
     assert len(entries) == 1 and entries[0].startswith(".tmp-"), entries
     assert not (root / "index.parquet").exists()

@@ -69,9 +69,10 @@ def discard_temp_shards(root: str) -> int:
 
 def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, root: str | None, fmt: str,
                  policy_factory: PolicyFactory, expert_factory: PolicyFactory | None, manifest_extra: dict,
-                 max_shard_frames: int, events) -> dict:
+                 max_shard_frames: int, events, encoder: str = "thread") -> dict:
     """Runs in a fresh process: drives `plans` (one env family) and writes this worker's shards
-    (root None: a NullSink, for closed-loop evaluation and overhead measurements)."""
+    (root None: a NullSink, for closed-loop evaluation and overhead measurements). encoder: where the
+    shards are encoded, "process" (a child process, for a spare core) or "thread" (DatasetWriter threaded)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
         import torch
@@ -92,7 +93,7 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
         sink_ctx = nullcontext(NullSink())
     else:
         sink_ctx = DatasetWriter(root, runner.schema, format=fmt, worker=task_idx, max_shard_frames=max_shard_frames,
-                                 threaded=True, finalize_on_close=False, **manifest_extra)
+                                 threaded=encoder, finalize_on_close=False, **manifest_extra)
     with sink_ctx as writer:
         for plan in plans:
             frames = [0]
@@ -130,8 +131,9 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
 def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFactory, *,
             fmt: str = "zarr", workers: int = 1, resume: bool = False, expert_factory: PolicyFactory | None = None,
             manifest_extra: dict | None = None, max_shard_frames: int = 256, progress: bool = True,
-            backend: str = "local") -> CollectSummary:
-    """Drive `plans` and write them into the dataset at `root`; with `resume`, finish a killed run."""
+            backend: str = "local", encoder: str | None = None) -> CollectSummary:
+    """Drive `plans` and write them into the dataset at `root`; with `resume`, finish a killed run.
+    encoder: "process" | "thread" | None (auto: a child process per worker while there is a core to spare)."""
     from datatools.store.dataset import finalize_dataset
     from datatools.store.location import DatasetLocation
 
@@ -156,7 +158,7 @@ def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_fact
         skipped = before - len(plans)
     summary = drive(plans, cfg, policy_factory, root=root, fmt=fmt, workers=workers, expert_factory=expert_factory,
                     manifest_extra=manifest_extra, max_shard_frames=max_shard_frames, progress=progress,
-                    backend=backend)
+                    backend=backend, encoder=encoder)
     summary.planned += skipped
     summary.skipped = skipped
     finalize_dataset(root)
@@ -167,7 +169,7 @@ def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_fact
 def drive(plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFactory, *, root: str | None = None,
           fmt: str = "zarr", workers: int = 1, expert_factory: PolicyFactory | None = None,
           manifest_extra: dict | None = None, max_shard_frames: int = 256, progress: bool = True,
-          label: str = "collect", backend: str = "local") -> CollectSummary:
+          label: str = "collect", backend: str = "local", encoder: str | None = None) -> CollectSummary:
     """Drive `plans` in fresh worker processes (one env family each); write into `root`, or nowhere if None.
 
     backend "local": a process pool on this machine; "ray": the same worker function as Ray tasks on the
@@ -181,6 +183,12 @@ def drive(plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFa
     if backend != "local":
         raise DrivekitError(f"unknown backend {backend!r}; use local or ray")
     ctx = mp.get_context("spawn")
+    # with a core to spare, each worker encodes its shards in a child process (off the simulator's GIL);
+    # with a worker per core, on a thread (a second process per worker would only contend)
+    if encoder is None:
+        encoder = "process" if min(max(1, workers), len(tasks)) < _cores() else "thread"
+    elif encoder not in ("process", "thread"):
+        raise DrivekitError(f"unknown encoder {encoder!r}; use process or thread")
     manager = ctx.Manager() if progress else None
     events = manager.Queue() if manager is not None else None
     bar = _Progress(len(plans), enabled=progress, label=label)
@@ -189,7 +197,8 @@ def drive(plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFa
             # worker indices continue after earlier runs' so shard names never collide
             base = _next_worker_index(root) if root is not None else 0
             futs = [pool.submit(_worker_task, base + i, t, cfg, root, fmt, policy_factory, expert_factory,
-                                manifest_extra or {}, max_shard_frames, events) for i, t in enumerate(tasks)]
+                                manifest_extra or {}, max_shard_frames, events, encoder)
+                    for i, t in enumerate(tasks)]
             pending = set(futs)
             while pending:
                 _drain(events, bar)
@@ -204,6 +213,13 @@ def drive(plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFa
             manager.shutdown()
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
 
 
 def _merge(summary: CollectSummary, r: dict) -> None:

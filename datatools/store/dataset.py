@@ -170,13 +170,17 @@ class DatasetWriter:
     A frame failing validation (NaN, shape, dtype) raises FrameValueError naming the field and is not
     written; the episode stays open, so the caller may go on or abort_episode(). A shard is rolled at an
     episode end once it holds `max_shard_frames` frames or `max_shard_bytes` bytes.
+
+    threaded  False: encode and write in the caller; True or "thread": on a background thread; "process": in a
+              child process (local roots; a remote root falls back to the thread), which is what keeps a
+              collector's logging overhead small (bench/collect.py)
     """
 
     def __init__(self, root, schema: FrameSchema, format: str = "zarr", worker: int = 0, *,
                  max_shard_frames: int = DEFAULT_MAX_SHARD_FRAMES,
                  max_shard_bytes: int | None = DEFAULT_MAX_SHARD_BYTES,
                  teacher_sha256: str | None = None, teacher: dict | None = None, sim: dict | None = None,
-                 collector: dict | None = None, fps: float = 2.0, description: str = "", threaded: bool = False,
+                 collector: dict | None = None, fps: float = 2.0, description: str = "", threaded: bool | str = False,
                  max_queued_frames: int = 32, shard_options: dict | None = None, finalize_on_close: bool = True,
                  staging_dir: str | None = None):
         if format not in FORMATS:
@@ -203,7 +207,13 @@ class DatasetWriter:
         shards_dir.mkdir(parents=True, exist_ok=True)
         self._sink = _ShardSink(shards_dir, schema, format, self.worker, self._next_seq(), max_shard_frames,
                                 max_shard_bytes, dict(shard_options or {}), on_commit)
-        self._thread = _EncoderThread(self._sink, max_queued_frames) if threaded else None
+        if threaded not in (False, True, "thread", "process"):
+            raise SchemaError(f"threaded must be False, True, 'thread' or 'process', not {threaded!r}")
+        if threaded == "process" and self.loc.is_local:
+            from .writer_process import EncoderProcess
+            self._thread = EncoderProcess(self._sink, max_queued_frames)
+        else:
+            self._thread = _EncoderThread(self._sink, max_queued_frames) if threaded else None
         self._episode: EpisodeMeta | None = None
         self._closed = False
         self.frames_written = 0
@@ -263,7 +273,7 @@ class DatasetWriter:
             raise FrameValueError(f"field 'episode_id' is {frame['episode_id']!r} but the open episode is "
                                   f"{self._episode.episode_id!r}")
         frame = self.schema.coerce(frame)
-        if self._thread is not None:  # the caller may reuse its buffers once we return
+        if isinstance(self._thread, _EncoderThread):  # the caller may reuse its buffers once we return
             frame = {k: (np.array(v, copy=True) if isinstance(v, np.ndarray) else v) for k, v in frame.items()}
         self._call("frame", frame)
         self.frames_written += 1
