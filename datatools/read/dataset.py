@@ -10,12 +10,16 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset as TorchDataset, default_collate
+from torch.utils.data import Dataset as TorchDataset, default_collate, get_worker_info
 
 from datatools.store.reader import Dataset, open_dataset
 from schemas import SchemaError
 
 PAD_SUFFIX = "_is_pad"
+_TORCH_DTYPES = {np.dtype(k): v for k, v in (("bool", torch.bool), ("uint8", torch.uint8), ("int8", torch.int8),
+                                             ("int16", torch.int16), ("int32", torch.int32), ("int64", torch.int64),
+                                             ("float16", torch.float16), ("float32", torch.float32),
+                                             ("float64", torch.float64))}
 
 
 class DriveDataset(TorchDataset):
@@ -74,21 +78,39 @@ class DriveDataset(TorchDataset):
 
     def _read(self, indices) -> tuple[dict, dict, int]:
         """Read every needed frame once, in storage order (whole-chunk copies), and say where each sample's
-        frames are: returns (values of the unique rows, per-field row positions per sample, batch size)."""
+        frames are: returns (values of the unique rows, per-field row positions per sample, batch size).
+
+        In a DataLoader worker the arrays are read straight into shared memory, so handing the batch to the
+        main process copies nothing more (torch would otherwise copy every tensor into shared memory)."""
         g = self.global_rows(indices)
         vals: dict = {}
         where: dict = {}
+        shared: dict = {}  # id of a numpy view -> its shared-memory tensor
+        empty = np.empty
+        if get_worker_info() is not None:
+            def empty(shape, dtype):
+                if np.dtype(dtype) not in _TORCH_DTYPES:  # no torch twin (uint16, ...): an ordinary array
+                    return np.empty(shape, dtype)
+                t = torch.empty(shape, dtype=_TORCH_DTYPES[np.dtype(dtype)]).share_memory_()
+                a = t.numpy()
+                shared[id(a)] = (a, t)
+                return a
         for deltas, names in self._groups.items():
             d = np.asarray(deltas)
             want = g[:, None] + d[None, :]
             rows = np.clip(want, self._first[g][:, None], self._last[g][:, None])
             unique, inverse = np.unique(rows.reshape(-1), return_inverse=True)
-            got = self.ds.read_fields(names, unique, keep_float16=self.keep_float16)
+            got = self.ds.read_fields(names, unique, keep_float16=self.keep_float16, empty=empty)
             windowed = deltas != (0,) or any(n in self.history for n in names)
             inv = inverse.reshape(rows.shape) if windowed else inverse.reshape(-1)
             for n in names:
                 v = got[n]
-                vals[n] = v if isinstance(v, list) else torch.from_numpy(v)
+                if isinstance(v, list):
+                    vals[n] = v
+                elif id(v) in shared and shared[id(v)][0] is v:
+                    vals[n] = shared[id(v)][1]
+                else:
+                    vals[n] = torch.from_numpy(v)
                 where[n] = inv
                 if windowed:
                     vals[n + PAD_SUFFIX] = torch.from_numpy(rows != want)

@@ -109,11 +109,12 @@ class Dataset:
             raise IndexError(f"row out of range for a dataset of {n} frames")
         return np.where(rows < 0, rows + n, rows)
 
-    def read_fields(self, names, rows, *, keep_float16: bool = False) -> dict:
+    def read_fields(self, names, rows, *, keep_float16: bool = False, empty=np.empty) -> dict:
         """{name: values for `rows`}; arrays stacked on a leading axis, strings as lists, in row order.
 
         keep_float16: f16 fields come back as stored (float16) instead of cast to float32, which halves
-        their bytes on the way to the GPU; the values are identical."""
+        their bytes on the way to the GPU; the values are identical. empty(shape, dtype): the allocator of
+        the output arrays (numpy's by default)."""
         names = list(names)
         specs = [self.schema[n] for n in names]  # SchemaError for an unknown field
         rows = self._check_rows(rows)
@@ -125,7 +126,7 @@ class Dataset:
             if hasattr(r, "chunk_tasks"):
                 tasks += r.chunk_tasks(names, self.row[rows[pos]])
         run_tasks(tasks)  # every shard's missing chunks, decoded concurrently
-        out = {spec.name: alloc_output(spec, len(rows), keep_float16=keep_float16) for spec in specs}
+        out = {spec.name: alloc_output(spec, len(rows), keep_float16=keep_float16, empty=empty) for spec in specs}
         for s, pos in groups:
             r, shard_rows = self.reader(s), self.row[rows[pos]]
             if _fills_outputs(r):

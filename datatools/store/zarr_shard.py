@@ -173,12 +173,13 @@ def _consecutive(a: np.ndarray) -> bool:
     return len(a) > 0 and int(a[-1]) - int(a[0]) == len(a) - 1 and bool(np.all(np.diff(a) == 1))
 
 
-def alloc_output(spec: FieldSpec, n: int, encoded: bool = False, keep_float16: bool = False):
+def alloc_output(spec: FieldSpec, n: int, encoded: bool = False, keep_float16: bool = False, empty=np.empty):
     """An empty result for n values of a field: an array in the field's dtype (float16 for f16 fields
-    when keep_float16), or a list for strings and (encoded) images."""
+    when keep_float16), or a list for strings and (encoded) images. `empty(shape, dtype)` makes the array
+    (DriveDataset passes one that allocates in shared memory inside a DataLoader worker)."""
     if spec.dtype == "str" or (encoded and spec.codec in IMAGE_CODECS):
         return [None] * n
-    return np.empty((n,) + spec.shape, np.float16 if keep_float16 and spec.codec == "f16" else spec.np_dtype)
+    return empty((n,) + spec.shape, np.dtype(np.float16 if keep_float16 and spec.codec == "f16" else spec.np_dtype))
 
 
 def _dir_nbytes(path: Path) -> int:
