@@ -11,9 +11,8 @@ import os
 import queue as queue_mod
 import time
 import traceback
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Callable
 
 from schemas import SHARDS_DIR, MANIFEST_NAME, EPISODES_NAME

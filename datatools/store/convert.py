@@ -7,10 +7,7 @@ and compares every field of every frame (images by their stored bytes).
 """
 from __future__ import annotations
 
-import shutil
-import tempfile
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 
@@ -20,7 +17,7 @@ from .base import EncodedImage
 from .dataset import finalize_dataset
 from .formats import FORMATS, SUFFIXES, format_available, format_of, open_shard
 from .location import DatasetLocation
-from .transfer import COPY_BLOCK_ROWS, copy_episode, read_block
+from .transfer import COPY_BLOCK_ROWS, copy_episode, read_block, rewrite_shards
 
 
 @dataclass
@@ -60,30 +57,13 @@ def convert_dataset(src, dst, to: str, check: bool = False) -> ConvertReport:
         raise SchemaError(f"{dst}: shards/ is not empty; convert into a new folder")
     d_loc.makedirs(SHARDS_DIR)
     d_loc.write_manifest(replace(m, format=to, counts={"episodes": 0, "frames": 0, "shards": 0}))
-    staging = None if d_loc.is_local else Path(tempfile.mkdtemp(prefix="drivekit-convert-"))
-    shards_dir = d_loc.local_root / SHARDS_DIR if d_loc.is_local else staging
     rep = ConvertReport(s_loc.url, d_loc.url, to)
-    Writer = FORMATS[to].writer
-    try:
-        for name in s_loc.committed_shards():
-            new_id = _converted_id(name, to)
-            with open_shard(s_loc.shard_path(name), schema) as reader:
-                writer = Writer(shards_dir, new_id, schema)
-                try:
-                    for rec in reader.episodes:
-                        copy_episode(reader, rec, writer, schema)
-                    info = writer.commit()
-                except BaseException:
-                    writer.abort()
-                    raise
-            if staging is not None:
-                d_loc.upload_shard(staging / new_id, new_id)
-            rep.shards += 1
-            rep.episodes += len(info.episodes)
-            rep.frames += info.num_frames
-    finally:
-        if staging is not None:
-            shutil.rmtree(staging, ignore_errors=True)
+    infos = rewrite_shards(s_loc, d_loc, schema, schema, to,
+                           lambda reader, rec, writer: copy_episode(reader, rec, writer, schema),
+                           rename=lambda name: _converted_id(name, to))
+    rep.shards = len(infos)
+    rep.episodes = sum(len(i.episodes) for i in infos)
+    rep.frames = sum(i.num_frames for i in infos)
     finalize_dataset(d_loc.url)
     if check:
         _compare(s_loc, d_loc, schema, to)

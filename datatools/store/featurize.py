@@ -11,10 +11,7 @@ datatools never imports distill: the teacher comes in as a callable, e.g. ``Teac
 """
 from __future__ import annotations
 
-import shutil
-import tempfile
 from dataclasses import dataclass, replace
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -23,9 +20,8 @@ from schemas import SHARDS_DIR, DatasetNotFoundError, FrameSchema, FrameValueErr
 from schemas.taps import ALL_TAPS
 
 from .dataset import finalize_dataset
-from .formats import FORMATS, open_shard
 from .location import DatasetLocation, remove_path
-from .transfer import COPY_BLOCK_ROWS, read_block
+from .transfer import COPY_BLOCK_ROWS, copy_episode, rewrite_shards
 
 FeatureFn = Callable[[np.ndarray, np.ndarray], dict]
 TEACHER_VALUES = ("teacher.alpha", "teacher.beta", "teacher.value")
@@ -103,56 +99,26 @@ def featurize_dataset(src, dst, features: FeatureFn, teacher_sha256: str, teache
     teacher = {**(teacher_info or {}), "sha256": teacher_sha256, "featurized_from": s_loc.url}
     d_loc.write_manifest(replace(m, schema=schema.to_dict(), teacher_sha256=teacher_sha256, teacher=teacher,
                                  counts={"episodes": 0, "frames": 0, "shards": 0}))
-    staging = None if d_loc.is_local else Path(tempfile.mkdtemp(prefix="drivekit-featurize-"))
-    shards_dir = d_loc.local_root / SHARDS_DIR if d_loc.is_local else staging
     rep = FeaturizeReport(s_loc.url, d_loc.url, teacher_sha256, tuple(taps))
     copied = [n for n in src_schema.names if not n.startswith("teacher.")]
-    Writer = FORMATS[m.format].writer
+
+    def with_features(vals: dict) -> dict:
+        bev = np.ascontiguousarray(np.asarray(vals["bev.masks"]))
+        meas = np.asarray(vals["measurements"], dtype=np.float32)
+        return {**{k: vals[k] for k in copied}, **_teacher_fields(features(bev, meas), schema, len(bev))}
+
+    def per_episode(reader, rec, writer):
+        copy_episode(reader, rec, writer, src_schema, block, transform=with_features, on_block=progress)
+        rep.frames += rec.num_frames
+
     try:
-        for name in s_loc.committed_shards():
-            with open_shard(s_loc.shard_path(name), src_schema) as reader:
-                writer = Writer(shards_dir, name, schema)
-                try:
-                    for rec in reader.episodes:
-                        _featurize_episode(reader, rec, writer, src_schema, schema, copied, features, block, progress)
-                        rep.frames += rec.num_frames
-                    info = writer.commit()
-                except BaseException:
-                    writer.abort()
-                    raise
-            if staging is not None:
-                d_loc.upload_shard(staging / name, name)
-            rep.shards += 1
-            rep.episodes += len(info.episodes)
+        infos = rewrite_shards(s_loc, d_loc, src_schema, schema, m.format, per_episode)
+        rep.shards = len(infos)
+        rep.episodes = sum(len(i.episodes) for i in infos)
         finalize_dataset(d_loc.url)
     except BaseException:
         if created:  # a folder this call made holds nothing of anyone else's: leave no half dataset behind
             remove_path(d_loc.local_root)
         raise
-    finally:
-        if staging is not None:
-            shutil.rmtree(staging, ignore_errors=True)
     rep.seconds = time.perf_counter() - t0
     return rep
-
-
-def _featurize_episode(reader, rec, writer, src_schema, schema, copied, features, block, progress) -> None:
-    writer.begin_episode(rec.meta)
-    try:
-        stop = rec.start_row + rec.num_frames
-        for start in range(rec.start_row, stop, block):
-            rows = np.arange(start, min(start + block, stop))
-            vals = read_block(reader, src_schema, rows)
-            bev = np.ascontiguousarray(np.asarray(vals["bev.masks"]))
-            meas = np.asarray(vals["measurements"], dtype=np.float32)
-            new = _teacher_fields(features(bev, meas), schema, len(rows))
-            for i in range(len(rows)):
-                frame = {k: vals[k][i] for k in copied}
-                frame.update({k: v[i] for k, v in new.items()})
-                writer.write_frame(frame)
-            if progress is not None:
-                progress(len(rows))
-    except BaseException:
-        writer.abort_episode()
-        raise
-    writer.end_episode(rec.outcome)

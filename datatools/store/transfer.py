@@ -1,5 +1,10 @@
-"""Copying episodes between shards of any format (salvage, repair, convert)."""
+"""Copying episodes between shards of any format (salvage, repair, convert, featurize)."""
 from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -28,17 +33,55 @@ def read_block(reader: ShardReader, schema: FrameSchema, rows: np.ndarray) -> di
 
 
 def copy_episode(reader: ShardReader, rec: EpisodeRecord, writer: ShardWriter, schema: FrameSchema,
-                 block: int = COPY_BLOCK_ROWS) -> None:
-    """Copy one whole episode; on any error the writer drops the partial episode and the error propagates."""
+                 block: int = COPY_BLOCK_ROWS, transform: Callable[[dict], dict] | None = None,
+                 on_block: Callable[[int], None] | None = None) -> None:
+    """Copy one whole episode, `block` rows at a time; `transform(columns) -> columns` may rewrite each block
+    (featurize: new teacher fields). On any error the writer drops the partial episode and it propagates."""
     writer.begin_episode(rec.meta)
     try:
         stop = rec.start_row + rec.num_frames
         for start in range(rec.start_row, stop, block):
             rows = np.arange(start, min(start + block, stop))
             vals = read_block(reader, schema, rows)
+            if transform is not None:
+                vals = transform(vals)
             for i in range(len(rows)):
                 writer.write_frame({k: v[i] for k, v in vals.items()})
+            if on_block is not None:
+                on_block(len(rows))
     except BaseException:
         writer.abort_episode()
         raise
     writer.end_episode(rec.outcome)
+
+
+def rewrite_shards(s_loc, d_loc, src_schema: FrameSchema, dst_schema: FrameSchema, fmt: str,
+                   per_episode: Callable, rename: Callable[[str], str] = lambda name: name) -> list:
+    """Every committed shard of `s_loc` read and written anew under `d_loc` (format `fmt`, `dst_schema`),
+    episode by episode through `per_episode(reader, record, writer)`; each new shard commits atomically
+    (staged locally for a remote root). Returns the new shards' ShardInfo, in order."""
+    from schemas import SHARDS_DIR
+
+    from .formats import FORMATS, open_shard
+
+    staging = None if d_loc.is_local else Path(tempfile.mkdtemp(prefix="drivekit-rewrite-"))
+    shards_dir = d_loc.local_root / SHARDS_DIR if d_loc.is_local else staging
+    infos = []
+    try:
+        for name in s_loc.committed_shards():
+            new_id = rename(name)
+            with open_shard(s_loc.shard_path(name), src_schema) as reader:
+                writer = FORMATS[fmt].writer(shards_dir, new_id, dst_schema)
+                try:
+                    for rec in reader.episodes:
+                        per_episode(reader, rec, writer)
+                    infos.append(writer.commit())
+                except BaseException:
+                    writer.abort()
+                    raise
+            if staging is not None:
+                d_loc.upload_shard(staging / new_id, new_id)
+    finally:
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+    return infos
