@@ -27,16 +27,7 @@ from distill.teacher.model import RoachNet, count_parameters
 from schemas import FrameSchema
 from schemas.synthetic import synthetic_frame
 
-
-def timed(fn, repeat: int) -> float:
-    """Median seconds of `repeat` calls after one warm-up call."""
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+from benchutil import timed
 
 
 def sensor_windows(schema: FrameSchema, batch: int) -> list:

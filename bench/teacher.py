@@ -29,16 +29,7 @@ from distill.teacher.model import RoachNet, count_parameters  # noqa: E402
 from schemas import FrameSchema, get_layout  # noqa: E402
 from schemas.synthetic import synthetic_frame  # noqa: E402
 
-
-def timed(fn, repeat: int) -> float:
-    """Median seconds of `repeat` calls after one warm-up call."""
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+from benchutil import timed  # noqa: E402
 
 
 class SingleConv(nn.Module):
