@@ -25,6 +25,7 @@ def register(app: typer.Typer) -> None:
         max_steps: Optional[int] = typer.Option(None, help="cap on policy steps per episode"),
         out: str = typer.Option("runs/eval", help="folder for per-episode JSON and the summary"),
         quiet: bool = typer.Option(False, help="no progress bar"),
+        videos: int = typer.Option(0, min=0, help="also write the first K episodes of each agent as mp4"),
     ) -> None:
         """Drive agents closed-loop and report route completion, infraction score and driving score."""
         from pathlib import Path
@@ -38,8 +39,13 @@ def register(app: typer.Typer) -> None:
             sub = Path(out) / f"{name.replace(':', '_').replace('/', '_')}{'' if rule else '-norule'}"
             results.append(evaluate_policy(factory, benchmark, split, use_rule=rule, workers=workers,
                                            episodes=episodes, max_steps=max_steps, out_dir=sub, progress=not quiet,
-                                           agent_name=name))
+                                           agent_name=name, videos=videos))
         console.print(rich_table(results))
+        for r in results:
+            for v in r.videos:
+                same = "" if v["same_as_eval"] else f" [yellow](drove differently: eval {v['eval_outcome']})[/]"
+                console.print(f"video {v['path']}: {r.agent}, {v['outcome']}, RC {100 * v['route_completion']:.0f}%"
+                              f"{same}", highlight=False)
         Path(out).mkdir(parents=True, exist_ok=True)
         (Path(out) / "results.md").write_text(markdown_table(results))
         console.print(f"per-episode JSON and summaries under {out}/, table in {out}/results.md")
@@ -60,6 +66,9 @@ def _print_study(r) -> None:
         lines.append(f"  agent {name}: {run}  (checkpoints last.pt/best.pt, curves {run}/curves/)")
     if r.preview:
         lines.append(f"  preview:    {r.preview}")
+    for row in r.rows:
+        for v in row.get("videos", []):
+            lines.append(f"  video:      {v}  ({row['agent']} driving, closed loop)")
     lines += [f"  frame grid: {r.out}/frame.png", f"  results:    {r.results_md}", "", Path(r.results_md).read_text()]
     typer.echo("\n".join(lines))  # plain echo: paths must not be wrapped
 

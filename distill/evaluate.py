@@ -29,10 +29,12 @@ class EvalResult:
     episodes: list[EpisodeScore] = field(default_factory=list)
     failures: list[str] = field(default_factory=list)
     out_dir: str | None = None
+    videos: list[dict] = field(default_factory=list)  # {path, episode_id, outcome, same_as_eval, ...}
 
     def to_dict(self) -> dict:
         return {"agent": self.agent, "benchmark": self.benchmark, "split": self.split, "use_rule": self.use_rule,
-                "summary": self.summary, "per_family": self.per_family, "failures": self.failures}
+                "summary": self.summary, "per_family": self.per_family, "failures": self.failures,
+                "videos": [v["path"] for v in self.videos]}
 
 
 def _family(scenario: str) -> str:
@@ -41,7 +43,10 @@ def _family(scenario: str) -> str:
 
 def evaluate_policy(policy_factory, benchmark: str, split: str = "eval", *, use_rule: bool = True, workers: int = 1,
                     episodes: int | None = None, max_steps: int | None = None, out_dir=None, progress: bool = True,
-                    agent_name: str | None = None) -> EvalResult:
+                    agent_name: str | None = None, videos: int = 0) -> EvalResult:
+    """Closed loop on `benchmark`/`split`; videos=K also writes the first K episodes as mp4 into
+    out_dir/videos (each episode driven again in this process from the same seed, and checked to end
+    with the same outcome as in the evaluation)."""
     probe = policy_factory()
     name = agent_name or getattr(probe, "name", "agent")
     schema_cfg = getattr(probe, "schema_config", None)
@@ -65,7 +70,27 @@ def evaluate_policy(policy_factory, benchmark: str, split: str = "eval", *, use_
                      str(out_dir) if out_dir else None)
     if out_dir is not None:
         write_eval(res, Path(out_dir))
+        if videos > 0:
+            res.videos = record_videos(policy_factory, cfg, plans[:videos], scores, Path(out_dir) / "videos")
+            (Path(out_dir) / "videos" / "videos.json").write_text(json.dumps(res.videos, indent=2))
     return res
+
+
+def record_videos(policy_factory, cfg, plans, scores, out: Path) -> list[dict]:
+    """Each plan driven again (same seed, same config) and written as out/<episode_id>.mp4, at 10 fps."""
+    from datatools.inspect.preview import preview_episode
+
+    by_id = {x.episode_id: x for x in scores}
+    made = []
+    for plan in plans:
+        r = preview_episode(plan.scenario, plan.seed, out / f"{plan.episode_id}.mp4", policy=policy_factory(), cfg=cfg,
+                            episode_id=plan.episode_id, every=1)
+        ev = by_id.get(plan.episode_id)
+        r.update(episode_id=plan.episode_id, eval_outcome=ev.outcome if ev else None,
+                 same_as_eval=bool(ev and ev.outcome == r["outcome"]
+                                   and abs(ev.route_completion - r["route_completion"]) < 1e-6))
+        made.append(r)
+    return made
 
 
 def write_eval(res: EvalResult, out: Path) -> None:

@@ -171,14 +171,17 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
         if done.exists():  # a resumed study keeps the rows it already evaluated
             d = json.loads(done.read_text())
             if d["summary"].get("episodes") == n_eval:
+                vids = sorted((eval_dir / row / "videos").glob("*.mp4"))
                 results.append(EvalResult(d["agent"], d["benchmark"], d["split"], d["use_rule"], d["summary"],
-                                          d["per_family"], failures=d.get("failures", [])))
+                                          d["per_family"], failures=d.get("failures", []),
+                                          videos=[{"path": str(v)} for v in vids]))
                 continue
         log(f"[4/5] closed loop: {ROW_NAMES.get(row, row)} ({'with' if rule else 'without'} rule), {n_eval} episodes")
         factory, _ = agent_factory(spec)
         r = evaluate_policy(factory, bench, ev.get("split", "eval"), use_rule=rule, workers=workers, episodes=n_eval,
                             max_steps=ev.get("max_steps"), out_dir=eval_dir / row, progress=progress,
-                            agent_name=ROW_NAMES.get(row, row))
+                            agent_name=ROW_NAMES.get(row, row),
+                            videos=int(ev.get("videos", 0)) if row in exp["agents"] else 0)
         results.append(r)
     md = markdown_table(results, title_col="method")
     header = (f"# {exp['name']}: closed loop on `{bench}`/{ev.get('split', 'eval')} (held-out seeds), "

@@ -25,5 +25,13 @@ def test_tiny_study_end_to_end(tmp_path):
     rows = json.loads((out / "results.json").read_text())
     assert [row["agent"] for row in rows] == ["Teacher + Rule", "DriveAdapter"]
     assert all(row["summary"]["episodes"] == 2 for row in rows)
+    # the trained agent's first eval episode as a video, driven again the same way as in the evaluation
+    assert rows[0]["videos"] == [] and len(rows[1]["videos"]) == 1
+    import imageio.v2 as imageio
+    video = Path(rows[1]["videos"][0])
+    assert video.parent == out / "eval" / "driveadapter" / "videos" and str(video) in r.stdout
+    meta = json.loads((video.parent / "videos.json").read_text())[0]
+    assert meta["same_as_eval"], meta
+    assert imageio.get_reader(str(video)).count_frames() == meta["frames"] > 1
     md = (out / "results.md").read_text()
     assert "| DriveAdapter |" in md and str(out / "results.md") in r.stdout

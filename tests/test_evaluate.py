@@ -37,8 +37,11 @@ class PrivilegedSpy(SpyAgent):
 
 def test_sensor_only_agent_gets_no_privileged_field(tmp_path):
     res = evaluate_policy(SpyAgent, "smoke", "eval", use_rule=False, episodes=2, max_steps=12, progress=False,
-                          out_dir=tmp_path)
+                          out_dir=tmp_path, videos=1)
     assert not res.failures, res.failures  # an assertion inside act() would show up as a failed episode
+    # the video's drive goes through the same masking (an assertion in act() would raise here)
+    assert len(res.videos) == 1 and res.videos[0]["same_as_eval"], res.videos
+    assert (tmp_path / "videos" / f"{res.episodes[0].episode_id}.mp4").stat().st_size > 0
     assert res.summary["episodes"] == 2
     assert all(0.0 <= e.route_completion <= 1.0 for e in res.episodes)
     assert (tmp_path / "summary.json").exists() and (tmp_path / "summary.md").exists()
@@ -48,3 +51,19 @@ def test_sensor_only_agent_gets_no_privileged_field(tmp_path):
 def test_privileged_agent_gets_bev_and_scene():
     res = evaluate_policy(PrivilegedSpy, "smoke", "eval", use_rule=True, episodes=1, max_steps=8, progress=False)
     assert not res.failures and res.summary["episodes"] == 1
+
+
+def test_cli_eval_writes_videos_and_a_table(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from cli.main import app
+    r = CliRunner().invoke(app, ["eval", "--agent", "expert", "--benchmark", "smoke", "--episodes", "2",
+                                 "--max-steps", "15", "--videos", "1", "--out", str(tmp_path), "--quiet"])
+    assert r.exit_code == 0, r.output
+    vids = json.loads((tmp_path / "expert" / "videos" / "videos.json").read_text())
+    assert len(vids) == 1 and vids[0]["same_as_eval"] and vids[0]["frames"] > 1
+    assert "video " in r.output and (tmp_path / "results.md").exists()
+    bad = CliRunner().invoke(app, ["eval", "--agent", "expert", "--videos", "-1", "--out", str(tmp_path)])
+    assert bad.exit_code != 0

@@ -27,4 +27,5 @@ eval:
   episodes: 6
   max_steps: 150
   reference_agents: [expert, teacher, teacher+rule]
+  videos: 1                   # the first eval episode of each trained agent as mp4 (eval/<agent>/videos/)
 preview: {scenario: intersection-left, seed: 3, max_steps: 150, every: 2}

@@ -26,4 +26,5 @@ eval:
   episodes: 2
   max_steps: 30
   reference_agents: [teacher+rule]
+  videos: 1
 preview: {scenario: highway, seed: 0, max_steps: 12, every: 2}

@@ -49,13 +49,16 @@ def preview_panel(frame: dict, schema: FrameSchema) -> np.ndarray:
     """One frame as a BGR picture: camera images on top, LiDAR top view and colour BEV below."""
     cams = []
     for cam in schema.config.cameras:
+        if f"camera.{cam.name}.image" not in frame:  # a privileged agent's run renders no sensors
+            continue
         img = cv2.cvtColor(frame[f"camera.{cam.name}.image"], cv2.COLOR_RGB2BGR)
         h = PANEL // 2
         img = cv2.resize(img, (int(img.shape[1] * h / img.shape[0]), h))
         cv2.putText(img, cam.name, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
         cams.append(img)
     top = np.concatenate(cams, axis=1) if cams else np.zeros((PANEL // 2, 2 * PANEL, 3), np.uint8)
-    lidar = lidar_top_view(frame["lidar.points"], frame["lidar.num_points"], schema)
+    lidar = lidar_top_view(frame["lidar.points"], frame["lidar.num_points"], schema) if "lidar.points" in frame \
+        else np.zeros((schema.layout.size_px, schema.layout.size_px, 3), np.uint8)
     bev = bev_colour(frame["bev.masks"], schema)
     txt = np.zeros((PANEL, PANEL, 3), np.uint8)
     lines = [f"step {int(frame['step'])}", f"speed {float(frame['speed']):.1f} m/s",
@@ -71,15 +74,22 @@ def preview_panel(frame: dict, schema: FrameSchema) -> np.ndarray:
 
 
 def preview_episode(scenario: str, seed: int, out, *, png: bool = False, max_steps: int | None = None,
-                    every: int = 1, fps: float = 10.0, schema_config: FrameSchemaConfig | None = None) -> dict:
-    """Drive the rule-based expert (+ the safety rule) and write the episode as mp4, or its middle frame as PNG."""
+                    every: int = 1, fps: float = 10.0, schema_config: FrameSchemaConfig | None = None,
+                    policy=None, cfg=None, episode_id: str | None = None) -> dict:
+    """Drive one episode and write it as mp4, or its middle frame as PNG. By default the rule-based expert
+    (+ the safety rule) drives; `policy` and `cfg` (a CollectConfig, e.g. closed-loop evaluation's) drive
+    any agent exactly as the collector would (a sensor-only agent still sees only its sensors)."""
+    from dataclasses import replace
+
     from datatools.collect import CollectConfig, EpisodeRunner, EpisodePlan
     from datatools.sim.expert import RuleBasedExpert
 
-    cfg = CollectConfig(store_every=every, max_steps=max_steps, schema=(schema_config or FrameSchemaConfig()).with_(taps=()))
-    runner = EpisodeRunner(cfg, RuleBasedExpert())
+    if cfg is None:
+        cfg = CollectConfig(max_steps=max_steps, schema=(schema_config or FrameSchemaConfig()).with_(taps=()))
+    cfg = replace(cfg, store_every=every, max_steps=max_steps if max_steps is not None else cfg.max_steps)
+    runner = EpisodeRunner(cfg, policy if policy is not None else RuleBasedExpert())
     sink = _ListSink()
-    outcome = runner.run(EpisodePlan(f"preview-{scenario}-s{seed}", scenario, seed), sink)
+    outcome = runner.run(EpisodePlan(episode_id or f"preview-{scenario}-s{seed}", scenario, seed), sink)
     panels = [preview_panel(f, runner.schema) for f in sink.frames]
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
