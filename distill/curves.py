@@ -12,10 +12,14 @@ from schemas.manifest import atomic_write_bytes
 
 
 class MetricsLog:
-    """Appends records, flushed as written; a resumed run first drops the records past its checkpoint's step."""
+    """Appends records, flushed as written; a resumed run first drops the records past its checkpoint's step.
 
-    def __init__(self, path: Path, enabled: bool = True):
+    When TensorBoard is installed (`pip install 'drivekit[tensorboard]'`) every numeric value also goes to
+    `tensorboard_dir` as the scalar `<split>/<key>` (a resumed run purges the events past its step)."""
+
+    def __init__(self, path: Path, enabled: bool = True, tensorboard_dir: Path | None = None):
         self.path, self.enabled, self.f = Path(path), enabled, None
+        self.tensorboard_dir, self.tb = tensorboard_dir, None
 
     def open(self, keep_until_step: int) -> None:
         if not self.enabled:
@@ -25,16 +29,31 @@ class MetricsLog:
                     if ln.strip() and json.loads(ln).get("step", 0) <= keep_until_step]
             atomic_write_bytes(self.path, "".join(ln + "\n" for ln in kept).encode())
         self.f = open(self.path, "a")
+        if self.tensorboard_dir is not None:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:  # TensorBoard is optional: metrics.jsonl and the PNG curves hold everything
+                return
+            self.tb = SummaryWriter(str(self.tensorboard_dir),
+                                    purge_step=keep_until_step + 1 if keep_until_step >= 0 else None)
 
     def write(self, record: dict) -> None:
         if self.f is not None:
             self.f.write(json.dumps(record) + "\n")
             self.f.flush()
+        if self.tb is not None:
+            split, step = record.get("split", "train"), int(record.get("step", 0))
+            for k, v in record.items():
+                if k not in ("split", "step") and isinstance(v, (int, float)) and not isinstance(v, bool):
+                    self.tb.add_scalar(f"{split}/{k}", v, step)
 
     def close(self) -> None:
         if self.f is not None:
             self.f.close()
             self.f = None
+        if self.tb is not None:
+            self.tb.close()
+            self.tb = None
 
 
 def read_metrics(path: str | os.PathLike) -> list[dict]:

@@ -14,7 +14,8 @@ Per batch (paper Sec. 3, losses in distill/losses.py):
 
 The output folder holds last.pt (everything a resume needs: model, optimizer, scheduler, step, RNG states,
 config, teacher sha256, frame schema), best.pt (lowest validation loss), config.yaml, metrics.jsonl (one
-record per step, plus validation records) and curves/<term>.png. Checkpoints are written atomically.
+record per step, plus validation records), curves/<term>.png and, with TensorBoard installed, tensorboard/
+(`tensorboard --logdir <out>/tensorboard`). Checkpoints are written atomically.
 The schedule follows the configured epochs; --max-steps only stops early, so a run stopped by --max-steps
 and resumed takes exactly the steps of an uninterrupted one.
 """
@@ -302,7 +303,7 @@ def _train(config, data: Path, teacher_path: Path, out: Path, *, epochs, max_ste
 
     if world > 1:
         dist.barrier()  # every rank has passed the checks above before rank 0 writes anything
-    log = MetricsLog(out / METRICS, enabled=main)
+    log = MetricsLog(out / METRICS, enabled=main, tensorboard_dir=out / "tensorboard")
     if main:
         out.mkdir(parents=True, exist_ok=True)
         import yaml

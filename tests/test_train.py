@@ -50,6 +50,17 @@ def test_a_short_real_run_lowers_the_loss_and_writes_its_records(trained, collec
         png = iio.imread(out / "curves" / f"{term}.png")
         assert png.ndim == 3 and png.shape[0] > 100
     assert 0.0 <= s.data_wait_share < 1.0 and s.samples_per_s > 0
+    # the same scalars in TensorBoard's event files
+    tb = _tensorboard_scalars(out / "tensorboard", "train/loss/total")
+    assert [e.step for e in tb] == list(range(1, 13))
+    assert [e.value for e in tb] == pytest.approx(list(total), rel=1e-6)
+
+
+def _tensorboard_scalars(logdir, tag):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    ea = EventAccumulator(str(logdir))
+    ea.Reload()
+    return ea.Scalars(tag)
 
 
 def test_the_checkpoint_holds_the_run_and_the_untouched_teacher(trained, collection):
@@ -91,6 +102,7 @@ def test_resume_takes_the_same_next_step_as_an_uninterrupted_run(collection, tmp
     assert (tmp_path / "cut" / "best.pt").exists()
     val = [r for r in read_metrics(tmp_path / "cut" / "metrics.jsonl") if r["split"] == "val"]
     assert val and all(np.isfinite(r["loss/total"]) for r in val)
+    assert [e.step for e in _tensorboard_scalars(tmp_path / "cut" / "tensorboard", "train/loss/total")] == [1, 2, 3, 4]
 
 
 def test_a_teacher_other_than_the_datasets_is_refused_with_the_featurize_command(collection, tmp_path):
