@@ -287,13 +287,15 @@ DISK_FULL = textwrap.dedent("""
     with open(ballast, "wb") as f:
         f.write(b"x" * (1 << 18))
     committed, error = 0, None
-    w = DatasetWriter(root, schema, max_shard_frames=4, finalize_on_close=False)
+    mode = {{"inline": False, "process": "process"}}[sys.argv[2]]
+    w = DatasetWriter(root, schema, max_shard_frames=4, finalize_on_close=False, threaded=mode)
     try:
         for i, ep in enumerate(episodes(schema, 400, 4)):
             w.begin_episode(EpisodeMeta(ep[0]["episode_id"], "synthetic", i))
             for f in ep:
                 w.write_frame(f)
             w.end_episode(EpisodeOutcome("success", 1.0, len(ep)))
+        w.flush()
     except StorageFullError as e:
         error = str(e)
     import os
@@ -309,11 +311,14 @@ DISK_FULL = textwrap.dedent("""
 """)
 
 
-def test_disk_full_discards_the_partial_shard_and_keeps_committed_ones(tmp_path):
-    """A real ENOSPC: the writer runs in a private mount namespace on a 3 MiB tmpfs."""
+@pytest.mark.parametrize("mode", ["inline", "process"])
+def test_disk_full_discards_the_partial_shard_and_keeps_committed_ones(tmp_path, mode):
+    """A real ENOSPC: the writer runs in a private mount namespace on a 3 MiB tmpfs (in "process" mode the
+    error is raised in the encoder process and reaches the caller at its next call)."""
     script = DISK_FULL.format(root=str(ROOT), tests=str(ROOT / "tests"))
     cmd = ["unshare", "--user", "--map-root-user", "--mount", "sh", "-c",
-           f'mount -t tmpfs -o size=3m tmpfs "$0" && exec "{sys.executable}" -c "$1" "$0"', str(tmp_path), script]
+           f'mount -t tmpfs -o size=3m tmpfs "$0" && exec "{sys.executable}" -c "$1" "$0" "$2"', str(tmp_path),
+           script, mode]
     if shutil.which("unshare") is None:
         pytest.skip("needs unshare to mount a small tmpfs")
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
