@@ -98,11 +98,13 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     if not teacher.exists():
         tcfg = TeacherTrainConfig.from_yaml()
         tcfg = replace(tcfg, max_episode_steps=tcfg_d.get("max_episode_steps"),
-                       store_every=int(tcfg_d.get("store_every", tcfg.store_every)))
+                       store_every=int(tcfg_d.get("store_every", tcfg.store_every)), epochs=int(tcfg_d["epochs"]),
+                       dagger_epochs=tcfg_d.get("dagger_epochs", tcfg.dagger_epochs))
         log(f"[1/5] teacher: expert data, behaviour cloning and {tcfg_d.get('dagger_rounds', 0)} DAgger round(s)")
+        # epochs: round 0 from scratch; each DAgger round warm-starts for dagger_epochs (the teacher recipe)
         run_dagger(teacher_dir, tcfg, rounds=int(tcfg_d.get("dagger_rounds", 0)),
                    episodes_per_round=_scaled(tcfg_d.get("dagger_episodes", 0), scale),
-                   expert_episodes=_scaled(tcfg_d["expert_episodes"], scale), epochs=int(tcfg_d["epochs"]),
+                   expert_episodes=_scaled(tcfg_d["expert_episodes"], scale), epochs=None,
                    benchmark=bench, workers=workers, eval_episodes=None, progress=progress, log=log)
     log(f"teacher: {teacher}")
 

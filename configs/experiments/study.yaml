@@ -3,11 +3,12 @@
 name: study
 benchmark: default
 workers: 2
-teacher:
-  expert_episodes: 18
-  dagger_rounds: 1
-  dagger_episodes: 9
-  epochs: 3
+teacher:                      # cheap next to the agents (a few minutes): the recipe of configs/teacher/default.yaml
+  expert_episodes: 48
+  dagger_rounds: 2
+  dagger_episodes: 24
+  epochs: 6                   # round 0, from scratch
+  dagger_epochs: 2            # each DAgger round, warm-started at the lower dagger_lr
   store_every: 5
   max_episode_steps: 250
 distill_data:
