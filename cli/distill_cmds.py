@@ -1,4 +1,4 @@
-"""CLI commands: distill (train a student + adapters on a featurized dataset)."""
+"""CLI commands: distill (train a student + adapters on a featurized dataset; evaluate it open loop)."""
 from __future__ import annotations
 
 from typing import Optional
@@ -52,3 +52,35 @@ def register(app: typer.Typer) -> None:
         console.print(f"trained {s.step} steps ({s.steps_per_epoch}/epoch, {s.world_size} process(es)) into {out}: "
                       f"loss {s.last_train.get('total', float('nan')):.4g}{val}; {s.samples_per_s:.1f} samples/s, "
                       f"{100 * s.data_wait_share:.1f}% of step time waiting for data", highlight=False)
+
+    @distill.command("eval-open")
+    @handle_errors
+    def eval_open_cmd(
+        run: str = typer.Argument(..., help="run folder of `drivekit distill train` (its best.pt) or a checkpoint"),
+        data: str = typer.Option(..., "--data", help="dataset root featurized by the run's teacher"),
+        out: Optional[str] = typer.Option(None, "--out", help="folder for openloop.json and openloop.md"),
+        batch_size: int = typer.Option(16, "--batch-size", min=1, help="frames per forward pass"),
+        workers: int = typer.Option(0, min=0, help="data loader worker processes"),
+        all_episodes: bool = typer.Option(False, "--all-episodes",
+                                          help="every episode of --data (default: the run's validation episodes)"),
+        trim: bool = typer.Option(True, "--trim/--no-trim", help="outcome-trimmed frames, as training reads them"),
+        device: str = typer.Option("cpu", help="cpu or cuda"),
+        quiet: bool = typer.Option(False, help="no progress bar"),
+    ) -> None:
+        """Open loop on stored frames: per-tap alignment error, action error and BEV mIoU, split by rule override."""
+        from distill.openloop import evaluate_open_loop, rich_table
+
+        episodes = None
+        if all_episodes:
+            from datatools.store import open_dataset
+
+            episodes = open_dataset(data).episodes["episode_id"].to_pylist()
+        res = evaluate_open_loop(run, data, episodes=episodes, batch_size=batch_size, workers=workers,
+                                 device=device, progress=not quiet, trimmed=trim, out=out)
+        console.print(rich_table(res))
+        if res.bev_note:
+            console.print(f"BEV mIoU: none ({res.bev_note})", highlight=False)
+        if res.taps_not_stored:
+            console.print(f"no teacher feature stored for tap(s) {', '.join(res.taps_not_stored)}", highlight=False)
+        if out is not None:
+            console.print(f"wrote {', '.join(res.files)}", highlight=False, soft_wrap=True)
