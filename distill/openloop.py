@@ -39,6 +39,7 @@ from schemas.manifest import atomic_write_bytes
 from .checkpoint import load_checkpoint, model_from_checkpoint
 from .inputs import TrainCollate, batch_to, input_fields, model_inputs, target_fields
 from .losses import beta_mode_torch
+from .progress import StepProgress
 from .train import trained_taps
 
 FINAL_ACTION = "action.final_native"  # applied (accel, steer) in [-1, 1], after the rule (schemas/frame.py)
@@ -154,32 +155,6 @@ def _per_frame(out: dict, batch: dict, taps: list[str], with_seg: bool) -> dict:
     return pf
 
 
-class _Progress:
-    """rich progress bar: batches done, frames/s."""
-
-    def __init__(self, enabled: bool, total: int):
-        self.bar = None
-        if enabled:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-            self.bar = Progress(TextColumn("open loop"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                                TextColumn("{task.fields[info]}"))
-            self.task = self.bar.add_task("open loop", total=total, info="")
-
-    def __enter__(self):
-        if self.bar is not None:
-            self.bar.start()
-        return self
-
-    def update(self, info: str) -> None:
-        if self.bar is not None:
-            self.bar.update(self.task, advance=1, info=info)
-
-    def __exit__(self, *exc):
-        if self.bar is not None:
-            self.bar.stop()
-
-
 # ---------------------------------------------------------------------------------------------- evaluation
 def check_run_teacher(ckpt: dict, dataset, data) -> str:
     """Refuse a dataset featurized by a teacher other than the run's (one line); return the hash."""
@@ -272,7 +247,7 @@ def evaluate_open_loop(run, data, *, episodes=None, batch_size: int = 16, worker
 
     # ----------------------------------------------------------------- the pass
     done = 0
-    with torch.no_grad(), _Progress(progress, len(loader)) as bar:
+    with torch.no_grad(), StepProgress("open loop", progress, len(loader)) as bar:
         for batch in loader:
             batch = batch_to(batch, dev)
             out_ = model(model_inputs(batch, model.student.fields))

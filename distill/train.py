@@ -47,6 +47,7 @@ from .curves import MetricsLog, plot_curves
 from .inputs import TrainCollate, batch_to, input_fields, model_inputs, target_fields
 from .losses import distill_loss
 from .model import DistillModel, build_distill_model
+from .progress import StepProgress
 from .teacher.checkpoint import check_teacher_matches, load_teacher
 
 METRICS = "metrics.jsonl"
@@ -153,32 +154,6 @@ def trained_taps(model: DistillModel) -> list[str]:
     """Taps the model outputs from a trainable module: the feature-alignment targets."""
     target = [model.config.target_tap] if model.config.target_tap else []
     return list(dict.fromkeys([*target, *model.drive.adapted]))
-
-
-class _Progress:
-    """rich progress bar on rank 0: step, loss, samples/s."""
-
-    def __init__(self, enabled: bool, total: int, start: int):
-        self.bar = None
-        if enabled:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-            self.bar = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                                TextColumn("{task.fields[info]}"))
-            self.task = self.bar.add_task("train", total=total, completed=start, info="")
-
-    def __enter__(self):
-        if self.bar is not None:
-            self.bar.start()
-        return self
-
-    def update(self, info: str) -> None:
-        if self.bar is not None:
-            self.bar.update(self.task, advance=1, info=info)
-
-    def __exit__(self, *exc):
-        if self.bar is not None:
-            self.bar.stop()
 
 
 # ---------------------------------------------------------------------------------------------- training
@@ -381,7 +356,7 @@ def _train(config, data: Path, teacher_path: Path, out: Path, *, epochs, max_ste
     first_batch = True
     plotted_at = time.monotonic()
     net.train()
-    with _Progress(progress, stop, step) as bar:
+    with StepProgress("train", progress, stop, step) as bar:
         while step < stop:
             epoch, skip = divmod(step, steps_per_epoch)
             epoch_batches.set_epoch(epoch, skip)
