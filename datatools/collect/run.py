@@ -9,6 +9,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import queue as queue_mod
+import sys
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor
@@ -72,13 +73,9 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
     """Runs in a fresh process: drives `plans` (one env family) and writes this worker's shards
     (root None: a NullSink, for closed-loop evaluation and overhead measurements). encoder: where the
     shards are encoded, "process" (a child process, for a spare core) or "thread" (DatasetWriter threaded)."""
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except Exception:
-        pass
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # a torch policy imported later starts with one thread
+    if "torch" in sys.modules:  # (importing torch here would cost an expert-only worker about a second)
+        sys.modules["torch"].set_num_threads(1)
     from contextlib import nullcontext
 
     from datatools.collect.collector import NullSink
