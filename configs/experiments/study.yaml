@@ -1,4 +1,4 @@
-# The paper's Tables 1, 4 and 5 on our benchmark, sized to finish in about an hour on a 2-core CPU.
+# The paper's Tables 1, 4 and 5 on our benchmark, sized to finish in about 35 minutes on an idle 2-core CPU.
 # `drivekit study --scale K` multiplies episode counts and training steps for bigger machines.
 name: study
 benchmark: default
