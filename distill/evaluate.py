@@ -80,16 +80,28 @@ def record_videos(policy_factory, cfg, plans, scores, out: Path) -> list[dict]:
     """Each plan driven again (same seed, same config) and written as out/<episode_id>.mp4, at 10 fps."""
     from datatools.inspect.preview import preview_episode
 
+    import sys
+
     by_id = {x.episode_id: x for x in scores}
     made = []
-    for plan in plans:
-        r = preview_episode(plan.scenario, plan.seed, out / f"{plan.episode_id}.mp4", policy=policy_factory(), cfg=cfg,
-                            episode_id=plan.episode_id, every=1)
-        ev = by_id.get(plan.episode_id)
-        r.update(episode_id=plan.episode_id, eval_outcome=ev.outcome if ev else None,
-                 same_as_eval=bool(ev and ev.outcome == r["outcome"]
-                                   and abs(ev.route_completion - r["route_completion"]) < 1e-6))
-        made.append(r)
+    torch = sys.modules.get("torch")
+    threads = torch.get_num_threads() if torch is not None else None
+    try:
+        if torch is not None:  # as in the evaluation's worker processes: other thread counts round differently
+            torch.set_num_threads(1)
+        for plan in plans:
+            r = preview_episode(plan.scenario, plan.seed, out / f"{plan.episode_id}.mp4", policy=policy_factory(),
+                                cfg=cfg, episode_id=plan.episode_id, every=1)
+            ev = by_id.get(plan.episode_id)
+            diff = abs(ev.route_completion - r["route_completion"]) if ev else None
+            # a float-rounding difference in a network's output may move the car by centimetres, not the outcome
+            r.update(episode_id=plan.episode_id, eval_outcome=ev.outcome if ev else None,
+                     eval_route_completion=ev.route_completion if ev else None,
+                     same_as_eval=bool(ev and ev.outcome == r["outcome"] and diff < 0.01))
+            made.append(r)
+    finally:
+        if threads is not None:
+            torch.set_num_threads(threads)
     return made
 
 
