@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from schemas.errors import DrivekitError
+from schemas.errors import DrivekitError, short_reason
 from schemas.manifest import atomic_write_bytes
 
 from .config import DistillConfig
@@ -69,8 +69,7 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as e:
-        raise DistillCheckpointError(f"{path} is not a readable distillation checkpoint ({type(e).__name__}: "
-                                     f"{str(e).splitlines()[0] if str(e) else 'truncated'})") from None
+        raise DistillCheckpointError(f"{path} is not a readable distillation checkpoint ({short_reason(e)})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise DistillCheckpointError(f"{path} is not a drivekit distillation checkpoint "
                                      f"(no '{CHECKPOINT_FORMAT}' header)")

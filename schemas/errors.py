@@ -43,3 +43,12 @@ class StorageFullError(DrivekitError):
     """The disk filled up while writing; the partial shard was discarded, committed shards are intact."""
 
     exit_code = 6
+
+
+def short_reason(e: BaseException, limit: int = 120) -> str:
+    """`Type: first sentence` of an exception, for a one-line error (library messages can run to paragraphs)."""
+    text = str(e).strip().splitlines()[0] if str(e).strip() else "truncated"
+    first = text.split(". ")[0]
+    if len(first) > limit:
+        first = first[: limit - 3] + "..."
+    return f"{type(e).__name__}: {first}"

@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from schemas.bev import BevLayout
-from schemas.errors import DrivekitError, SchemaError, TeacherMismatchError
+from schemas.errors import DrivekitError, SchemaError, TeacherMismatchError, short_reason
 from schemas.manifest import DatasetManifest, atomic_write_bytes, read_manifest
 
 from .model import RoachConfig, RoachNet
@@ -98,8 +98,7 @@ def load_teacher(path: str | os.PathLike, expected_layout: BevLayout | None = No
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as e:
-        raise CheckpointError(f"{path} is not a readable teacher checkpoint ({type(e).__name__}: "
-                              f"{str(e).splitlines()[0] if str(e) else 'truncated'})") from None
+        raise CheckpointError(f"{path} is not a readable teacher checkpoint ({short_reason(e)})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a drivekit teacher checkpoint (no '{CHECKPOINT_FORMAT}' header)")
     if payload.get("version") != CHECKPOINT_VERSION:
