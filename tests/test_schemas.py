@@ -66,3 +66,11 @@ def test_beta_mode_fallbacks_and_action_forms():
     np.testing.assert_allclose(m, [0.5, 0.0, 1.0, 0.5], atol=1e-6)
     assert native_to_triple([-0.4, 0.2]).tolist() == pytest.approx([0.0, 0.2, 0.4])
     np.testing.assert_allclose(triple_to_native(native_to_triple([0.3, -0.5])), [0.3, -0.5], atol=1e-6)
+
+
+def test_short_reason_keeps_one_sentence_on_one_line():
+    from schemas.errors import short_reason
+    e = RuntimeError("Weights only load failed. In PyTorch 2.6, we changed the default ...\nsecond line")
+    assert short_reason(e) == "RuntimeError: Weights only load failed"
+    assert short_reason(ValueError("x" * 500), limit=50) == "ValueError: " + "x" * 47 + "..."
+    assert short_reason(EOFError()) == "EOFError: truncated"
