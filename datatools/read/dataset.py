@@ -88,10 +88,12 @@ class DriveDataset(TorchDataset):
         shared: dict = {}  # id of a numpy view -> its shared-memory tensor
         empty = np.empty
         if get_worker_info() is not None:
+            arena = _Arena()
+
             def empty(shape, dtype):
                 if np.dtype(dtype) not in _TORCH_DTYPES:  # no torch twin (uint16, ...): an ordinary array
                     return np.empty(shape, dtype)
-                t = torch.empty(shape, dtype=_TORCH_DTYPES[np.dtype(dtype)]).share_memory_()
+                t = arena.take(shape, _TORCH_DTYPES[np.dtype(dtype)])
                 a = t.numpy()
                 shared[id(a)] = (a, t)
                 return a
@@ -171,6 +173,26 @@ class DriveDataset(TorchDataset):
 
     def __getitem__(self, i: int) -> dict:
         return self.__getitems__([i])[0]
+
+
+class _Arena:
+    """Shared-memory tensors for one batch carved out of a few big segments: one shared-memory file and
+    mapping per 64 MiB instead of one per field (torch's per-tensor cost on the way to the main process)."""
+
+    SEGMENT = 64 << 20
+
+    def __init__(self):
+        self.buf: torch.Tensor | None = None
+        self.off = 0
+
+    def take(self, shape, dtype: torch.dtype) -> torch.Tensor:
+        n = int(np.prod(shape, dtype=np.int64)) * torch.empty((), dtype=dtype).element_size()
+        if self.buf is None or self.off + n > len(self.buf):
+            self.buf = torch.empty(max(self.SEGMENT, n), dtype=torch.uint8).share_memory_()
+            self.off = 0
+        t = self.buf[self.off:self.off + n].view(dtype).view(shape)
+        self.off += (n + 63) // 64 * 64
+        return t
 
 
 class Samples(Sequence):
