@@ -69,7 +69,10 @@ def _print_study(r) -> None:
     for row in r.rows:
         for v in row.get("videos", []):
             lines.append(f"  video:      {v}  ({row['agent']} driving, closed loop)")
-    lines += [f"  frame grid: {r.out}/frame.png", f"  results:    {r.results_md}", "", Path(r.results_md).read_text()]
+    lines += [f"  frame grid: {r.out}/frame.png", f"  results:    {r.results_md}"]
+    if r.study:
+        lines.append(f"  intervals:  {r.study['results']}  (summary {r.study['summary']}, plot {r.study['plot']})")
+    lines += ["", Path(r.study["results"]).read_text() if r.study else Path(r.results_md).read_text()]
     typer.echo("\n".join(lines))  # plain echo: paths must not be wrapped
 
 
@@ -91,7 +94,10 @@ def register_study(app: typer.Typer) -> None:
               experiment: str = typer.Option("study", help="configs/experiments/NAME.yaml or a YAML path"),
               scale: float = typer.Option(1.0, help="multiply episode counts and training steps (bigger machines)"),
               workers: Optional[int] = typer.Option(None, help="simulator processes"),
+              results: Optional[str] = typer.Option(None, help="also write summary.json, results.md and ds.png "
+                                                    "here (e.g. results/study, to commit)"),
               quiet: bool = typer.Option(False, help="no progress bars")) -> None:
-        """The paper's Tables 1, 4 and 5 on our benchmark: every agent trained and evaluated closed loop."""
+        """The paper's Tables 1, 4 and 5 on our benchmark: every agent trained and evaluated closed loop, with
+        95% bootstrap intervals and paired deltas (OUT/study/summary.json, results.md, ds.png)."""
         from distill.pipeline import run_study
-        _print_study(run_study(experiment, out, scale=scale, workers=workers, progress=not quiet))
+        _print_study(run_study(experiment, out, scale=scale, workers=workers, progress=not quiet, results_dir=results))

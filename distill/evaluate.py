@@ -52,6 +52,8 @@ def evaluate_policy(policy_factory, benchmark: str, split: str = "eval", *, use_
     schema_cfg = getattr(probe, "schema_config", None)
     if schema_cfg is None and getattr(probe, "schema", None) is not None:
         schema_cfg = probe.schema.config  # a sensor-only agent drives with the sensors it was trained on
+    if schema_cfg is None and getattr(probe, "layout", None) is not None:
+        schema_cfg = FrameSchemaConfig(bev_layout=probe.layout.name)  # a privileged net reads its own BEV layout
     schema_cfg = schema_cfg or FrameSchemaConfig()
     schema_cfg = schema_cfg.with_(taps=())
     cfg = CollectConfig(store_every=EVAL_STORE_EVERY, max_steps=max_steps, use_rule=use_rule,

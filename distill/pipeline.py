@@ -33,6 +33,7 @@ ROW_NAMES = {
     "wo_action_loss": "w/o action loss",
     "wo_raw_bev_feature": "w/o raw BEV feature",
     "unfrozen_teacher": "unfrozen teacher",
+    "driveadapter+rule": "DriveAdapter + Rule",
 }
 
 
@@ -60,6 +61,7 @@ class StudyResult:
     preview: str | None
     seconds: float
     rows: list = field(default_factory=list)
+    study: dict = field(default_factory=dict)  # summary.json / results.md / ds.png with intervals
 
 
 def distill_schema(exp: dict) -> FrameSchemaConfig:
@@ -67,21 +69,20 @@ def distill_schema(exp: dict) -> FrameSchemaConfig:
     cams = d.get("cameras") or {}
     cameras = tuple(replace(c, width=cams.get("width", c.width), height=cams.get("height", c.height))
                     for c in default_cameras())
-    return FrameSchemaConfig(cameras=cameras, lidar_max_points=int(d.get("lidar_max_points", 8192)), taps=ALL_TAPS)
+    return FrameSchemaConfig(cameras=cameras, lidar_max_points=int(d.get("lidar_max_points", 8192)), taps=ALL_TAPS,
+                             bev_layout=exp.get("bev_layout", "roach15"))
 
 
 def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int | None = None, progress: bool = True,
-              log=print) -> StudyResult:
+              log=print, results_dir=None) -> StudyResult:
     from datatools.collect import CollectConfig, collect, plan_episodes
     from datatools.sim.benchmarks import load_benchmark
     from datatools.store.convert import convert_dataset
     from datatools.store.location import DatasetLocation
-    from distill.config import DistillConfig
     from distill.evaluate import evaluate_policy, markdown_table
     from distill.teacher.config import TeacherTrainConfig
     from distill.teacher.dagger import run_dagger
     from distill.teacher.policy import TeacherPolicy
-    from distill.train import train
 
     t_start = time.perf_counter()
     exp = load_experiment(experiment) if isinstance(experiment, str) else experiment
@@ -90,6 +91,15 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     (out / "experiment.json").write_text(json.dumps({**exp, "scale": scale}, indent=2))
     workers = int(workers or exp.get("workers", 1))
     bench = exp["benchmark"]
+    # seconds per stage, summed over resumed runs (a stage skipped on resume adds ~0)
+    stages = json.loads((out / "stages.json").read_text()) if (out / "stages.json").exists() else {}
+    t_stage = time.perf_counter()
+
+    def stage_done(name: str) -> None:
+        nonlocal t_stage
+        stages[name] = stages.get(name, 0.0) + time.perf_counter() - t_stage
+        _save_stages(out, stages)
+        t_stage = time.perf_counter()
 
     # 1-2. teacher: expert data, BC, DAgger rounds --------------------------------------------------------------
     tcfg_d = exp["teacher"]
@@ -97,7 +107,8 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     teacher = teacher_dir / "teacher.pt"
     if not teacher.exists():
         tcfg = TeacherTrainConfig.from_yaml()
-        tcfg = replace(tcfg, max_episode_steps=tcfg_d.get("max_episode_steps"),
+        tcfg = replace(tcfg, bev_layout=exp.get("bev_layout", tcfg.bev_layout),
+                       max_episode_steps=tcfg_d.get("max_episode_steps"),
                        store_every=int(tcfg_d.get("store_every", tcfg.store_every)), epochs=int(tcfg_d["epochs"]),
                        dagger_epochs=tcfg_d.get("dagger_epochs", tcfg.dagger_epochs))
         log(f"[1/5] teacher: expert data, behaviour cloning and {tcfg_d.get('dagger_rounds', 0)} DAgger round(s)")
@@ -107,6 +118,7 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
                    expert_episodes=_scaled(tcfg_d["expert_episodes"], scale), epochs=None,
                    benchmark=bench, workers=workers, eval_episodes=None, progress=progress, log=log)
     log(f"teacher: {teacher}")
+    stage_done("teacher")
 
     # 3. distillation data: teacher + rule drive, sensors and taps logged ----------------------------------------
     d = exp["distill_data"]
@@ -131,23 +143,32 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
             log(f"      lossless copy as MCAP: {mcap_root}")
             convert_dataset(zarr_root, mcap_root, to="mcap")
         datasets["mcap"] = str(mcap_root)
+    stage_done("distill_data")
 
     # 4. agents ------------------------------------------------------------------------------------------------
     tr = exp["train"]
-    runs = {}
-    for i, name in enumerate(exp["agents"]):
-        run_dir = out / "runs" / name
-        runs[name] = str(run_dir)
-        if (run_dir / "last.pt").exists() and (run_dir / "done").exists():
-            continue
-        cfg_a = DistillConfig.from_yaml(configs_dir() / "distill" / f"{name}.yaml")
-        if tr.get("student"):
-            cfg_a = replace(cfg_a, student=replace(cfg_a.student, **tr["student"]))
-        log(f"[3/5] training {name} ({i + 1}/{len(exp['agents'])}) -> {run_dir}")
-        train(cfg_a, zarr_root, teacher, run_dir, max_steps=_scaled(tr["max_steps"], scale),
-              batch_size=int(tr.get("batch_size", cfg_a.batch_size)), resume=True, progress=progress,
-              workers=int(tr.get("loader_workers", 1)), threads=tr.get("threads"))
-        (run_dir / "done").write_text("trained\n")
+    runs = {name: str(out / "runs" / name) for name in exp["agents"]}
+    todo = [name for name in exp["agents"]
+            if not ((out / "runs" / name / "last.pt").exists() and (out / "runs" / name / "done").exists())]
+    jobs = [dict(name=name, zarr_root=str(zarr_root), teacher=str(teacher), run_dir=runs[name], tr=tr, scale=scale,
+                 progress=progress) for name in todo]
+    parallel = max(1, min(int(tr.get("parallel", 1)), len(jobs)))
+    for i, name in enumerate(todo):
+        log(f"[3/5] training {name} ({exp['agents'].index(name) + 1}/{len(exp['agents'])}) -> {runs[name]}"
+            + (f", {parallel} at a time" if parallel > 1 else ""))
+    if parallel == 1:
+        for job in jobs:
+            _train_agent(**job)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        # one process per agent (a fresh torch each, `threads` intra-op threads), `parallel` at a time
+        with ProcessPoolExecutor(parallel, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(_train_agent, **{**job, "progress": False}) for job in jobs]
+            for f in futures:
+                f.result()
+    stage_done("train")
 
     # 5. closed loop -------------------------------------------------------------------------------------------
     ev = exp["eval"]
@@ -166,6 +187,9 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
             specs.append(("teacher+rule", f"teacher:{teacher}", True))
     agent_rule = bool(ev.get("agent_rule", False))
     specs += [(name, f"distill:{runs[name]}", agent_rule) for name in exp["agents"]]
+    # agents also evaluated with the rule on top (row NAME+rule), e.g. DriveAdapter + rule as in the paper's Table 1
+    specs += [(f"{name}+rule", f"distill:{runs[name]}", True) for name in ev.get("agents_with_rule", [])
+              if name in runs]
     from distill.evaluate import EvalResult
 
     for row, spec, rule in specs:
@@ -185,11 +209,27 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
                             agent_name=ROW_NAMES.get(row, row),
                             videos=int(ev.get("videos", 0)) if row in exp["agents"] else 0)
         results.append(r)
+    stage_done("eval")
     md = markdown_table(results, title_col="method")
     header = (f"# {exp['name']}: closed loop on `{bench}`/{ev.get('split', 'eval')} (held-out seeds), "
               f"{n_eval} episodes per row, scale {scale}\n\n")
     (out / "results.md").write_text(header + md)
     (out / "results.json").write_text(json.dumps([r.to_dict() for r in results], indent=2))
+
+    # figures with intervals: summary.json, results.md, ds.png (results_dir: also a copy to commit) ---------------
+    from distill.study_summary import build_summary, load_episode_scores, write_results
+
+    rows = [(row, ROW_NAMES.get(row, row), rule, load_episode_scores(eval_dir / row)) for row, _, rule in specs]
+    meta = {"experiment": exp["name"], "benchmark": bench, "split": ev.get("split", "eval"), "scale": scale,
+            "git_sha": _git_sha(), "machine": _machine(), "wall_time_s": round(sum(stages.values()), 1),
+            "stage_seconds": {k: round(v, 1) for k, v in stages.items()},
+            "episodes_per_agent": n_eval, "max_steps": ev.get("max_steps"), "bev_layout": exp.get("bev_layout", "roach15"),
+            "train": {"max_steps": _scaled(tr["max_steps"], scale), "batch_size": tr.get("batch_size")},
+            "note": exp.get("note", "")}
+    summary = build_summary(rows, meta)
+    study_files = write_results(summary, out / "study")
+    if results_dir is not None:
+        write_results(summary, results_dir)
 
     # pictures ---------------------------------------------------------------------------------------------------
     preview = None
@@ -207,7 +247,60 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     ds = open_dataset(zarr_root)
     save_png(render_frame_grid(ds.read_frame(min(5, len(ds) - 1)), ds.schema), out / "frame.png")
     return StudyResult(str(out), str(teacher), datasets, runs, str(out / "results.md"), str(out / "results.json"),
-                       preview, time.perf_counter() - t_start, [r.to_dict() for r in results])
+                       preview, time.perf_counter() - t_start, [r.to_dict() for r in results], study=study_files)
+
+
+def _train_agent(name: str, zarr_root: str, teacher: str, run_dir: str, tr: dict, scale: float,
+                 progress: bool) -> str:
+    """Train one study agent: its recipe (configs/distill/NAME.yaml) with the experiment's study-size overrides
+    (`train.student`, `train.adapter`); writes `done` beside the checkpoints when finished."""
+    from distill.config import DistillConfig
+    from distill.train import train
+
+    cfg_a = DistillConfig.from_yaml(configs_dir() / "distill" / f"{name}.yaml")
+    if tr.get("student"):
+        cfg_a = replace(cfg_a, student=replace(cfg_a.student, **tr["student"]))
+    if tr.get("adapter"):
+        ad = {k: tuple(v) if isinstance(v, list) else v for k, v in tr["adapter"].items()}
+        cfg_a = replace(cfg_a, adapter=replace(cfg_a.adapter, **ad))
+    if tr.get("optim"):
+        cfg_a = replace(cfg_a, optim=replace(cfg_a.optim, **tr["optim"]))
+    cfg_a.validate()
+    train(cfg_a, zarr_root, teacher, run_dir, max_steps=_scaled(tr["max_steps"], scale),
+          batch_size=int(tr.get("batch_size", cfg_a.batch_size)), resume=True, progress=progress,
+          workers=int(tr.get("loader_workers", 1)), threads=tr.get("threads"))
+    (Path(run_dir) / "done").write_text("trained\n")
+    return run_dir
+
+
+def _save_stages(out: Path, stages: dict) -> None:
+    (out / "stages.json").write_text(json.dumps(stages, indent=2))
+
+
+def _git_sha() -> str | None:
+    import subprocess
+
+    try:
+        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
+                           text=True, timeout=10)
+        sha = r.stdout.strip()
+        if r.returncode != 0 or not sha:
+            return None
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=10)
+        return sha + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _machine() -> dict:
+    import os
+    import platform
+
+    import psutil
+
+    return {"cpus": os.cpu_count(), "memory_gib": round(psutil.virtual_memory().total / 2 ** 30, 1),
+            "processor": platform.processor() or platform.machine(), "python": platform.python_version()}
 
 
 def _complete(root: Path, n: int) -> bool:

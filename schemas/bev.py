@@ -112,7 +112,7 @@ class BevLayout:
         return BevLayout(channels=chans, **kw)
 
 
-def _roach15() -> BevLayout:
+def _roach15(size_px: int = 192, name: str = "roach15") -> BevLayout:
     hist = (-16, -11, -6, -1)
     chans: list[BevChannel] = [
         BevChannel("road", {255: "road"}, description="drivable lane surface"),
@@ -128,13 +128,16 @@ def _roach15() -> BevLayout:
     for k, h in enumerate(hist):
         chans.append(BevChannel(f"tl.t{h}", {80: "green", 170: "yellow", 255: "red"}, history=k, produced=False,
                                 description="traffic lights / stop signs; highway-env has none: all zero"))
+    # the same 38.4 m window (ego 8 m above the bottom edge) at any size: 192 px is 5 px/m
     return BevLayout(
-        name="roach15", size_px=192, px_per_m=5.0, ego_from_bottom_px=40,
+        name=name, size_px=size_px, px_per_m=size_px / 38.4, ego_from_bottom_px=round(size_px * 40 / 192),
         history_steps=hist, queue_len=20, queue_hz=10.0, channels=tuple(chans),
     )
 
 
-LAYOUTS: dict[str, BevLayout] = {"roach15": _roach15()}
+# roach15-144: the study-size layout (the same window and channels at 144 px, 3.75 px/m, 0.56x the pixels;
+# 144 px is about the smallest that Roach's six unpadded convs accept), for CPU-sized studies
+LAYOUTS: dict[str, BevLayout] = {"roach15": _roach15(), "roach15-144": _roach15(144, "roach15-144")}
 
 
 def get_layout(name: str) -> BevLayout:

@@ -1,28 +1,39 @@
-# The paper's Tables 1, 4 and 5 on our benchmark, sized to finish in about 35 minutes on an idle 2-core CPU.
-# `drivekit study --scale K` multiplies episode counts and training steps for bigger machines.
+# The paper's Tables 1, 4 and 5 on our benchmark, in a CPU-sized compute profile (2 cores, about two hours).
+# The structure is the paper's: student -> BEV feature -> an adapter after every tap of the frozen Roach teacher,
+# feature alignment masked on rule-override frames, action loss through the frozen head. What is smaller than the
+# recipes in configs/distill/ (the paper-size profile, kept for bigger machines):
+#   - the BEV layout roach15-144: the same 38.4 m window and 15 channels at 144 px instead of 192 (0.56x pixels);
+#     the teacher is trained on it from scratch, so nothing else about Roach changes
+#   - the student grid 0.8 m/cell, a 16-channel raw BEV feature and half-width raw-feature convs (train.student,
+#     train.adapter below); short runs of batch 8, two agents trained at a time, one torch thread each
+# `drivekit study --scale K` multiplies episode counts and training steps.
 name: study
 benchmark: default
 workers: 2
-teacher:                      # cheap next to the agents (a few minutes): the recipe of configs/teacher/default.yaml
-  expert_episodes: 48
+bev_layout: roach15-144
+teacher:                      # the recipe of configs/teacher/default.yaml with more data
+  expert_episodes: 72         # 8 per scenario
   dagger_rounds: 2
-  dagger_episodes: 24
+  dagger_episodes: 36
   epochs: 6                   # round 0, from scratch
   dagger_epochs: 2            # each DAgger round, warm-started at the lower dagger_lr
-  store_every: 5
-  max_episode_steps: 250
+  store_every: 3
+  max_episode_steps: 450      # no scenario runs longer (duration_s <= 45 s at 10 Hz)
 distill_data:
-  episodes: 18
-  max_steps: 250
-  store_every: 5
+  episodes: 36                # 4 per scenario, driven by teacher + rule
+  max_steps: 450
+  store_every: 3
   formats: [zarr]
   cameras: {width: 64, height: 48}
   lidar_max_points: 2048
 train:
-  max_steps: 60
+  max_steps: 240
   batch_size: 8
-  threads: 1                  # torch intra-op threads per training process: on 2 shared cores 1 is fastest
-  student: {use_cameras: true}
+  threads: 1                  # torch intra-op threads per training process
+  parallel: 2                 # agents trained at a time (one process each)
+  loader_workers: 1
+  student: {use_cameras: true, bev_res_m: 0.8, raw_channels: 16}
+  adapter: {raw_stack_channels: [16, 16, 32, 32, 64, 64], raw_proj_dim: 256}
 agents:                       # configs/distill/<name>.yaml
   - bc_student
   - student_frozen_teacher
@@ -34,7 +45,8 @@ agents:                       # configs/distill/<name>.yaml
   - unfrozen_teacher
 eval:
   split: eval
-  episodes: 6
-  max_steps: 200
+  episodes: 45                # 5 seeds of each of the 9 scenarios
+  max_steps: 450              # the scenarios' own time limits decide; the cap cuts no route short
   reference_agents: [expert, teacher, teacher+rule]
+  agents_with_rule: [driveadapter]
 preview: {scenario: intersection-left, seed: 3, max_steps: 250, every: 2}

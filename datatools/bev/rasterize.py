@@ -27,7 +27,7 @@ from datatools.sim.state import Actors, SceneState, world_to_ego
 from .static_map import (BROKEN_BIT, ROAD_BIT, SOLID_BIT, SUBPIXEL_BITS, StaticMap, apply_affine, static_map_for,
                          to_cv_points)
 
-ROUTE_THICKNESS_PX = 16
+ROUTE_THICKNESS_M = 3.2  # 16 px in roach15 (5 px/m)
 KIND_VEHICLE, KIND_PEDESTRIAN, KIND_STATIC = 0, 1, 2
 
 _ROAD_LUT = np.where(np.arange(256) & ROAD_BIT, 255, 0).astype(np.uint8)
@@ -198,7 +198,7 @@ class BevRasterizer:
         if len(route) == 0:
             return
         e = self.layout.extent_m
-        reach = math.hypot(max(e["ahead"], e["behind"]), e["side"]) + ROUTE_THICKNESS_PX / self.layout.px_per_m
+        reach = math.hypot(max(e["ahead"], e["behind"]), e["side"]) + ROUTE_THICKNESS_M
         near = np.flatnonzero(np.hypot(route[:, 0], route[:, 1]) <= reach)
         if len(near) == 0:
             return
@@ -207,7 +207,7 @@ class BevRasterizer:
         pts = to_cv_points(ego_to_pixel(route, self.layout))
         if len(pts) == 1:
             pts = np.concatenate([pts, pts])
-        cv2.polylines(img, [pts], False, 255, thickness=ROUTE_THICKNESS_PX, lineType=cv2.LINE_8, shift=SUBPIXEL_BITS)
+        cv2.polylines(img, [pts], False, 255, thickness=max(1, round(ROUTE_THICKNESS_M * self.layout.px_per_m)), lineType=cv2.LINE_8, shift=SUBPIXEL_BITS)
 
     def draw_boxes(self, img: np.ndarray, corners_world: np.ndarray, world_to_px: np.ndarray) -> None:
         if not len(corners_world):

@@ -1,0 +1,170 @@
+"""The study's figures with their uncertainty: per-agent means with 95% bootstrap intervals over episodes, and
+paired deltas of DriveAdapter against every other student row (every agent drives the same seeds, so the
+difference is taken per episode before resampling).
+
+    summary = build_summary(rows, meta)         rows: [(row name, display name, use_rule, [EpisodeScore])]
+    write_results(summary, out_dir)             summary.json, results.md, ds.png
+
+Intervals are percentile bootstraps (numpy, seeded): 10,000 resamples of the episodes with replacement. A paired
+delta whose interval contains 0 is inside the noise; the text generated from it says so.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .metrics import EpisodeScore
+
+BOOTSTRAP_RESAMPLES = 10_000
+BOOTSTRAP_SEED = 0
+MAIN_ROW = "driveadapter"
+# student rows the paper puts below DriveAdapter (Tables 1, 4, 5)
+STUDENT_ROWS = ("bc_student", "student_frozen_teacher", "wo_feature_alignment", "wo_mask", "wo_action_loss",
+                "wo_raw_bev_feature", "unfrozen_teacher")
+METRICS = (("driving_score", "DS"), ("route_completion", "RC"), ("infraction_score", "IS"))
+
+
+def bootstrap_ci(values, *, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED,
+                 level: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean of `values` (one value per episode)."""
+    x = np.asarray(values, dtype=np.float64)
+    if x.size == 0:
+        return (float("nan"), float("nan"))
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, x.size, size=(resamples, x.size))].mean(axis=1)
+    a = (1.0 - level) / 2.0
+    return (float(np.quantile(means, a)), float(np.quantile(means, 1.0 - a)))
+
+
+def _value(score: EpisodeScore, metric: str) -> float:
+    return float(getattr(score, metric))
+
+
+def agent_summary(scores: list[EpisodeScore]) -> dict:
+    n = len(scores)
+    out: dict = {"episodes": n}
+    for metric, _ in METRICS:
+        vals = [_value(s, metric) for s in scores]
+        lo, hi = bootstrap_ci(vals)
+        out[metric] = {"mean": float(np.mean(vals)) if n else float("nan"), "ci95": [lo, hi]}
+    outcomes = [s.outcome for s in scores]
+    for outcome, key in (("success", "successes"), ("collision", "collisions"), ("off_road", "off_road"),
+                         ("timeout", "timeouts"), ("stuck", "stuck")):
+        out[key] = int(sum(o == outcome for o in outcomes))
+    out["rule_share"] = float(np.mean([s.rule_fired_frac for s in scores])) if n else 0.0
+    out["mean_steps"] = float(np.mean([s.steps for s in scores])) if n else 0.0
+    return out
+
+
+def paired_delta(a: list[EpisodeScore], b: list[EpisodeScore], metric: str = "driving_score") -> dict:
+    """mean(a - b) over the episodes both drove (matched by episode id), with its bootstrap interval."""
+    bb = {s.episode_id: s for s in b}
+    common = [s for s in a if s.episode_id in bb]
+    d = [_value(s, metric) - _value(bb[s.episode_id], metric) for s in common]
+    lo, hi = bootstrap_ci(d)
+    mean = float(np.mean(d)) if d else float("nan")
+    verdict = "holds" if lo > 0 else ("reversed" if hi < 0 else "inside noise")
+    return {"episodes": len(d), "mean": mean, "ci95": [lo, hi], "verdict": verdict}
+
+
+def build_summary(rows: list[tuple[str, str, bool, list[EpisodeScore]]], meta: dict) -> dict:
+    agents = {}
+    for key, display, rule, scores in rows:
+        agents[key] = {"name": display, "rule": bool(rule), **agent_summary(scores)}
+    by_key = {key: scores for key, _, _, scores in rows}
+    deltas = {}
+    if MAIN_ROW in by_key:
+        for other in STUDENT_ROWS:
+            if other in by_key:
+                deltas[other] = {m: paired_delta(by_key[MAIN_ROW], by_key[other], m) for m, _ in METRICS}
+    ref = agents.get("teacher+rule", {}).get("driving_score", {}).get("mean")
+    main = agents.get(MAIN_ROW, {}).get("driving_score", {}).get("mean")
+    ratio = (main / ref) if (ref and main is not None) else None
+    return {**meta, "bootstrap": {"resamples": BOOTSTRAP_RESAMPLES, "seed": BOOTSTRAP_SEED, "level": 0.95},
+            "agents": agents, "paired_deltas_vs_driveadapter": deltas,
+            "driveadapter_vs_teacher_rule_ds": ratio}
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def results_markdown(summary: dict) -> str:
+    lines = ["| method | rule | episodes | DS [95% CI] | RC [95% CI] | IS [95% CI] | success | collisions | "
+             "off-road | timeouts | stuck | rule share |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for a in summary["agents"].values():
+        cells = [f"{_pct(a[m]['mean'])} [{_pct(a[m]['ci95'][0])}, {_pct(a[m]['ci95'][1])}]" for m, _ in METRICS]
+        lines.append(f"| {a['name']} | {'yes' if a['rule'] else 'no'} | {a['episodes']} | " + " | ".join(cells)
+                     + f" | {a['successes']} | {a['collisions']} | {a['off_road']} | {a['timeouts']} | "
+                     f"{a['stuck']} | {_pct(a['rule_share'])} |")
+    lines += ["", "Figures in per cent, means over episodes with 95% bootstrap intervals; DS = RC x IS per episode; "
+              "success / collisions / off-road / timeouts / stuck count episodes.", ""]
+    deltas = summary.get("paired_deltas_vs_driveadapter") or {}
+    if deltas:
+        lines += ["Paired deltas, DriveAdapter minus each row, per episode (same seeds), DS:", "",
+                  "| DriveAdapter vs | episodes | delta DS [95% CI] | the paper's ordering |", "|---|---|---|---|"]
+        for other, d in deltas.items():
+            ds = d["driving_score"]
+            lines.append(f"| {summary['agents'][other]['name']} | {ds['episodes']} | {_pct(ds['mean'])} "
+                         f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] | {ds['verdict']} |")
+        lines.append("")
+    r = summary.get("driveadapter_vs_teacher_rule_ds")
+    if r is not None:
+        lines.append(f"DriveAdapter (no rule) reaches {100 * r:.0f}% of teacher + rule's DS (goal >= 90%; "
+                     "the paper: 71%).")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_ds(summary: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    agents = list(summary["agents"].values())
+    names = [a["name"] + (" (rule)" if a["rule"] else "") for a in agents]
+    mean = np.array([100 * a["driving_score"]["mean"] for a in agents])
+    lo = np.array([100 * a["driving_score"]["ci95"][0] for a in agents])
+    hi = np.array([100 * a["driving_score"]["ci95"][1] for a in agents])
+    fig, ax = plt.subplots(figsize=(9, 4.8), dpi=110)
+    colours = ["#888888" if a["rule"] or k in ("expert", "teacher") else "#3b75af"
+               for k, a in zip(summary["agents"], agents)]
+    ax.bar(range(len(agents)), mean, yerr=[mean - lo, hi - mean], capsize=4, color=colours)
+    ref = summary["agents"].get("teacher+rule")
+    if ref:
+        ax.axhline(100 * ref["driving_score"]["mean"], color="#c44e52", ls="--", lw=1.2, label="teacher + rule")
+        ax.axhline(90 * ref["driving_score"]["mean"], color="#c44e52", ls=":", lw=1.0, label="90% of teacher + rule")
+        ax.legend(loc="upper right", fontsize=8)
+    ax.set_xticks(range(len(agents)), names, rotation=35, ha="right", fontsize=8)
+    ax.set_ylabel("driving score (%)")
+    ax.set_ylim(0, 105)
+    n = max((a["episodes"] for a in agents), default=0)
+    ax.set_title(f"closed loop, {n} episodes per agent, 95% bootstrap intervals", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_results(summary: dict, out_dir: str | Path) -> dict:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "results.md").write_text(f"# {summary.get('experiment', 'study')}: closed loop on "
+                                    f"`{summary.get('benchmark', '?')}`/{summary.get('split', 'eval')}\n\n"
+                                    + results_markdown(summary))
+    plot_ds(summary, out / "ds.png")
+    return {"summary": str(out / "summary.json"), "results": str(out / "results.md"), "plot": str(out / "ds.png")}
+
+
+def load_episode_scores(eval_row_dir: str | Path) -> list[EpisodeScore]:
+    """The per-episode JSON files `evaluate_policy` wrote for one agent."""
+    scores = []
+    for p in sorted(Path(eval_row_dir, "episodes").glob("*.json")):
+        d = json.loads(p.read_text())
+        scores.append(EpisodeScore(d["episode_id"], d["scenario"], int(d["seed"]), d["outcome"],
+                                   float(d["route_completion"]), list(d.get("infractions", [])),
+                                   float(d.get("rule_fired_frac", 0.0)), int(d.get("steps", 0))))
+    return scores
