@@ -35,3 +35,29 @@ def test_tiny_study_end_to_end(tmp_path):
     assert imageio.get_reader(str(video)).count_frames() == meta["frames"] > 1
     md = (out / "results.md").read_text()
     assert "| DriveAdapter |" in md and str(out / "results.md") in r.stdout
+
+    # the figures with intervals: every field, intervals around their means, the ratio to teacher + rule
+    s = json.loads((out / "study" / "summary.json").read_text())
+    for key in ("git_sha", "wall_time_s", "machine", "stage_seconds", "episodes_per_agent", "agents",
+                "paired_deltas_vs_driveadapter", "bootstrap"):
+        assert key in s, key
+    assert set(s["stage_seconds"]) == {"teacher", "distill_data", "train", "eval"}
+    assert set(s["agents"]) == {"teacher+rule", "driveadapter"}
+    for a in s["agents"].values():
+        assert a["episodes"] == 2
+        for m in ("driving_score", "route_completion", "infraction_score"):
+            lo, hi = a[m]["ci95"]
+            assert lo <= a[m]["mean"] <= hi, (m, a[m])
+        assert a["successes"] + a["collisions"] + a["off_road"] + a["timeouts"] + a["stuck"] == a["episodes"]
+    ds = {k: a["driving_score"]["mean"] for k, a in s["agents"].items()}
+    assert abs(s["driveadapter_vs_teacher_rule_ds"] - ds["driveadapter"] / ds["teacher+rule"]) < 1e-9
+    assert (out / "study" / "ds.png").stat().st_size > 0 and "[" in (out / "study" / "results.md").read_text()
+
+    # resume: a second run over the same folder trains and evaluates nothing again
+    before = (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns
+    r2 = subprocess.run([sys.executable, "-m", "cli.main", "study", "--experiment", "tiny", "--out", str(out), "--quiet"],
+                        capture_output=True, text=True, timeout=900, cwd=Path(__file__).resolve().parents[1])
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    assert "[3/5] training" not in r2.stdout and "[4/5] closed loop" not in r2.stdout
+    assert (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns == before
+    assert json.loads((out / "study" / "summary.json").read_text())["agents"] == s["agents"]

@@ -1,0 +1,53 @@
+"""The study's statistics: bootstrap intervals of the mean and paired per-episode deltas (distill/study_summary.py)."""
+import numpy as np
+
+from distill.metrics import EpisodeScore
+from distill.study_summary import bootstrap_ci, build_summary, paired_delta, results_markdown
+
+
+def _ep(i, rc, outcome="timeout", scenario="highway"):
+    return EpisodeScore(f"ep{i}", scenario, i, outcome, rc, ["collision_vehicle"] if outcome == "collision" else [])
+
+
+def test_bootstrap_interval_contains_the_mean_narrows_with_more_episodes_and_is_seeded():
+    rng = np.random.default_rng(1)
+    small, big = rng.uniform(0, 1, 10), rng.uniform(0, 1, 400)
+    lo_s, hi_s = bootstrap_ci(small)
+    lo_b, hi_b = bootstrap_ci(big)
+    assert lo_s < small.mean() < hi_s and lo_b < big.mean() < hi_b
+    assert (hi_b - lo_b) < (hi_s - lo_s) / 3  # width ~ 1/sqrt(n): 40x the episodes, about 6x narrower
+    assert bootstrap_ci(small) == (lo_s, hi_s)  # seeded
+    assert bootstrap_ci(small, seed=7) != (lo_s, hi_s)
+    assert bootstrap_ci([0.4] * 8) == (0.4, 0.4)
+    # about 95% coverage of a known mean (uniform(0, 1): 0.5) over repeated samples of 30
+    hits = sum(lo <= 0.5 <= hi for lo, hi in (bootstrap_ci(rng.uniform(0, 1, 30), resamples=2000)
+                                             for _ in range(200)))
+    assert 170 <= hits <= 200
+
+
+def test_paired_delta_matches_episodes_by_id_and_says_which_way():
+    a = [_ep(i, 0.8 + 0.01 * i) for i in range(20)]
+    b = [_ep(i, 0.5 + 0.01 * i) for i in reversed(range(20))]  # order must not matter
+    d = paired_delta(a, b)
+    assert d["episodes"] == 20 and abs(d["mean"] - 0.3) < 1e-9 and d["verdict"] == "holds"
+    assert d["ci95"][0] <= 0.3 <= d["ci95"][1]
+    assert paired_delta(b, a)["verdict"] == "reversed"
+    noisy = [_ep(i, 0.5 + (0.3 if i % 2 else -0.3)) for i in range(20)]
+    flat = [_ep(i, 0.5) for i in range(20)]
+    assert paired_delta(noisy, flat)["verdict"] == "inside noise"
+    # unpaired episodes are left out, not matched by position
+    assert paired_delta(a, b[:5])["episodes"] == 5
+
+
+def test_summary_rows_counts_and_table():
+    da = [_ep(i, 0.9) for i in range(6)]
+    bc = [_ep(i, 0.3, "collision" if i < 2 else "off_road") for i in range(6)]
+    tr = [_ep(i, 1.0, "success") for i in range(6)]
+    s = build_summary([("teacher+rule", "Teacher + Rule", True, tr), ("driveadapter", "DriveAdapter", False, da),
+                       ("bc_student", "BC student", False, bc)], {"experiment": "t"})
+    assert s["agents"]["bc_student"]["collisions"] == 2 and s["agents"]["bc_student"]["off_road"] == 4
+    assert s["agents"]["teacher+rule"]["successes"] == 6
+    assert abs(s["driveadapter_vs_teacher_rule_ds"] - 0.9) < 1e-9
+    assert set(s["paired_deltas_vs_driveadapter"]) == {"bc_student"}
+    md = results_markdown(s)
+    assert "| BC student | no | 6 |" in md and "holds" in md and "90%" in md
