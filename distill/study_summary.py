@@ -168,3 +168,52 @@ def load_episode_scores(eval_row_dir: str | Path) -> list[EpisodeScore]:
                                    float(d["route_completion"]), list(d.get("infractions", [])),
                                    float(d.get("rule_fired_frac", 0.0)), int(d.get("steps", 0))))
     return scores
+
+
+GOALS = {"teacher": 0.80, "teacher+rule": 0.90}  # the study's targets for the teacher rows (DS)
+GOAL_RATIO = 0.90  # DriveAdapter without the rule, as a share of teacher + rule's DS
+
+
+def findings(summary: dict) -> list[str]:
+    """What does and does not reproduce, stated from the numbers (no hand-written claims)."""
+    ag = summary["agents"]
+    out = []
+    for key, goal in GOALS.items():
+        if key in ag:
+            m, (lo, hi) = ag[key]["driving_score"]["mean"], ag[key]["driving_score"]["ci95"]
+            out.append(f"{ag[key]['name']}: DS {_pct(m)} [{_pct(lo)}, {_pct(hi)}], goal >= {_pct(goal)}: "
+                       + ("met." if m >= goal else "not met."))
+    if "teacher" in ag and "teacher+rule" in ag:
+        t, tr = ag["teacher"]["driving_score"]["mean"], ag["teacher+rule"]["driving_score"]["mean"]
+        out.append(f"The rule on top of the teacher: DS {_pct(t)} -> {_pct(tr)} (the paper's Table 1 direction: "
+                   + ("reproduces)." if tr > t else "does not reproduce)."))
+    r = summary.get("driveadapter_vs_teacher_rule_ds")
+    if r is not None:
+        out.append(f"DriveAdapter without the rule reaches {100 * r:.0f}% of teacher + rule's DS (goal >= "
+                   f"{100 * GOAL_RATIO:.0f}%): " + ("met." if r >= GOAL_RATIO else "not met."))
+    for other, d in (summary.get("paired_deltas_vs_driveadapter") or {}).items():
+        ds = d["driving_score"]
+        out.append(f"DriveAdapter above {ag[other]['name']}: delta DS {_pct(ds['mean'])} "
+                   f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] over {ds['episodes']} paired episodes: "
+                   f"{ds['verdict']}.")
+    return out
+
+
+def readme_section(summary: dict, command: str) -> str:
+    """The README's study section, generated from summary.json (scripts/update_readme_study.py puts it in)."""
+    m = summary.get("machine", {})
+    st = summary.get("stage_seconds", {})
+    lines = [f"Produced by `{command}` at commit `{summary.get('git_sha')}` in "
+             f"{summary.get('wall_time_s', 0) / 60:.0f} minutes on {m.get('cpus')} CPUs "
+             f"({m.get('processor')}, {m.get('memory_gib')} GiB): "
+             + ", ".join(f"{k} {v / 60:.0f} min" for k, v in st.items()) + "."]
+    if summary.get("note"):
+        lines.append(summary["note"])
+    lines += ["", f"Closed loop on `{summary.get('benchmark')}`/{summary.get('split')} (held-out seeds), "
+              f"{summary.get('episodes_per_agent')} episodes per agent (5 seeds of each of the 9 scenarios), at "
+              f"most {summary.get('max_steps')} steps. Each student trained {summary.get('train', {}).get('max_steps')}"
+              f" steps of batch {summary.get('train', {}).get('batch_size')}. `results/study/` holds summary.json, "
+              "results.md and ds.png.", "", "![driving score per agent](results/study/ds.png)", "",
+              results_markdown(summary), "What does and does not reproduce (generated from summary.json):", ""]
+    lines += [f"- {f}" for f in findings(summary)]
+    return "\n".join(lines) + "\n"

@@ -51,3 +51,19 @@ def test_summary_rows_counts_and_table():
     assert set(s["paired_deltas_vs_driveadapter"]) == {"bc_student"}
     md = results_markdown(s)
     assert "| BC student | no | 6 |" in md and "holds" in md and "90%" in md
+
+
+def test_readme_section_states_goals_from_the_numbers():
+    from distill.study_summary import readme_section
+
+    t = [_ep(i, 0.5) for i in range(6)]
+    tr = [_ep(i, 0.95, "success") for i in range(6)]
+    da = [_ep(i, 0.9) for i in range(6)]
+    s = build_summary([("teacher", "Teacher", False, t), ("teacher+rule", "Teacher + Rule", True, tr),
+                       ("driveadapter", "DriveAdapter", False, da)],
+                      {"git_sha": "abc", "wall_time_s": 600, "stage_seconds": {"train": 600}, "machine": {"cpus": 2}})
+    text = readme_section(s, "drivekit study")
+    assert "Teacher: DS 50.0" in text and "goal >= 80.0: not met." in text
+    assert "Teacher + Rule: DS 95.0" in text and "goal >= 90.0: met." in text
+    assert "reaches 95% of teacher + rule" in text and "(goal >= 90%): met." in text
+    assert "`abc`" in text and "10 minutes" in text
