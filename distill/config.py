@@ -40,8 +40,8 @@ class OptimConfig:
 
 @dataclass
 class LossConfig:
-    # feature alignment: smooth L1 per tap; FACTS.md gives cnn0..cnn5 and latent. The public release aligns no
-    # policy_head feature, so its weight is 0 (its adapter learns from the action loss only).
+    # feature alignment: smooth L1 per tap on cnn0..cnn5 and latent (docs/reference.md#driveadapter-losses). The
+    # public release aligns no policy_head feature, so its weight is 0 (its adapter learns from the action loss only).
     tap_weights: dict = field(default_factory=lambda: {**dict(zip(CONV_TAPS, (50.0, 20.0, 10.0, 5.0, 2.0, 1.0))),
                                                        "latent": 2.5, "policy_head": 0.0})
     action_weight: float = 2.0

@@ -1,4 +1,4 @@
-"""DriveAdapter losses (reference/FACTS.md, paper Sec. 3.3).
+"""DriveAdapter losses (docs/reference.md#driveadapter-losses, paper Sec. 3.2).
 
 Masked feature alignment, per tap i with weight w_i and per sample n with the rule-override flag o_n:
     L_align = sum_i w_i * sum_n (1 - o_n) * SmoothL1(H_i^Adpt[n], H_i^gt[n]) / max(1, sum_n (1 - o_n))

@@ -1,6 +1,6 @@
 """Action conventions shared by every policy, the rule, the collector and the trainer.
 
-Two forms are stored (DESIGN.md):
+Two forms are stored (docs/design.md#conventions):
 - the Roach/CARLA triple (throttle [0, 1], steer [-1, 1], brake [0, 1]);
 - the sim-native pair (accel [-1, 1], steer [-1, 1]), the normalised continuous action of highway-env.
 

@@ -1,6 +1,6 @@
 """Bird's-eye-view raster layouts (a schema object, not constants scattered through the code).
 
-`roach15` is the privileged input of the Roach teacher (reference/FACTS.md): 192 x 192 px at 5 px/m, ego
+`roach15` is the privileged input of the Roach teacher (docs/reference.md#roach-bev-input): 192 x 192 px at 5 px/m, ego
 40 px above the bottom edge; uint8 masks, divided by 255 before the network.
 """
 from __future__ import annotations

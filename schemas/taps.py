@@ -1,4 +1,4 @@
-"""The Roach teacher's feature taps (reference/FACTS.md): names, conv specs and shapes."""
+"""The Roach teacher's feature taps (docs/reference.md#roach-teacher-network): names, conv specs and shapes."""
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -61,7 +61,7 @@ def test_override_flag_exactly_where_rule_changed_action(tmp_path):
     np.testing.assert_array_equal(f["rule_override"], changed)
     over = f["rule_override"]
     assert (f["rule_id"][over] > 0).all()
-    # when the rule fires: throttle 0, brake 1, steer x 0.5 (FACTS.md)
+    # when the rule fires: throttle 0, brake 1, steer x 0.5 (docs/reference.md#safety-rule)
     np.testing.assert_allclose(f["action.final"][over][:, 0], 0.0)
     np.testing.assert_allclose(f["action.final"][over][:, 2], 1.0)
     np.testing.assert_allclose(f["action.final"][over][:, 1], 0.5 * f["action.teacher"][over][:, 1], atol=1e-6)

@@ -14,7 +14,7 @@ def test_tap_shapes_match_facts():
     assert s["cnn0"] == (8, 94, 94) and s["cnn1"] == (16, 45, 45) and s["cnn2"] == (32, 21, 21)
     assert s["cnn3"] == (64, 10, 10) and s["cnn4"] == (128, 4, 4) and s["cnn5"] == (256, 2, 2)
     assert s["latent"] == (256,) and s["policy_head"] == (256,)
-    # about 495 KiB of float32 per frame for the six conv maps (FACTS.md)
+    # about 495 KiB of float32 per frame for the six conv maps (docs/reference.md#roach-teacher-network)
     nbytes = sum(int(np.prod(s[f"cnn{i}"])) * 4 for i in range(6))
     assert 480 * 1024 < nbytes < 510 * 1024
 

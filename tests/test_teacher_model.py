@@ -59,7 +59,7 @@ def test_layers_match_facts_and_first_conv_reads_the_layout(teacher):
     assert lin(teacher.policy_layer) == [(256, 256), (256, 256)]
     assert lin(teacher.value_head) == [(256, 256), (256, 1)]
     assert lin(teacher.alpha_head) == [(256, 2)] and isinstance(teacher.alpha_head[1], torch.nn.Softplus)
-    # parameter count from the FACTS table, layer by layer
+    # parameter count from the table in docs/reference.md#roach-teacher-network, layer by layer
     convs_p = sum(i * o * k * k + o for i, o, k in [(15, 8, 5), (8, 16, 5), (16, 32, 5), (32, 64, 3), (64, 128, 3),
                                                    (128, 256, 3)])
     lins_p = sum(i * o + o for i, o in [(6, 256), (256, 256), (1280, 512), (512, 256), (256, 256), (256, 256),

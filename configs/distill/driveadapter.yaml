@@ -1,5 +1,6 @@
 # DriveAdapter (ICCV 2023), the full recipe: student BEV -> frozen teacher with an adapter after every tap,
-# masked feature alignment + action loss through the frozen teacher. Numbers from reference/FACTS.md.
+# masked feature alignment + action loss through the frozen teacher. Numbers from docs/reference.md
+# (#driveadapter-losses, #driveadapter-training).
 name: driveadapter
 description: "DriveAdapter: adapters at every tap, raw BEV feature, frozen teacher, masked alignment + action loss"
 target: bev

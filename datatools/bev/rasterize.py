@@ -1,4 +1,4 @@
-"""Ego-centred privileged BEV raster in a schema layout (default roach15, reference/FACTS.md).
+"""Ego-centred privileged BEV raster in a schema layout (default roach15, docs/reference.md#roach-bev-input).
 
 Pixel convention (every helper here): continuous image coordinates (u, v), u = column, v = row; pixel
 (row r, col c) covers [c, c+1) x [r, r+1), so its centre is (c + 0.5, r + 0.5). The ego sits at

@@ -27,8 +27,9 @@ class DriveDataset(TorchDataset):
 
     fields     which fields to load (default: all; `exclude_privileged=True` drops ground-truth-only ones)
     history    {field: [delta, ...]} frame offsets relative to the sample, 0 = the sample itself
-    trimmed    True (FACTS.md defaults) or {"drop_before_collision": n, "stuck_tail": k}: sample only rows
-               kept by outcome trimming; history windows may still reach trimmed frames
+    trimmed    True (the defaults of docs/reference.md#episode-trimming) or {"drop_before_collision": n,
+               "stuck_tail": k}: sample only rows kept by outcome trimming; history windows may still reach
+               trimmed frames
     keep_float16  return f16-coded fields (teacher features) as their stored float16, not float32
     episodes   sample only rows of these episode ids (e.g. a train / validation split by episode)
     """

@@ -103,9 +103,9 @@ def read_tables(loc) -> tuple[pa.Table | None, pa.Table | None]:
 # ------------------------------------------------------------------------------------------ trimming
 def trim_mask(index: pa.Table, episodes: pa.Table, drop_before_collision: int = 10, stuck_tail: int = 5,
               moving_speed: float = 0.1) -> np.ndarray:
-    """Rows of `index` kept after trimming (FACTS.md): for a collision, drop the collision frame, what follows,
-    and the `drop_before_collision` frames before it; for a stuck or timed-out episode keep frames up to the
-    last moving frame + `stuck_tail`. Other episodes are kept whole."""
+    """Rows of `index` kept after trimming (docs/reference.md#episode-trimming): for a collision, drop the
+    collision frame, what follows, and the `drop_before_collision` frames before it; for a stuck or timed-out
+    episode keep frames up to the last moving frame + `stuck_tail`. Other episodes are kept whole."""
     keep = np.ones(index.num_rows, dtype=bool)
     if index.num_rows == 0:
         return keep

@@ -1,4 +1,4 @@
-"""Adapter building blocks (reference/FACTS.md, paper Sec. 3.2 and supplement).
+"""Adapter building blocks (docs/reference.md#driveadapter-adapters, paper Sec. 3.2 and supplement).
 
 Adapter2d after teacher conv i (a ResNet bottleneck with squeeze-excitation), C = C_teacher + C_raw:
     x = [H_i; F_i]

@@ -36,7 +36,7 @@ class TeacherTrainConfig:
     loss: str = "kl"  # "nll": -log Beta(expert action); "kl": KL(target Beta around the expert action || Beta)
     target_concentration: float = 20.0  # alpha + beta of the KL target Beta (its mode is the expert action)
     val_fraction: float = 0.1  # share of episodes held out for validation (split by episode id)
-    trim: bool = True  # train on outcome-trimmed rows only (FACTS.md: before collisions, stuck tails)
+    trim: bool = True  # train on outcome-trimmed rows only (docs/reference.md#episode-trimming)
     # share of samples whose previous action (measurements 0-2) is swapped with another sample's: the expert
     # does not look at its previous action, and a BC teacher that does copies it (see train.py)
     prev_action_shuffle: float = 1.0

@@ -1,7 +1,7 @@
-"""RoachNet: the Roach teacher network (reference/FACTS.md), with its feature taps returned explicitly.
+"""RoachNet: the Roach teacher network (docs/reference.md#roach-teacher-network), its feature taps returned explicitly.
 
     H_0 = bev / 255                                    (C, 192, 192), C from the BEV layout
-    H_i = ReLU(Conv_i(H_{i-1})),  i = 1..6             taps cnn0..cnn5 (no padding, FACTS kernels/strides)
+    H_i = ReLU(Conv_i(H_{i-1})),  i = 1..6             taps cnn0..cnn5 (no padding, Roach's kernels/strides)
     m   = ReLU(W_m2 ReLU(W_m1 meas))                   measurement encoder 6 -> 256 -> 256 (never adapted)
     z   = ReLU(W_z2 ReLU(W_z1 [flatten(H_6); m]))       tap latent: (1024 + 256) -> 512 -> 256
     p   = ReLU(W_p2 ReLU(W_p1 z))                       tap policy_head: 256 -> 256 -> 256
