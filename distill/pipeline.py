@@ -14,7 +14,6 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import yaml
 
 from schemas import FrameSchemaConfig, CameraConfig, ALL_TAPS, default_cameras
 from schemas.errors import DrivekitError
@@ -43,7 +42,9 @@ def load_experiment(name_or_path: str) -> dict:
         p = configs_dir() / "experiments" / f"{name_or_path}.yaml"
     if not p.is_file():
         raise DrivekitError(f"no experiment {name_or_path!r} (looked for {p})")
-    return yaml.safe_load(p.read_text())
+    from distill.config import load_yaml_with_base  # `base:` inheritance, as the distillation recipes have
+
+    return load_yaml_with_base(p)
 
 
 def _scaled(n, scale: float) -> int:
@@ -268,7 +269,7 @@ def _train_agent(name: str, zarr_root: str, teacher: str, run_dir: str, tr: dict
     cfg_a.validate()
     train(cfg_a, zarr_root, teacher, run_dir, max_steps=_scaled(tr["max_steps"], scale),
           batch_size=int(tr.get("batch_size", cfg_a.batch_size)), resume=True, progress=progress,
-          workers=int(tr.get("loader_workers", 1)), threads=tr.get("threads"))
+          workers=int(tr.get("loader_workers", 1)), threads=tr.get("threads"), device=tr.get("device", "cpu"))
     (Path(run_dir) / "done").write_text("trained\n")
     return run_dir
 
