@@ -119,3 +119,85 @@ def test_bev_seg_loss_by_hand():
     wrong = bev_seg_loss(torch.where(target, -12.0, 12.0), target)
     assert perfect.item() < 1e-3 < 1.0 < wrong.item()
     assert bev_seg_loss(torch.zeros(1, 1, 1, 1), torch.ones(1, 1, 1, 1), dice_weight=0).item() == pytest.approx(math.log(2))
+
+
+# ---------------------------------------------------------------- distill_loss reads every sample's override flag
+def _recipe(name: str = "driveadapter"):
+    from distill.config import DistillConfig, load_yaml_with_base
+    from schemas import configs_dir
+
+    return DistillConfig.from_dict(load_yaml_with_base(configs_dir() / "distill" / f"{name}.yaml"), source=name)
+
+
+def _out_and_batch(n: int = 4, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    taps = {"cnn5": torch.randn(n, 3, 2, 2, generator=g), "latent": torch.randn(n, 6, generator=g)}
+    out = {"taps": taps, "alpha": 1 + 3 * torch.rand(n, 2, generator=g), "beta": 1 + 3 * torch.rand(n, 2, generator=g),
+           "seg_logits": None}
+    batch = {"teacher.cnn5": torch.randn(n, 3, 2, 2, generator=g), "teacher.latent": torch.randn(n, 6, generator=g),
+             "teacher.alpha": 1 + 3 * torch.rand(n, 2, generator=g), "teacher.beta": 1 + 3 * torch.rand(n, 2, generator=g),
+             "rule_override": torch.zeros(n, dtype=torch.bool)}
+    return out, batch
+
+
+def _align_of(out, batch, keep):
+    """The alignment term over the samples in `keep` alone, none masked."""
+    a = {k: v[keep] for k, v in out["taps"].items()}
+    t = {k: batch[f"teacher.{k}"][keep] for k in out["taps"]}
+    return masked_alignment_loss(a, t, torch.zeros(len(keep), dtype=torch.bool), _recipe().loss.tap_weights)
+
+
+def test_distill_loss_flipping_one_flag_masks_that_sample_and_brakes_its_target():
+    from distill.losses import distill_loss
+
+    cfg = _recipe()
+    out, batch = _out_and_batch()
+    clear = distill_loss(out, batch, cfg)
+    flipped = dict(batch, rule_override=torch.tensor([False, True, False, False]))
+    terms = distill_loss(out, flipped, cfg)
+    # alignment: sample 1 leaves the mean, the others are averaged over 3
+    assert terms["align"].item() != pytest.approx(clear["align"].item(), rel=1e-3)
+    assert terms["align"].item() == pytest.approx(_align_of(out, batch, [0, 2, 3]).item(), rel=1e-6)
+    assert clear["align"].item() == pytest.approx(_align_of(out, batch, [0, 1, 2, 3]).item(), rel=1e-6)
+    # action: sample 1's accel target is the rule's brake Beta (0.8, 5.5), its steer target the teacher's
+    a_t, b_t = batch["teacher.alpha"].clone(), batch["teacher.beta"].clone()
+    a_t[1, 0], b_t[1, 0] = 0.8, 5.5
+    braked = action_kl_loss(out["alpha"], out["beta"], a_t, b_t, torch.zeros(4, dtype=torch.bool))
+    assert terms["action"].item() != pytest.approx(clear["action"].item(), rel=1e-3)
+    assert terms["action"].item() == pytest.approx(braked.item(), rel=1e-6)
+    assert terms["total"].item() == pytest.approx(terms["align"].item() + terms["action"].item(), rel=1e-6)
+
+
+def test_distill_loss_mask_false_counts_override_samples_in_the_alignment():
+    from distill.losses import distill_loss
+
+    out, batch = _out_and_batch()
+    flagged = dict(batch, rule_override=torch.tensor([True, False, True, False]))
+    masked = distill_loss(out, flagged, _recipe())
+    wo_mask = _recipe("wo_mask")
+    assert wo_mask.mask is False
+    unmasked = distill_loss(out, flagged, wo_mask)
+    assert unmasked["align"].item() != pytest.approx(masked["align"].item(), rel=1e-3)
+    assert unmasked["align"].item() == pytest.approx(_align_of(out, batch, [0, 1, 2, 3]).item(), rel=1e-6)
+    assert masked["align"].item() == pytest.approx(_align_of(out, batch, [1, 3]).item(), rel=1e-6)
+    # the mask is about alignment only: the override frames' brake target stays
+    assert unmasked["action"].item() == pytest.approx(masked["action"].item(), rel=1e-6)
+
+
+def test_distill_loss_all_override_batch_zero_alignment_brake_target():
+    from distill.losses import distill_loss
+
+    cfg = _recipe()
+    out, batch = _out_and_batch()
+    batch["rule_override"] = torch.ones(4, dtype=torch.bool)
+    terms = distill_loss(out, batch, cfg)
+    assert terms["align"].item() == 0.0
+    # a prediction of the brake Beta (0.8, 5.5) on accel and the teacher's steer Beta costs nothing ...
+    brake = dict(out, alpha=torch.stack([torch.full((4,), 0.8), batch["teacher.alpha"][:, 1]], 1),
+                 beta=torch.stack([torch.full((4,), 5.5), batch["teacher.beta"][:, 1]], 1))
+    assert distill_loss(brake, batch, cfg)["action"].item() == pytest.approx(0.0, abs=1e-6)
+    # ... while predicting the teacher's own accel Beta does
+    teacher = dict(out, alpha=batch["teacher.alpha"].clone(), beta=batch["teacher.beta"].clone())
+    assert distill_loss(teacher, batch, cfg)["action"].item() > 0.05
+    assert distill_loss(teacher, dict(batch, rule_override=torch.zeros(4, dtype=torch.bool)),
+                        cfg)["action"].item() == pytest.approx(0.0, abs=1e-6)

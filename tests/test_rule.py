@@ -98,3 +98,56 @@ def test_rule_on_a_real_episode():
         if s.done:
             break
     assert fired_any and not s.collision
+
+
+# ---------------------------------------------------------------- the look-ahead's boundaries, both sides of each
+def _ahead(dist: float, angle_deg: float = 0.0, yaw: float = 0.0, kind: int = 2) -> tuple:
+    a = np.radians(angle_deg)
+    return (dist * np.cos(a), dist * np.sin(a), yaw, 0.0, kind)
+
+
+def test_lookahead_floor_is_10_m_at_low_speed():
+    # 2 m/s: 3 s x 2 m/s = 6 m, so the 10 m floor decides (the imminent strip reaches only 3.5 m)
+    assert rule.check(scene_with([_ahead(9.5)], speed=2.0))[0] == RULE_VEHICLE
+    assert rule.check(scene_with([_ahead(10.5)], speed=2.0))[0] == RULE_NONE
+    # standing still the floor alone is the look-ahead
+    assert rule.check(scene_with([_ahead(9.9)], speed=0.0))[0] == RULE_VEHICLE
+    assert rule.check(scene_with([_ahead(10.1)], speed=0.0))[0] == RULE_NONE
+
+
+@pytest.mark.parametrize("speed", [5.0, 8.0, 12.0])
+def test_lookahead_horizon_is_3_s_of_the_ego_speed(speed):
+    reach = 3.0 * speed
+    for kind in (0, 2):  # a car driving our way and a static obstacle
+        assert rule.check(scene_with([_ahead(reach - 0.3, kind=kind)], speed=speed))[0] == RULE_VEHICLE
+        assert rule.check(scene_with([_ahead(reach + 0.3, kind=kind)], speed=speed))[0] == RULE_NONE
+
+
+def test_cone_is_30_deg_either_side():
+    # 4.5 m away at 29 / 31 deg: 2.2 / 2.3 m to the side, inside the 2.5 m lateral limit; standing still, so
+    # the imminent strip is empty and only the cone decides
+    for side in (1, -1):
+        assert rule.check(scene_with([_ahead(4.5, side * 29.0)], speed=0.0))[0] == RULE_VEHICLE
+        assert rule.check(scene_with([_ahead(4.5, side * 31.0)], speed=0.0))[0] == RULE_NONE
+    # TCP's rule (no lateral limit, no imminent strip): the same cone at 9 m and, moving, at 3 s
+    tcp = SafetyRule(SafetyRuleParams(lateral_limit_m=None, imminent_horizon_s=None))
+    assert tcp.check(scene_with([_ahead(9.0, 29.0)], speed=0.0))[0] == RULE_VEHICLE
+    assert tcp.check(scene_with([_ahead(9.0, 31.0)], speed=0.0))[0] == RULE_NONE
+    assert tcp.check(scene_with([_ahead(23.0, -29.0)], speed=8.0))[0] == RULE_VEHICLE
+    assert tcp.check(scene_with([_ahead(23.0, -31.0)], speed=8.0))[0] == RULE_NONE
+
+
+def test_heading_difference_is_60_deg_outside_the_dead_ahead_band():
+    # 20 deg off our heading line (outside the 15 deg dead-ahead band), 6 m away: 2.05 m to the side
+    for sign in (1, -1):
+        assert rule.check(scene_with([_ahead(6.0, 20.0, sign * np.radians(59), kind=0)], speed=0.0))[0] == RULE_VEHICLE
+        assert rule.check(scene_with([_ahead(6.0, 20.0, sign * np.radians(61), kind=0)], speed=0.0))[0] == RULE_NONE
+    # the same car at 14 deg, moving, fires whatever its heading; at 16 deg it does not
+    moving = lambda ang: (6.0 * np.cos(np.radians(ang)), 6.0 * np.sin(np.radians(ang)), np.pi, 3.0, 0)
+    assert rule.check(scene_with([moving(14.0)], speed=0.0))[0] == RULE_VEHICLE
+    assert rule.check(scene_with([moving(16.0)], speed=0.0))[0] == RULE_NONE
+
+
+def test_lateral_limit_is_2_5_m():
+    assert rule.check(scene_with([(8.0, 2.4, 0.0, 0.0, 2)], speed=5.0))[0] == RULE_VEHICLE
+    assert rule.check(scene_with([(8.0, 2.6, 0.0, 0.0, 2)], speed=5.0))[0] == RULE_NONE

@@ -145,3 +145,55 @@ def test_cli_trains_and_prints_a_summary(collection, tmp_path):
     assert "trained 2 steps" in r.output
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["step"] == 2 and load_checkpoint(tmp_path / "run")["config"]["name"] == "tiny_cli"
+
+
+def test_training_never_reads_a_validation_episode_and_the_split_covers_every_episode(collection, tmp_path,
+                                                                                    monkeypatch):
+    """Record the episode of every frame each loader of train() reads (through the loaders' own batch samplers)."""
+    import distill.train as train_mod
+
+    read = {"train": [], "val": []}
+    real_loader = train_mod.DataLoader
+
+    class Recorded:
+        def __init__(self, sampler, dataset, into):
+            self.sampler, self.dataset, self.into = sampler, dataset, into
+
+        def __iter__(self):
+            ids = self.dataset.ds.index["episode_id"].to_numpy(zero_copy_only=False)
+            for b in self.sampler:
+                rows = self.dataset.global_rows(b)
+                self.into.extend(zip(ids[rows].tolist(), rows.tolist()))
+                yield b
+
+        def __len__(self):
+            return len(self.sampler)
+
+    def recording_loader(dataset, batch_sampler, **kw):
+        kind = "train" if isinstance(batch_sampler, train_mod.EpochBatches) else "val"
+        return real_loader(dataset, batch_sampler=Recorded(batch_sampler, dataset, read[kind]), **kw)
+
+    monkeypatch.setattr(train_mod, "DataLoader", recording_loader)
+    cfg = tiny_config(epochs=1, batch_size=8)
+    s = train(cfg, collection.root, collection.teacher, tmp_path / "run", val_fraction=0.4, eval_every=10 ** 6,
+              workers=0, threads=1, progress=False)
+    all_eps = sorted(set(open_dataset_episode_ids(collection.root)))
+    assert (s.train_episodes, s.val_episodes) == split_episodes(all_eps, 0.4)
+    assert s.val_episodes and s.train_episodes
+    assert not set(s.train_episodes) & set(s.val_episodes)
+    assert sorted(s.train_episodes + s.val_episodes) == all_eps
+    # one whole epoch: the training loader read every training frame once, and only training episodes' frames
+    assert s.step == s.steps_per_epoch
+    assert len(read["train"]) == len(set(read["train"])) == s.train_samples
+    assert {e for e, _ in read["train"]} == set(s.train_episodes)
+    # validation read its episodes, and none of training's: no frame read by both
+    assert read["val"] and {e for e, _ in read["val"]} == set(s.val_episodes)
+    assert not {r for _, r in read["train"]} & {r for _, r in read["val"]}
+    ckpt = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert ckpt["dataset"]["train_episodes"] == s.train_episodes and ckpt["dataset"]["val_episodes"] == s.val_episodes
+
+
+def open_dataset_episode_ids(root) -> list[str]:
+    from datatools.store import open_dataset
+
+    return open_dataset(root).episodes["episode_id"].to_pylist()
