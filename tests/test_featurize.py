@@ -109,3 +109,29 @@ def test_cli_refuses_a_teacher_of_another_layout_with_one_line(tmp_path, teacher
     lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and "roach15-4ppm" in lines[0] and "px_per_m" in lines[0], res.output
     assert "Traceback" not in res.output and not (tmp_path / "x").exists()
+
+
+def test_every_stored_tap_is_a_direct_roachnet_forward(teacher_run):
+    """The collector's and featurize's stored taps against RoachNet(bev, measurements, return_taps=True) itself,
+    not against TeacherPolicy (which both of them use): an H/W swap or a wrong tap there shows here."""
+    from distill.teacher import load_teacher
+
+    tmp, root, (a, _), _ = teacher_run
+    same = tmp / "direct"
+    featurize(root, a, same, progress=False)
+    net = load_teacher(a).model.eval()
+    for where in (root, same):
+        _, f = _fields(where)
+        with torch.no_grad():
+            ref = net(torch.from_numpy(f["bev.masks"]), torch.from_numpy(f["measurements"].astype(np.float32)),
+                      return_taps=True)
+        assert set(ALL_TAPS) <= set(ref["taps"])
+        for tap in ALL_TAPS:
+            want = ref["taps"][tap].numpy()
+            got = f[f"teacher.{tap}"]
+            assert got.shape == want.shape, (where.name, tap)
+            assert np.abs(want).max() > 0, tap
+            np.testing.assert_allclose(got.astype(np.float32), want, rtol=F16_REL, atol=1e-4,
+                                       err_msg=f"{where.name} {tap}")
+        for k in ("alpha", "beta", "value"):
+            np.testing.assert_allclose(f[f"teacher.{k}"], ref[k].numpy(), rtol=1e-4, atol=1e-5, err_msg=k)

@@ -174,23 +174,38 @@ def test_training_never_reads_a_validation_episode_and_the_split_covers_every_ep
         return real_loader(dataset, batch_sampler=Recorded(batch_sampler, dataset, read[kind]), **kw)
 
     monkeypatch.setattr(train_mod, "DataLoader", recording_loader)
-    cfg = tiny_config(epochs=1, batch_size=8)
-    s = train(cfg, collection.root, collection.teacher, tmp_path / "run", val_fraction=0.4, eval_every=10 ** 6,
-              workers=0, threads=1, progress=False)
+    cfg = tiny_config(epochs=2, batch_size=8)
+    out = tmp_path / "run"
+    s = train(cfg, collection.root, collection.teacher, out, val_fraction=0.4, eval_every=1, workers=0, threads=1,
+              progress=False)
     all_eps = sorted(set(open_dataset_episode_ids(collection.root)))
     assert (s.train_episodes, s.val_episodes) == split_episodes(all_eps, 0.4)
     assert s.val_episodes and s.train_episodes
     assert not set(s.train_episodes) & set(s.val_episodes)
     assert sorted(s.train_episodes + s.val_episodes) == all_eps
-    # one whole epoch: the training loader read every training frame once, and only training episodes' frames
-    assert s.step == s.steps_per_epoch
-    assert len(read["train"]) == len(set(read["train"])) == s.train_samples
+    # two whole epochs: the training loader read every training frame once per epoch, only training episodes'
+    assert s.step == 2 * s.steps_per_epoch
+    assert len(read["train"]) == 2 * s.train_samples and len(set(read["train"])) == s.train_samples
+    assert sorted(read["train"][:s.train_samples]) == sorted(read["train"][s.train_samples:])
     assert {e for e, _ in read["train"]} == set(s.train_episodes)
     # validation read its episodes, and none of training's: no frame read by both
     assert read["val"] and {e for e, _ in read["val"]} == set(s.val_episodes)
     assert not {r for _, r in read["train"]} & {r for _, r in read["val"]}
-    ckpt = load_checkpoint(tmp_path / "run" / "last.pt")
+    ckpt = load_checkpoint(out / "last.pt")
     assert ckpt["dataset"]["train_episodes"] == s.train_episodes and ckpt["dataset"]["val_episodes"] == s.val_episodes
+
+    # best.pt is the step of the lowest validation loss in metrics.jsonl (validated after every step)
+    val = [r for r in read_metrics(out / "metrics.jsonl") if r["split"] == "val"]
+    assert [r["step"] for r in val] == list(range(1, s.step + 1))
+    losses = [r["loss/total"] for r in val]
+    lowest = val[int(np.argmin(losses))]
+    assert int(np.argmin(losses)) != int(np.argmax(losses))  # the run tells lowest from highest apart
+    best = load_checkpoint(out / "best.pt")
+    assert best["step"] == lowest["step"] and best["best_val"] == pytest.approx(lowest["loss/total"], rel=1e-6)
+    assert s.best_val == pytest.approx(min(losses), rel=1e-6) and ckpt["step"] == s.step
+    assert load_checkpoint(out)["step"] == lowest["step"]  # a run folder resolves to best.pt
+    if lowest["step"] != s.step:  # best.pt kept that step's weights, not the last ones
+        assert weights_sha256(model_from_checkpoint(best)) != s.rank_weight_sha256[0]
 
 
 def open_dataset_episode_ids(root) -> list[str]:
