@@ -127,7 +127,15 @@ def test_map_geometry_is_cached_and_borders_sit_left_and_right():
     a, b = make_scenario("roundabout", 0), make_scenario("roundabout-left", 5)
     sa, sb = a.reset(), b.reset()
     assert sa.map is sb.map  # one map object per road network
-    assert len(sa.map.lanes) == len(sa.map.lanes) and sa.map.bounds[2] > sa.map.bounds[0]
+    # the map holds every lane of the live highway-env network, once, and the bounds hold every border point
+    net_ids = {(f, t, int(i)) for f, t, i in a._env.road.network.lanes_dict()}
+    assert len(sa.map.lanes) == len(net_ids) > 4 and {ln.lane_id for ln in sa.map.lanes} == net_ids
+    x0, y0, x1, y1 = sa.map.bounds
+    assert x1 > x0 and y1 > y0
+    pts = np.concatenate([np.concatenate([ln.left, ln.right]) for ln in sa.map.lanes])
+    assert pts[:, 0].min() == x0 and pts[:, 0].max() == x1 and pts[:, 1].min() == y0 and pts[:, 1].max() == y1
+    other = make_scenario("highway", 0).reset().map  # another road network: another map
+    assert other is not sa.map and {ln.lane_id for ln in other.lanes} != net_ids
     for lane in sa.map.lanes:
         c, left, right = lane.centerline, lane.left, lane.right
         d = c[min(1, len(c) - 1)] - c[0]
