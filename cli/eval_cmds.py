@@ -9,7 +9,7 @@ from cli.common import console, handle_errors
 
 
 def register(app: typer.Typer) -> None:
-    from cli.agents import AGENT_HELP
+    from distill.agents import AGENT_HELP
 
     register_study(app)
 
@@ -30,7 +30,7 @@ def register(app: typer.Typer) -> None:
         """Drive agents closed-loop and report route completion, infraction score and driving score."""
         from pathlib import Path
 
-        from cli.agents import agent_factory
+        from distill.agents import agent_factory
         from distill.evaluate import evaluate_policy, markdown_table, rich_table
 
         results = []

@@ -19,7 +19,7 @@ from collections import deque
 import numpy as np
 import torch
 
-from datatools.collect.policy import Observation, PolicyOutput
+from datatools.sim.policy import Observation, PolicyOutput
 from schemas.actions import beta_to_native
 from schemas.errors import FrameValueError
 

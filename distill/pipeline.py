@@ -176,7 +176,7 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     eval_dir = out / "eval"
     results = []
     n_eval = _scaled(ev["episodes"], scale)
-    from cli.agents import agent_factory  # the same agent specs as `drivekit eval`
+    from distill.agents import agent_factory  # the same agent specs as `drivekit eval`
 
     specs = []
     for ref in ev.get("reference_agents", []):

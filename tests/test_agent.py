@@ -7,7 +7,7 @@ import torch
 
 from datatools.collect import CollectConfig, EpisodeRunner, NullSink, Observation, plan_episodes, sensor_only
 from datatools.collect.baselines import ConstantPolicy
-from datatools.collect.policy import Policy
+from datatools.sim.policy import Policy
 from datatools.read import DriveDataset
 from datatools.store.dataset import DatasetWriter, finalize_dataset
 from distill.agent import DistillAgent

@@ -2,7 +2,7 @@
 import numpy as np
 
 from schemas import FrameSchema
-from datatools.collect.policy import Observation, PolicyOutput
+from datatools.sim.policy import Observation, PolicyOutput
 from distill.evaluate import evaluate_policy, markdown_table
 
 

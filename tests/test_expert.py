@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from datatools.collect.policy import Observation, Policy
+from datatools.sim.policy import Observation, Policy
 from datatools.sim.expert import ExpertInputError, RuleBasedExpert
 from datatools.sim.scenarios import FAMILIES, load_scenario, make_scenario
 from datatools.sim.state import Actors, EgoState, MapGeometry, SceneState, actors_to_ego

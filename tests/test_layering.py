@@ -16,14 +16,11 @@ LAYERS = ["schemas", "datatools", "distill", "cli"]  # each may import only thos
 
 # (importing module, imported module): why it is still there. Remove the entry with the import.
 KNOWN_UPWARD = {
-    ("distill.pipeline", "cli.agents"): "agent construction is to move into distill (cli only wires)",
 }
 # datatools subpackages in the order data flows: each may import only those before it (read and store do not
 # depend on sim; inspect sits on top of all).
 DATATOOLS_ORDER = ["sim", "bev", "sensors", "store", "read", "collect", "inspect"]
-KNOWN_UPWARD_DATATOOLS = {
-    ("datatools.sim.expert", "datatools.collect.policy"):
-        "the Policy protocol is to move where sim and collect both import it downward",
+KNOWN_UPWARD_DATATOOLS: dict = {
 }
 # import loops between modules (counting imports inside functions), each as a sorted tuple of modules
 KNOWN_LOOPS = {

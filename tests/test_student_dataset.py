@@ -17,7 +17,7 @@ from distill.losses import distill_loss
 from distill.model import build_distill_model
 from distill.teacher import RoachNet, check_teacher_matches, save_teacher
 from distill.teacher.policy import TeacherPolicy
-from datatools.collect.policy import Observation
+from datatools.sim.policy import Observation
 from schemas import FrameSchema, FrameSchemaConfig
 from schemas.actions import native_to_triple
 from schemas.synthetic import synthetic_frame

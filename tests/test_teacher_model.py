@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from datatools.collect.policy import Observation, Policy
+from datatools.sim.policy import Observation, Policy
 from distill.teacher import (CheckpointError, RoachNet, check_teacher_matches, checkpoint_sha256, count_parameters,
                              load_teacher, save_teacher)
 from distill.teacher.config import TeacherTrainConfig

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from datatools.collect.policy import Observation, PolicyOutput
+from datatools.sim.policy import Observation, PolicyOutput
 
 
 class ConstantPolicy:

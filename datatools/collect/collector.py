@@ -15,7 +15,7 @@ import numpy as np
 from schemas import FrameSchema, FrameSchemaConfig, native_to_triple
 from schemas.errors import DrivekitError
 from datatools.collect.plan import EpisodePlan
-from datatools.collect.policy import Observation, Policy, PolicyOutput, sensor_only
+from datatools.sim.policy import Observation, Policy, PolicyOutput, sensor_only
 from datatools.store.base import EpisodeMeta, EpisodeOutcome
 
 COLLECTOR_VERSION = 1

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datatools.collect.policy import Observation, PolicyOutput
+from datatools.sim.policy import Observation, PolicyOutput
 from datatools.sim.env import MAX_ACCEL, MAX_STEER_RAD, WHEELBASE_M
 from datatools.sim.geometry import arc_length, curvature, headings, nearest_vertices, point_at, project, resample
 from datatools.sim.state import SceneState, world_to_ego

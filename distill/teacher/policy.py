@@ -10,7 +10,7 @@ import os
 import numpy as np
 import torch
 
-from datatools.collect.policy import Observation, PolicyOutput
+from datatools.sim.policy import Observation, PolicyOutput
 from schemas.actions import beta_to_native
 from schemas.bev import BevLayout
 from schemas.errors import FrameValueError

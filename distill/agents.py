@@ -1,4 +1,5 @@
-"""Agent specs on the command line -> picklable Policy factories (cli/ is where distill meets datatools)."""
+"""Agent specs (`expert`, `teacher:PATH.pt`, `distill:RUN`, ...) -> picklable Policy factories, for the CLI and the
+study pipeline alike (the CLI only wires)."""
 from __future__ import annotations
 
 import functools

@@ -1,6 +1,7 @@
 """The Policy protocol: anything that drives. The rule-based expert is one, a teacher checkpoint another.
 
-datatools never imports distill; cli/ wires a teacher checkpoint in as a Policy.
+It sits in sim/, below both the expert (sim/expert.py) and the collector (collect/), which import it downward.
+datatools never imports distill; distill/agents.py turns a checkpoint into a Policy.
 """
 from __future__ import annotations
 
