@@ -121,6 +121,7 @@ EPISODES_SCHEMA = pa.schema([
     ("worker", pa.int32()),
     ("collision_step", pa.int64()),  # -1 when none
     ("last_moving_step", pa.int64()),
+    ("start_unix_ns", pa.int64()),  # collection wall-clock start (ns since 1970; 0: not recorded)
 ], metadata={b"drivekit.table": b"episodes", b"drivekit.version": str(EPISODES_TABLE_VERSION).encode()})
 
 INDEX_SCHEMA = pa.schema([

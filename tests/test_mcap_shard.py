@@ -324,7 +324,7 @@ def test_plain_mcap_reader_sees_foxglove_schemas(small_schema, small_shard):
     assert [s for s, _, _ in images] == list(range(len(frames)))  # sequence = row
     assert all(b[1] > a[1] for a, b in zip(images, images[1:]))  # log time grows with the row
     img = images[9][2]
-    assert img.format == "jpeg" and img.frame_id == "camera_front"
+    assert img.format == "jpeg" and img.frame_id == f"{frames[9]['episode_id']}/camera_front"  # episode-scoped
     rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     assert np.abs(rgb.astype(int) - frames[9]["camera.front.image"]).mean() <= small_schema["camera.front.image"].lossy_tol
     cloud = seen["/lidar/points"][3][2]
@@ -344,7 +344,7 @@ def test_bev_grid_pose_puts_each_cell_where_it_is_around_the_ego(small_schema, s
     with open(path, "rb") as f:
         _, _, _, grid = next(make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=["/bev"]))
     lay = small_schema.layout
-    assert grid.frame_id == "ego" and math.isclose(grid.cell_size.x, 1 / lay.px_per_m)
+    assert grid.frame_id == "ep0/ego" and math.isclose(grid.cell_size.x, 1 / lay.px_per_m)
     assert [fl.name for fl in grid.fields] == lay.channel_names and grid.column_count == lay.size_px
     yaw = 2 * math.atan2(grid.pose.orientation.z, grid.pose.orientation.w)
     cells = np.frombuffer(grid.data, np.uint8).reshape(lay.size_px, lay.size_px, lay.num_channels)

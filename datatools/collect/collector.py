@@ -112,7 +112,8 @@ class EpisodeRunner:
             self.policy.reset(plan.seed)
             if self.expert is not None:
                 self.expert.reset(plan.seed)
-            sink.begin_episode(EpisodeMeta(plan.episode_id, plan.scenario, plan.seed, self.policy.name, worker))
+            sink.begin_episode(EpisodeMeta(plan.episode_id, plan.scenario, plan.seed, self.policy.name, worker,
+                                           start_unix_ns=time.time_ns()))
             prev_triple = np.zeros(3, np.float32)
             max_steps = cfg.max_steps if cfg.max_steps is not None else sim.config.max_steps
             dt_ns = int(round(1e9 / sim.policy_hz))

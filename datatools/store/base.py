@@ -12,6 +12,7 @@ class EpisodeMeta:
     seed: int
     policy: str = ""
     worker: int = 0
+    start_unix_ns: int = 0  # collection wall clock at the episode's first step (0: not recorded)
 
 
 @dataclass

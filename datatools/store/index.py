@@ -67,6 +67,7 @@ def shard_tables(shard_id: str, reader: ShardReader, schema) -> tuple[dict, dict
         "policy": [r.meta.policy for r in eps], "worker": [int(r.meta.worker) for r in eps],
         "collision_step": [int(r.outcome.collision_step) for r in eps],
         "last_moving_step": [int(r.outcome.last_moving_step) for r in eps],
+        "start_unix_ns": [int(r.meta.start_unix_ns) for r in eps],
     }
     return episodes, index
 

@@ -11,6 +11,12 @@ the exact values of those poses travel in the ``/frame`` JSON record.
     /bev                        protobuf foxglove.Grid (one uint8 grid field per BEV channel)
     /teacher/<tap>, ...         protobuf drivekit.Tensor (any other array)
     /tf/ego, /tf/camera/<name>  protobuf foxglove.FrameTransform (view only)
+    /bev/colour                 protobuf foxglove.CompressedImage PNG (view only: `drivekit show`'s palette)
+    /route                      protobuf foxglove.SceneUpdate line strip of route.waypoints (view only)
+
+Coordinate frames are scoped by episode: ``<episode_id>/world`` -> ``<episode_id>/ego`` ->
+``<episode_id>/camera_<name>``. Episodes are independent worlds, so one episode's ego never jumps to the next.
+View-only topics carry no field; a shard written before one of them existed simply lacks that channel.
 """
 from __future__ import annotations
 
@@ -24,7 +30,10 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.Grid_pb2 import Grid
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf.timestamp_pb2 import Timestamp
 
 from schemas.errors import CorruptShardError, FrameValueError, SchemaError
@@ -42,6 +51,14 @@ IMAGE_MAGIC = {"jpeg": b"\xff\xd8", "png": b"\x89PNG"}
 
 def camera_frame_id(name: str) -> str:
     return f"camera_{name}"
+
+
+def episode_frame_id(frame: dict, name: str) -> str:
+    """A coordinate frame of one episode: ``<episode_id>/<name>`` (each episode is its own world)."""
+    return f"{frame['episode_id']}/{name}"
+
+
+IDENTITY_POSE = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
 
 
 def stamp(log_time_ns: int) -> Timestamp:
@@ -79,6 +96,7 @@ class TopicCodec:
     topic: str
     fields: tuple[str, ...] = ()
     required = True  # a message on every row (False: only on rows whose frame holds the field)
+    view_only = False  # True: carries no field, exists so that viewers draw the frame (decode gives {})
     message_class = None  # protobuf class; None: JSON
 
     @property
@@ -103,7 +121,7 @@ class ImageTopic(TopicCodec):
         self.fields = (spec.name,)
         self.spec = spec
         self.format = spec.codec  # "jpeg" or "png"
-        self.frame_id = camera_frame_id(cam.name)
+        self.frame_name = camera_frame_id(cam.name)
         self.params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if self.format == "jpeg" else []
 
     def encode_image(self, value) -> bytes:
@@ -127,7 +145,8 @@ class ImageTopic(TopicCodec):
         return buf.tobytes()
 
     def encode(self, frame, row, log_time):
-        return CompressedImage(timestamp=stamp(log_time), frame_id=self.frame_id, format=self.format,
+        return CompressedImage(timestamp=stamp(log_time), frame_id=episode_frame_id(frame, self.frame_name),
+                               format=self.format,
                                data=self.encode_image(frame[self.spec.name])).SerializeToString()
 
     def encoded_bytes(self, payload: bytes) -> bytes:
@@ -156,7 +175,8 @@ class CalibrationTopic(TopicCodec):
         k = np.asarray(frame[self.k_field], dtype=np.float64).reshape(3, 3)
         p = np.zeros((3, 4)); p[:, :3] = k
         return CameraCalibration(
-            timestamp=stamp(log_time), frame_id=camera_frame_id(self.cam.name), width=self.cam.width,
+            timestamp=stamp(log_time), frame_id=episode_frame_id(frame, camera_frame_id(self.cam.name)),
+            width=self.cam.width,
             height=self.cam.height, distortion_model="plumb_bob", K=k.ravel().tolist(),
             D=np.asarray(frame[self.d_field], dtype=np.float64).ravel().tolist(),
             R=np.eye(3).ravel().tolist(), P=p.ravel().tolist()).SerializeToString()
@@ -190,8 +210,9 @@ class PointCloudTopic(TopicCodec):
                 n = k
         fields = [PackedElementField(name=c, offset=4 * i, type=PackedElementField.FLOAT32)
                   for i, c in enumerate(LIDAR_COLUMNS)]
-        return PointCloud(timestamp=stamp(log_time), frame_id=EGO_FRAME, point_stride=self.stride, fields=fields,
-                          pose={"orientation": {"w": 1.0}}, data=pts[:n].tobytes()).SerializeToString()
+        return PointCloud(timestamp=stamp(log_time), frame_id=episode_frame_id(frame, EGO_FRAME),
+                          point_stride=self.stride, fields=fields, pose=IDENTITY_POSE,
+                          data=pts[:n].tobytes()).SerializeToString()
 
     def decode(self, payload):
         data = PointCloud.FromString(payload).data
@@ -226,7 +247,7 @@ class GridTopic(TopicCodec):
         c, h, w = m.shape
         cells = np.ascontiguousarray(m.transpose(1, 2, 0)[::-1])
         fields = [PackedElementField(name=n, offset=i, type=PackedElementField.UINT8) for i, n in enumerate(self.channels)]
-        return Grid(timestamp=stamp(log_time), frame_id=EGO_FRAME,
+        return Grid(timestamp=stamp(log_time), frame_id=episode_frame_id(frame, EGO_FRAME),
                     pose={"position": self.origin, "orientation": yaw_quaternion(-math.pi / 2)},
                     column_count=w, cell_size={"x": self.cell, "y": self.cell}, row_stride=w * c, cell_stride=c,
                     fields=fields, data=cells.tobytes()).SerializeToString()
@@ -275,10 +296,12 @@ class EgoTransformTopic(TopicCodec):
 
     message_class = FrameTransform
     topic = "/tf/ego"
+    view_only = True
 
     def encode(self, frame, row, log_time):
         x, y, yaw = (float(v) for v in frame["ego.pose"])
-        return FrameTransform(timestamp=stamp(log_time), parent_frame_id=WORLD_FRAME, child_frame_id=EGO_FRAME,
+        return FrameTransform(timestamp=stamp(log_time), parent_frame_id=episode_frame_id(frame, WORLD_FRAME),
+                              child_frame_id=episode_frame_id(frame, EGO_FRAME),
                               translation={"x": x, "y": y, "z": 0.0},
                               rotation=yaw_quaternion(yaw)).SerializeToString()
 
@@ -290,6 +313,7 @@ class CameraTransformTopic(TopicCodec):
     """ego -> camera for Foxglove; the exact extrinsics travel in the JSON record."""
 
     message_class = FrameTransform
+    view_only = True
 
     def __init__(self, cam: CameraConfig):
         self.topic = f"/tf/camera/{cam.name}"
@@ -298,10 +322,57 @@ class CameraTransformTopic(TopicCodec):
 
     def encode(self, frame, row, log_time):
         t = np.asarray(frame[self.extrinsics], dtype=np.float64)
-        return FrameTransform(timestamp=stamp(log_time), parent_frame_id=EGO_FRAME,
-                              child_frame_id=camera_frame_id(self.cam.name),
+        return FrameTransform(timestamp=stamp(log_time), parent_frame_id=episode_frame_id(frame, EGO_FRAME),
+                              child_frame_id=episode_frame_id(frame, camera_frame_id(self.cam.name)),
                               translation=dict(zip("xyz", t[:3, 3].tolist())),
                               rotation=matrix_quaternion(t[:3, :3])).SerializeToString()
+
+    def decode(self, payload):
+        return {}
+
+
+class BevColourTopic(TopicCodec):
+    """The BEV in `drivekit show`'s colours as a PNG image (forward up, ego near the bottom); view only."""
+
+    message_class = CompressedImage
+    topic = "/bev/colour"
+    view_only = True
+
+    def __init__(self, schema: FrameSchema, spec: FieldSpec):
+        from datatools.inspect.render import bev_colour  # the one palette (datatools.inspect imports no store)
+
+        self.colour = lambda masks: bev_colour(masks, schema)
+        self.spec = spec
+
+    def encode(self, frame, row, log_time):
+        ok, buf = cv2.imencode(".png", self.colour(np.asarray(frame[self.spec.name], np.uint8)))  # BGR in
+        if not ok:
+            raise FrameValueError("OpenCV could not encode the colour BEV as png")
+        return CompressedImage(timestamp=stamp(log_time), frame_id=episode_frame_id(frame, EGO_FRAME), format="png",
+                               data=buf.tobytes()).SerializeToString()
+
+    def decode(self, payload):
+        return {}
+
+
+ROUTE_RGBA = {"r": 0.16, "g": 0.47, "b": 0.78, "a": 1.0}  # the colour BEV's route colour
+
+
+class RouteTopic(TopicCodec):
+    """route.waypoints as a foxglove.SceneUpdate line strip in the ego frame (the exact values travel in
+    /route/waypoints); view only."""
+
+    message_class = SceneUpdate
+    topic = "/route"
+    view_only = True
+
+    def encode(self, frame, row, log_time):
+        pts = np.asarray(frame["route.waypoints"], np.float64)
+        line = LinePrimitive(type=LinePrimitive.LINE_STRIP, pose=IDENTITY_POSE, thickness=0.4, scale_invariant=False,
+                             points=[{"x": x, "y": y, "z": 0.05} for x, y in pts.tolist()], color=ROUTE_RGBA)
+        entity = SceneEntity(timestamp=stamp(log_time), frame_id=episode_frame_id(frame, EGO_FRAME), id="route",
+                             frame_locked=True, lines=[line])
+        return SceneUpdate(entities=[entity]).SerializeToString()
 
     def decode(self, payload):
         return {}
@@ -406,6 +477,9 @@ class ChannelPlan:
             add(PointCloudTopic(schema["lidar.points"], "lidar.num_points" if "lidar.num_points" in schema else None))
         if "bev.masks" in schema:
             add(GridTopic(schema, schema["bev.masks"]))
+            add(BevColourTopic(schema, schema["bev.masks"]))
+        if "route.waypoints" in schema:
+            add(RouteTopic())
         if "ego.pose" in schema:
             add(EgoTransformTopic())
         small = []

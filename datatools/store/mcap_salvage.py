@@ -72,6 +72,8 @@ def _scan_episodes(path: Path) -> tuple[dict | None, dict[str, int] | None, list
 def _counts_match(ep: _FoundEpisode, plan: ChannelPlan, ids: dict[str, int]) -> bool:
     n = ep.record.num_frames
     for t in plan.topics:
+        if t.view_only and t.topic not in ids:  # a view channel newer than the file
+            continue
         c = ep.counts.get(ids.get(t.topic, -1), 0)
         if (c != n) if t.required else (c > n):
             return False

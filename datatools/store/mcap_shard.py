@@ -6,16 +6,20 @@ File layout, in write order::
     metadata drivekit.shard           shard version, FrameSchema, topic -> channel id
     per episode:
       metadata drivekit.episode_begin
-      chunks of sensor/teacher messages    (a chunk never spans two episodes)
-      chunks of /frame JSON records        (buffered to the episode end: small chunks that a reader of
-                                            scalars decompresses without touching the sensor data)
+      chunks of the episode's messages, /frame JSON records among them, in time order
+                                        (a chunk never spans two episodes)
+      attachment drivekit.frames/<id>   the episode's /frame records again, zstd JSON lines: readers of
+                                        scalars take them from here without decompressing sensor chunks
       metadata drivekit.episode         EpisodeRecord: the episode is complete once this is on disk
       (or metadata drivekit.episode_aborted)
     metadata drivekit.episodes        the full episode list
     data end (data-section CRC), summary (chunk/message/metadata indexes), footer
 
-Every message's MCAP ``sequence`` is its row (frame number within the shard) and the JSON record repeats it;
-``log_time`` grows through the shard: episode k starts one second after episode k-1 ended, plus ``t_ns``.
+Every message's MCAP ``sequence`` is its row (frame number within the shard) and the JSON record repeats it.
+``log_time`` is wall-clock time: the episode's collection start (``EpisodeMeta.start_unix_ns``) plus ``t_ns``,
+kept strictly increasing through the shard; an episode without a start time (synthetic data) starts one
+second after the previous one ended. Messages are written in log-time order, so a viewer streaming the file
+never goes back in time.
 """
 from __future__ import annotations
 
@@ -30,6 +34,7 @@ from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
+import zstandard
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
@@ -48,6 +53,8 @@ from .mcap_scan import (EPISODE_ABORTED_META, EPISODE_BEGIN_META, EPISODE_META, 
                         chunk_bytes, iter_chunk_messages, message_at, parse_chunk)
 
 EPISODE_GAP_NS = 1_000_000_000
+RECORDS_ATTACHMENT = "drivekit.frames/"  # + episode id
+RECORDS_MEDIA_TYPE = "application/x-ndjson+zstd"
 DEFAULT_CHUNK_SIZE = 4 << 20
 IMAGE_CODECS = ("jpeg", "png")
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
@@ -118,8 +125,8 @@ class McapShardWriter:
         self._ep_rows = 0
         self._base = EPISODE_GAP_NS
         self._last_log_time = 0
-        self._pending_records: list[tuple[int, int, bytes]] = []
         self._aborted_any = False
+        self._pending_records: list[bytes] = []
         try:
             self._mcap = Writer(self._file, chunk_size=chunk_size, compression=COMPRESSIONS[compression],
                                 enable_crcs=True, enable_data_crcs=True)
@@ -180,6 +187,8 @@ class McapShardWriter:
         self._open = meta
         self._ep_rows = 0
         self._pending_records = []
+        if meta.start_unix_ns > 0:  # wall-clock time; never before what the shard already holds
+            self._base = max(int(meta.start_unix_ns), self._last_log_time + 1)
 
     @_disk_guard
     def write_frame(self, frame: dict) -> None:
@@ -212,20 +221,17 @@ class McapShardWriter:
 
     def _add(self, topic: str, log_time: int, row: int, payload: bytes) -> None:
         if topic == FRAME_TOPIC:
-            self._pending_records.append((log_time, row, payload))
-        else:
-            self._mcap.add_message(self._channel_ids[topic], log_time, payload, log_time, row)
+            self._pending_records.append(payload)
+        self._mcap.add_message(self._channel_ids[topic], log_time, payload, log_time, row)
 
     @_disk_guard
     def end_episode(self, outcome: EpisodeOutcome) -> EpisodeRecord:
         self._check_writable()
         if self._open is None:
             raise ShardStateError("end_episode without begin_episode")
-        self._mcap.flush()  # sensor chunks of this episode end here
-        frame_channel = self._channel_ids[FRAME_TOPIC]
-        for log_time, row, payload in self._pending_records:
-            self._mcap.add_message(frame_channel, log_time, payload, log_time, row)
-        self._mcap.flush()
+        self._mcap.flush()  # the chunks of this episode end here
+        self._mcap.add_attachment(self._last_log_time, self._last_log_time, RECORDS_ATTACHMENT + self._open.episode_id,
+                                  RECORDS_MEDIA_TYPE, zstandard.compress(b"\n".join(self._pending_records)))
         record = EpisodeRecord(self._open, outcome, self._rows, self._ep_rows)
         self._mcap.add_metadata(EPISODE_META, {"record": json.dumps(record.to_dict())})
         self._file.flush()  # a killed collector keeps this episode (salvage finds it)
@@ -398,11 +404,15 @@ class McapShardReader:
 
         self._topic_of_channel = {cid: ch.topic for cid, ch in summary.channels.items()}
         self._channel_of_topic = {t: cid for cid, t in self._topic_of_channel.items()}
+        # view-only channels carry no field: a shard written before one existed lacks it
+        self.plan.topics = [t for t in self.plan.topics if not (t.view_only and t.topic not in self._channel_of_topic)]
         for t in self.plan.topics:
             if t.topic not in self._channel_of_topic:
                 raise CorruptShardError(f"{self.name}: channel {t.topic} is missing")
         self._chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
         self._statistics = summary.statistics
+        self._record_attachments = {a.name[len(RECORDS_ATTACHMENT):]: a for a in summary.attachment_indexes
+                                    if a.name.startswith(RECORDS_ATTACHMENT)}
         self._index_messages()
 
     def _check_summary_crc(self) -> None:
@@ -508,12 +518,44 @@ class McapShardReader:
             out[t.topic][i] = decode(t, payload)
         return out
 
+    def _attached_records(self) -> list | None:
+        """The /frame records from the per-episode attachments (None: a shard written before they existed)."""
+        if not self.episodes or any(e.meta.episode_id not in self._record_attachments for e in self.episodes):
+            return None
+        fr = self.plan.frame_record
+        out = []
+        for e in self.episodes:
+            a = self._record_attachments[e.meta.episode_id]
+            self._file.seek(a.offset)
+            raw = self._file.read(a.length)
+            try:
+                # opcode, length, log_time, create_time, name, media type, data, crc
+                pos = 1 + 8 + 16
+                for _ in range(2):
+                    pos += 4 + struct.unpack_from("<I", raw, pos)[0]
+                size = struct.unpack_from("<Q", raw, pos)[0]
+                data = raw[pos + 8:pos + 8 + size]
+                crc = struct.unpack_from("<I", raw, pos + 8 + size)[0]
+                if len(data) != size or (crc and zlib.crc32(raw[9:pos + 8 + size]) != crc):
+                    raise CorruptShardError("CRC mismatch")
+                lines = zstandard.decompress(data).split(b"\n") if e.num_frames else []
+            except (struct.error, zstandard.ZstdError, CorruptShardError) as err:
+                raise CorruptShardError(f"{self.name}: frame records of episode {e.meta.episode_id} are garbled "
+                                        f"({err}); repair salvages its complete episodes") from None
+            if len(lines) != e.num_frames:
+                raise CorruptShardError(f"{self.name}: episode {e.meta.episode_id} attaches {len(lines)} frame "
+                                        f"records for {e.num_frames} frames")
+            out += [fr.decode(line) for line in lines]
+        return out
+
     def _records(self) -> list[dict]:
         """Every decoded /frame record, in row order (small: read once and kept)."""
         if self._records_cache is None:
             rows = np.arange(self._num_frames)
             fr = self.plan.frame_record
-            recs = self._collect([fr], rows, lambda t, p: t.decode(p))[fr.topic]
+            recs = self._attached_records()
+            if recs is None:
+                recs = self._collect([fr], rows, lambda t, p: t.decode(p))[fr.topic]
             for r, rec in zip(rows, recs):
                 if rec.get("row") != r:
                     raise CorruptShardError(f"{self.name}: frame record {r} says it is row {rec.get('row')}")
@@ -604,6 +646,7 @@ class McapShardReader:
         frame_cid = self._channel_of_topic[FRAME_TOPIC]
         ep_of_row = np.repeat(np.arange(len(self.episodes)), [e.num_frames for e in self.episodes])
         chunk_num = 0
+        self._verified_docs: dict[int, dict] = {}
         with open(self.path, "rb") as f:
             try:
                 for record in StreamReader(f, validate_crcs=True, emit_chunks=True).records:
@@ -632,6 +675,17 @@ class McapShardReader:
             if e.start_row != start:
                 p(f"episode {e.meta.episode_id} starts at row {e.start_row}, expected {start}")
             start = e.start_row + e.num_frames
+        try:
+            attached = self._attached_records()
+        except CorruptShardError as e:
+            attached = None
+            p(str(e).removeprefix(f"{self.name}: "))
+        if attached is not None:
+            fr = self.plan.frame_record
+            for row, doc in self._verified_docs.items():
+                if row < len(attached) and not _same_record(fr.decode(json.dumps(doc).encode()), attached[row]):
+                    p(f"row {row}: the attached frame record differs from the /frame message")
+                    break
         if self._episode_records != [e.to_dict() for e in self.episodes]:
             p("per-episode records differ from the final episode list")
         return problems
@@ -642,6 +696,7 @@ class McapShardReader:
         except ValueError:
             p(f"frame record {seq} is not JSON")
             return
+        self._verified_docs[seq] = doc
         if doc.get("row") != seq:
             p(f"frame record with sequence {seq} says row {doc.get('row')}")
         elif seq >= len(ep_of_row):
@@ -659,6 +714,12 @@ class McapShardReader:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _same_record(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(
+        (x == y) if isinstance(x, (str, int)) or x is None else np.array_equal(x, y) for x, y in
+        ((a[k], b[k]) for k in a))
 
 
 def open_mcap_shard(path, schema: FrameSchema | None = None) -> McapShardReader:
