@@ -31,6 +31,7 @@ from cli import dataset_cmds, sim_cmds, collect_cmds, teacher_cmds, distill_cmds
 
 for _mod in (dataset_cmds, sim_cmds, collect_cmds, teacher_cmds, distill_cmds, eval_cmds):
     _mod.register(app)
+from cli import export_cmds; export_cmds.register(app)  # noqa: E402,E702  (viewers and exports)
 
 
 if __name__ == "__main__":
