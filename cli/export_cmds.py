@@ -6,7 +6,7 @@ from typing import Optional
 
 import typer
 
-from cli.common import console, handle_errors
+from cli.common import console, fail, handle_errors
 
 
 def register(app: typer.Typer) -> None:
@@ -27,3 +27,31 @@ def register(app: typer.Typer) -> None:
         out.write_text(text)
         console.print(f"wrote {out}", highlight=False, soft_wrap=True)
 
+    @app.command()
+    @handle_errors
+    def export(root: str = typer.Argument(..., help="dataset root"),
+               to: str = typer.Option(..., "--to", help="rerun (a .rrd recording) or lerobot (a LeRobot v3 dataset)"),
+               out: Optional[Path] = typer.Option(None, "--out", "-o", help="the .rrd to write (--to rerun)"),
+               dst: Optional[Path] = typer.Argument(None, help="destination folder (--to lerobot)"),
+               episode: Optional[list[str]] = typer.Option(None, "--episode", "-e",
+                                                           help="only these episodes (repeatable)"),
+               repo_id: str = typer.Option("drivekit/export", "--repo-id", help="LeRobot repo id to record"),
+               overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing destination")) -> None:
+        """Export a dataset for Rerun (`--to rerun -o drive.rrd`, needs the rerun extra) or LeRobot
+        (`--to lerobot DST`)."""
+        if to == "rerun":
+            if out is None or dst is not None:
+                fail("--to rerun writes one file: give it with -o drive.rrd (and no DST)", 2)
+            from datatools.export.to_rerun import export_rerun
+            r = export_rerun(root, out, episodes=episode, overwrite=overwrite)
+            where = out
+        elif to == "lerobot":
+            if dst is None or out is not None:
+                fail("--to lerobot writes a folder: give it as DST (drivekit export ROOT --to lerobot DST)", 2)
+            from datatools.export.to_lerobot import export_lerobot
+            r = export_lerobot(root, dst, repo_id=repo_id, episodes=episode, overwrite=overwrite)
+            where = dst
+        else:
+            fail(f"unknown export target {to!r}; known: rerun, lerobot", 2)
+        console.print(f"wrote {where} ({r['episodes']} episodes, {r['frames']} frames)", highlight=False,
+                      soft_wrap=True)

@@ -5,6 +5,10 @@ loads it."""
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -18,6 +22,9 @@ from mcap_protobuf.decoder import DecoderFactory
 from datatools.inspect.render import bev_colour
 from datatools.store import open_dataset, validate_dataset
 from datatools.store.mcap_scan import chunk_bytes, iter_chunk_messages
+from typer.testing import CliRunner
+
+from cli.main import app
 from tests.view_helpers import collect_drive
 
 
@@ -141,4 +148,72 @@ def test_episodes_of_one_shard_follow_each_other_in_time_with_or_without_a_clock
         for name in ("speed", "action.final", "episode_id", "bev.masks"):
             for got, want in zip(r.read_field(name), frames):
                 assert_field_equal(schema[name], got, want[name])
+
+
+# ---------------------------------------------------------------------------------------------- Rerun
+def rerun_cli() -> str:
+    exe = Path(sys.executable).with_name("rerun")
+    return str(exe) if exe.exists() else (shutil.which("rerun") or pytest.skip("no rerun CLI"))
+
+
+def rrd_verify(path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([rerun_cli(), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=300)
+
+
+def test_rerun_export_verifies_and_holds_the_drive(drive, tmp_path):
+    pytest.importorskip("rerun")
+    from rerun.chunk import RrdReader
+
+    root, _, _, _ = drive
+    out = tmp_path / "drive.rrd"
+    r = CliRunner().invoke(app, ["export", str(root), "--to", "rerun", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    v = rrd_verify(out)
+    assert v.returncode == 0, v.stdout + v.stderr
+    ds = open_dataset(root)
+    speeds: dict[str, list[float]] = {}
+    entities = set()
+    lidar_rows = 0
+    for chunk in RrdReader(out).stream().to_chunks():
+        entities.add(chunk.entity_path)
+        batch = chunk.to_record_batch()
+        cols = {f.name: batch.column(i) for i, f in enumerate(batch.schema)}
+        if chunk.entity_path.endswith("/plots/speed"):
+            col = next(c for n, c in cols.items() if n.endswith("scalars"))
+            speeds.setdefault(chunk.entity_path.split("/")[1], []).extend(
+                x[0] for x in col.to_pylist() if x is not None)
+        if chunk.entity_path.endswith("/world/ego/lidar"):
+            col = next(c for n, c in cols.items() if n.endswith("positions"))
+            lidar_rows += sum(len(x) for x in col.to_pylist() if x is not None)
+    for e in ds.episodes["episode_id"].to_pylist():
+        rows = ds.episode_rows(e)
+        for sub in ("world/ego", "world/ego/lidar", "world/ego/route", "world/ego/camera/front/image",
+                    "world/ego/camera/back", "bev", "plots/speed", "plots/action/final/steer", "plots/rule_override"):
+            assert f"/{e}/{sub}" in entities, (e, sub)
+        assert np.allclose(speeds[e], ds.read_field("speed", rows), atol=1e-6)
+    assert lidar_rows == int(ds.read_field("lidar.num_points", np.arange(len(ds))).sum()) > 0
+    again = CliRunner().invoke(app, ["export", str(root), "--to", "rerun", "-o", str(out)])
+    assert again.exit_code != 0 and "already exists" in again.output and "Traceback" not in again.output
+
+
+def test_mcap_shard_converted_by_rerun_verifies(drive, tmp_path):
+    pytest.importorskip("rerun")
+    _, shards, _, _ = drive
+    for shard in shards:
+        rrd = tmp_path / (shard.stem + ".rrd")
+        c = subprocess.run([rerun_cli(), "mcap", "convert", str(shard), "-o", str(rrd)], capture_output=True,
+                           text=True, timeout=300)
+        assert c.returncode == 0, c.stderr
+        v = rrd_verify(rrd)
+        assert v.returncode == 0, v.stdout + v.stderr
+
+
+def test_export_refuses_bad_targets_with_one_line(drive, tmp_path):
+    root, _, _, _ = drive
+    for args in (["--to", "tensorflow", "-o", str(tmp_path / "x")], ["--to", "rerun"],
+                 ["--to", "lerobot", "-o", str(tmp_path / "y")]):
+        r = CliRunner().invoke(app, ["export", str(root), *args])
+        assert r.exit_code == 2 and "Traceback" not in r.output, args
+    r = CliRunner().invoke(app, ["export", str(tmp_path / "missing"), "--to", "lerobot", str(tmp_path / "z")])
+    assert r.exit_code != 0 and "Traceback" not in r.output
 
