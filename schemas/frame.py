@@ -29,6 +29,9 @@ CODECS = ("raw", "mask", "f16", "jpeg", "png")
 
 RULE_IDS = {0: "none", 1: "vehicle_ahead", 2: "pedestrian_ahead", 3: "collision_imminent"}
 COMMANDS = {0: "follow", 1: "left", 2: "right", 3: "straight", 4: "change_left", 5: "change_right"}
+# columns of the privileged `objects` field: one row per other road user, nearest first, ego frame
+OBJECT_COLUMNS = ("valid", "id", "kind", "x", "y", "z", "length", "width", "height", "heading", "vx", "vy")
+OBJECT_KINDS = {0: "vehicle", 1: "pedestrian", 2: "static obstacle"}
 
 
 @dataclass(frozen=True)
@@ -109,6 +112,7 @@ class FrameSchemaConfig:
     bev_layout: str = "roach15"
     taps: tuple[str, ...] = ALL_TAPS
     feature_codec: str = "f16"  # "f16" or "raw" (float32)
+    max_objects: int = 32  # rows of the privileged `objects` field (0: no such field)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -123,6 +127,7 @@ class FrameSchemaConfig:
         d = dict(d)
         d["cameras"] = tuple(CameraConfig(**{**c, "distortion": tuple(c["distortion"])}) for c in d["cameras"])
         d["taps"] = tuple(d["taps"])
+        d.setdefault("max_objects", 0)  # a schema stored before `objects` existed has none
         return FrameSchemaConfig(**d)
 
     def with_(self, **kw) -> "FrameSchemaConfig":
@@ -191,6 +196,11 @@ class FrameSchema:
               description="next route waypoints every 1.5 m (padded with the last); the BEV route channel is "
                           "drawn from exactly these (datatools.bev.draw_route_mask)"),
             F("route.completion", "float32", (), group="route", description="fraction of route length driven"),
+            *([F("objects", "float32", (cfg.max_objects, len(OBJECT_COLUMNS)), unit="m,m/s,rad", frame="ego",
+                 optional=True, privileged=True, group="objects",
+                 description="other road users, nearest first, columns " + ", ".join(OBJECT_COLUMNS) +
+                             " (box centre, size and heading in the ego frame; kind " + str(OBJECT_KINDS) +
+                             "); rows with valid 0 are padding")] if cfg.max_objects > 0 else []),
             F("bev.masks", "uint8", self.layout.shape, frame="ego", codec="mask", privileged=True, group="bev",
               description=f"privileged BEV raster, layout {self.layout.name}: " + ", ".join(self.layout.channel_names)),
         ]

@@ -217,3 +217,36 @@ def test_export_refuses_bad_targets_with_one_line(drive, tmp_path):
     r = CliRunner().invoke(app, ["export", str(tmp_path / "missing"), "--to", "lerobot", str(tmp_path / "z")])
     assert r.exit_code != 0 and "Traceback" not in r.output
 
+
+# ---------------------------------------------------------------------------------------------- objects
+def test_objects_field_matches_the_bev_and_shows_as_cubes(drive):
+    from datatools.bev.rasterize import ego_to_pixel
+    from schemas import OBJECT_COLUMNS
+
+    root, shards, _, _ = drive
+    ds = open_dataset(root)
+    lay = ds.schema.layout
+    assert ds.schema["objects"].privileged and ds.schema["objects"].frame == "ego"
+    rows = np.arange(len(ds))
+    objs = ds.read_field("objects", rows)
+    masks = ds.read_field("bev.masks", rows)
+    c = {n: i for i, n in enumerate(OBJECT_COLUMNS)}
+    ch = lay.channel_index("vehicle.t-1")  # the current frame's vehicle boxes
+    checked = hits = 0
+    for row in rows:
+        live = objs[row][objs[row][:, c["valid"]] > 0]
+        assert np.all(np.diff(np.hypot(live[:, c["x"]], live[:, c["y"]])) >= 0)  # nearest first
+        for o in live[live[:, c["kind"]] == 0]:
+            u, v = ego_to_pixel(np.array([o[c["x"]], o[c["y"]]]), lay)
+            if 2 <= u < lay.size_px - 2 and 2 <= v < lay.size_px - 2:
+                checked += 1
+                hits += masks[row, ch, int(v), int(u)] > 0
+    assert checked > 0 and hits == checked  # every box centre lies on a vehicle of the BEV raster
+    ids = [set(objs[r][objs[r][:, c["valid"]] > 0, c["id"]].astype(int)) for r in rows]
+    assert any(a & b for a, b in zip(ids, ids[1:]))  # ids are stable from frame to frame
+    got = sorted((round(cube.pose.position.x, 3), round(cube.pose.position.y, 3), round(cube.size.x, 3))
+                 for _, _, m in decoded(shards, ["/objects/boxes"]) for e in m.entities for cube in e.cubes)
+    want = sorted((round(float(o[c["x"]]), 3), round(float(o[c["y"]]), 3), round(float(o[c["length"]]), 3))
+                  for r in rows for o in objs[r][objs[r][:, c["valid"]] > 0])
+    assert got == want and len(got) > 0
+

@@ -55,6 +55,21 @@ class NullSink(FrameSink):
         self.frames += 1
 
 
+def objects_table(actors, rows: int) -> np.ndarray:
+    """The privileged `objects` field: other road users (ego frame), nearest first, padded with zero rows."""
+    from schemas.frame import OBJECT_COLUMNS
+
+    out = np.zeros((rows, len(OBJECT_COLUMNS)), np.float32)
+    n = len(actors)
+    if n == 0 or rows == 0:
+        return out
+    keep = np.argsort(np.hypot(actors.x, actors.y), kind="stable")[:rows]
+    cols = [np.ones(n), actors.ids, actors.kind, actors.x, actors.y, actors.height / 2, actors.length, actors.width,
+            actors.height, actors.yaw, actors.vx, actors.vy]
+    out[:len(keep)] = np.stack([np.asarray(c, np.float64)[keep] for c in cols], axis=1)
+    return out
+
+
 def rule_changed_action(policy_native: np.ndarray, final_native: np.ndarray) -> bool:
     return not np.allclose(np.asarray(policy_native, np.float32), np.asarray(final_native, np.float32), atol=1e-6)
 
@@ -205,6 +220,8 @@ class EpisodeRunner:
             "only_ap_brake": np.bool_(fired and teacher_triple[2] <= 0),
             "event.collision": np.bool_(scene.collision), "event.off_road": np.bool_(scene.off_road),
         }
+        if "objects" in self.schema:
+            frame["objects"] = objects_table(scene.actors, self.schema["objects"].shape[0])
         for name in self.tap_fields:
             tap = name.split(".", 1)[1]
             if tap not in out.taps:

@@ -13,6 +13,7 @@ the exact values of those poses travel in the ``/frame`` JSON record.
     /tf/ego, /tf/camera/<name>  protobuf foxglove.FrameTransform (view only)
     /bev/colour                 protobuf foxglove.CompressedImage PNG (view only: `drivekit show`'s palette)
     /route                      protobuf foxglove.SceneUpdate line strip of route.waypoints (view only)
+    /objects/boxes              protobuf foxglove.SceneUpdate cubes of the `objects` rows (view only)
 
 Coordinate frames are scoped by episode: ``<episode_id>/world`` -> ``<episode_id>/ego`` ->
 ``<episode_id>/camera_<name>``. Episodes are independent worlds, so one episode's ego never jumps to the next.
@@ -27,6 +28,7 @@ import cv2
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.Grid_pb2 import Grid
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
@@ -378,6 +380,46 @@ class RouteTopic(TopicCodec):
         return {}
 
 
+OBJECT_RGBA = {0: {"r": 0.16, "g": 0.71, "b": 0.16, "a": 0.8},   # vehicle: the colour BEV's vehicle green
+               1: {"r": 0.86, "g": 0.78, "b": 0.16, "a": 0.8},   # pedestrian
+               2: {"r": 0.6, "g": 0.6, "b": 0.6, "a": 0.8}}      # static obstacle
+
+
+class ObjectBoxesTopic(TopicCodec):
+    """The `objects` rows as foxglove.SceneUpdate cubes in the ego frame (exact values: the /objects tensor);
+    view only, on the rows whose frame holds the field."""
+
+    message_class = SceneUpdate
+    topic = "/objects/boxes"
+    view_only = True
+    required = False
+
+    def __init__(self, columns: tuple[str, ...]):
+        self.col = {n: i for i, n in enumerate(columns)}
+
+    def present(self, frame):
+        return frame.get("objects") is not None
+
+    def encode(self, frame, row, log_time):
+        c = self.col
+        objs = np.asarray(frame["objects"], np.float64)
+        cubes = []
+        for o in objs[objs[:, c["valid"]] > 0]:
+            cubes.append(CubePrimitive(
+                pose={"position": {"x": o[c["x"]], "y": o[c["y"]], "z": o[c["z"]]},
+                      "orientation": yaw_quaternion(float(o[c["heading"]]))},
+                size={"x": o[c["length"]], "y": o[c["width"]], "z": o[c["height"]]},
+                color=OBJECT_RGBA.get(int(o[c["kind"]]), OBJECT_RGBA[0])))
+        entity = SceneEntity(timestamp=stamp(log_time), frame_id=episode_frame_id(frame, EGO_FRAME), id="objects",
+                             frame_locked=True, cubes=cubes,
+                             metadata=[{"key": "ids", "value": ",".join(str(int(i)) for i in
+                                                                          objs[objs[:, c["valid"]] > 0, c["id"]])}])
+        return SceneUpdate(entities=[entity]).SerializeToString()
+
+    def decode(self, payload):
+        return {}
+
+
 class FrameRecordTopic(TopicCodec):
     """Small per-frame values as one JSON object; field names nest on their dots ("action.final" ->
     {"action": {"final": [...]}}) so Foxglove plots them as /frame.action.final[0]."""
@@ -480,6 +522,9 @@ class ChannelPlan:
             add(BevColourTopic(schema, schema["bev.masks"]))
         if "route.waypoints" in schema:
             add(RouteTopic())
+        if "objects" in schema:
+            from schemas.frame import OBJECT_COLUMNS
+            add(ObjectBoxesTopic(OBJECT_COLUMNS))
         if "ego.pose" in schema:
             add(EgoTransformTopic())
         small = []

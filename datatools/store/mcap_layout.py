@@ -26,7 +26,7 @@ PLOTS = (
       ("action.teacher[2]", "teacher brake")]),
     ("Plot!rule", "rule_override", [("rule_override", "rule_override"), ("rule_id", "rule_id")]),
 )
-SCENE_TOPICS = ("/lidar/points", "/route", "/objects", "/bev")
+SCENE_TOPICS = ("/lidar/points", "/route", "/objects/boxes", "/bev")
 
 
 def _split(first, second, direction: str, pct: float = 50.0):
