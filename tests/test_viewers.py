@@ -250,3 +250,54 @@ def test_objects_field_matches_the_bev_and_shows_as_cubes(drive):
                   for r in rows for o in objs[r][objs[r][:, c["valid"]] > 0])
     assert got == want and len(got) > 0
 
+
+# ---------------------------------------------------------------------------------------------- LeRobot
+def lerobot_python() -> str | None:
+    """LeRobot lives in its own environment (it pins an older torch): DRIVEKIT_LEROBOT_PYTHON, or the
+    .venv-lerobot that scripts/setup_lerobot.sh makes."""
+    py = os.environ.get("DRIVEKIT_LEROBOT_PYTHON") or str(Path(__file__).resolve().parents[1] / ".venv-lerobot/bin/python")
+    return py if Path(py).exists() else None
+
+
+def test_lerobot_export_loads_with_lerobots_own_dataset_class(drive, tmp_path):
+    from schemas import OBJECT_COLUMNS  # noqa: F401  (the objects field travels too)
+
+    py = lerobot_python()
+    if py is None:
+        pytest.skip("no LeRobot environment (scripts/setup_lerobot.sh)")
+    root, _, _, _ = drive
+    dst = tmp_path / "lerobot"
+    r = CliRunner().invoke(app, ["export", str(root), "--to", "lerobot", str(dst), "--repo-id", "drivekit/test"])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "items.npz"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf"),
+           "PYTHONPATH": ""}
+    p = subprocess.run([py, str(Path(__file__).with_name("lerobot_load.py")), str(dst), "drivekit/test", str(out)],
+                       capture_output=True, text=True, timeout=900, env=env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    got = np.load(out)
+    meta = json.loads(str(got["__meta__"]))
+    ds = open_dataset(root)
+    ep_ids = ds.episodes["episode_id"].to_pylist()
+    rows = np.concatenate([ds.episode_rows(e) for e in ep_ids])
+    want = ds.read_fields(ds.schema.names, rows)
+    assert meta["num_frames"] == len(ds) and meta["num_episodes"] == len(ep_ids) and meta["fps"] == 2
+    assert meta["episode_lengths"] == [len(ds.episode_rows(e)) for e in ep_ids]
+    assert sorted(meta["video_keys"]) == ["observation.images.back", "observation.images.front"]
+    assert np.array_equal(got["index"], np.arange(len(ds))) and got["index"].dtype == np.int64
+    starts = np.cumsum([0] + meta["episode_lengths"][:-1])
+    assert np.array_equal(got["frame_index"], np.arange(len(ds)) - np.repeat(starts, meta["episode_lengths"]))
+    assert np.allclose(got["timestamp"], want["t_ns"] / 1e9, atol=1e-6)
+    assert np.array_equal(got["action"], want["action.final"])
+    assert np.array_equal(got["observation.state"], want["measurements"])
+    exact = [n for n in ds.schema.names if not n.startswith("camera.") or not n.endswith(".image")]
+    for name in exact:  # every other field, bit-exact (float16 widened to float32), strings as strings
+        g, w = got[name], want[name]
+        if ds.schema[name].dtype == "str":
+            assert list(g) == list(w), name
+        else:
+            assert np.array_equal(g.reshape(np.shape(w)), np.asarray(w, g.dtype)), name
+    for cam in ("front", "back"):  # H.264 video: close, not exact
+        g, w = got[f"observation.images.{cam}"].astype(int), want[f"camera.{cam}.image"].astype(int)
+        assert g.shape == w.shape and np.abs(g - w).mean() < 4.0, np.abs(g - w).mean()
+    assert {"action", "observation.state", "observation.images.front", "speed", "objects"} <= set(meta["stats_keys"])
