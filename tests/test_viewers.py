@@ -86,7 +86,7 @@ def test_frames_are_scoped_by_episode(drive):
         if topic.startswith("/tf/"):
             assert m.parent_frame_id.split("/")[0] == m.child_frame_id.split("/")[0]
             ids.add((m.child_frame_id.split("/")[0], m.timestamp.ToNanoseconds()))
-        elif topic in ("/route",):
+        elif m.DESCRIPTOR.full_name == "foxglove.SceneUpdate":
             ids.update((e.frame_id.split("/")[0], e.timestamp.ToNanoseconds()) for e in m.entities)
         else:
             ids.add((m.frame_id.split("/")[0], m.timestamp.ToNanoseconds()))
