@@ -86,6 +86,39 @@ def test_yaml_builds_a_model_that_trains_one_step(path: Path, schema, batch):
         # the student alone learns: from the segmentation loss
         assert all(any(p is q for q in model.student.parameters()) for p in trained)
 
+    # the adapter switches build what they name
+    conv = set(ALL_TAPS[:6])
+    adapted = set(model.drive.adapted)
+    if cfg.adapters == "none":
+        assert not adapted
+    elif cfg.adapters == "early":
+        assert adapted <= conv
+    elif cfg.adapters == "late":
+        assert not adapted & conv
+    assert model.drive.use_raw_in_adapters == (cfg.raw_bev_feature and bool(adapted))
+    if cfg.target == "bev":  # the teacher runs whole: every tap the switch names gets an adapter
+        from distill.adapter.model import ADAPTED_TAPS
+
+        assert adapted == set(ADAPTED_TAPS[cfg.adapters])
+        assert (model.drive.raw_pyramid is not None) == model.drive.use_raw_in_adapters
+    # the mask switch: on an all-override batch the alignment vanishes exactly when the recipe masks
+    if "align" in terms:
+        all_override = dict(current, rule_override=torch.ones(2, dtype=torch.bool))
+        align = distill_loss(out, all_override, cfg)["align"].item()
+        assert (align == 0.0) == cfg.mask, align
+
+    # one optimizer step: the loss on the batch goes down, the teacher moves exactly when it is not frozen
+    names = {id(p): n for n, p in model.named_parameters()}
+    teacher_ids = {id(p) for p in teacher.parameters()}
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
+    optimizer.step()
+    moved = {id(p) for n, p in model.named_parameters() if not torch.equal(p.detach(), before[n])}
+    assert bool(moved & teacher_ids) == (not cfg.freeze_teacher)
+    assert {id(p) for p in trained} <= moved, sorted(names[i] for i in {id(p) for p in trained} - moved)
+    after = distill_loss(model(inputs), current, cfg)["total"].item()
+    assert after < terms["total"].item(), (after, terms["total"].item())
+
 
 def test_table_switches_are_what_the_paper_ablates():
     load = lambda name: DistillConfig.from_yaml(configs_dir() / "distill" / f"{name}.yaml")

@@ -1,8 +1,11 @@
-"""`torchrun --nproc-per-node 2` DDP training on CPU (gloo): both ranks end with the same weights."""
+"""`torchrun --nproc-per-node 2` DDP training on CPU (gloo): both ranks end with the same weights, each trained on
+its own share of the epoch."""
 import json
 import os
 import subprocess
 import sys
+
+from pathlib import Path
 
 import torch
 
@@ -19,11 +22,16 @@ def test_two_process_ddp_ends_with_identical_weights_on_both_ranks(tmp_path_fact
     c = shared_collection(tmp_path_factory)
     cfg = write_tiny_yaml(tmp_path / "tiny.yaml", epochs=2)
     out = tmp_path / "run"
+    record = tmp_path / "record"
+    record.mkdir()
+    # the real CLI, with each rank's loaders recording the rows they read (tests/ddp_recording_cli.py)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-           "-m", "cli.main", "distill", "train", str(cfg), "--data", str(c.root), "--teacher", str(c.teacher),
+           str(Path(__file__).with_name("ddp_recording_cli.py")), "distill", "train", str(cfg), "--data", str(c.root),
+           "--teacher", str(c.teacher),
            "--out", str(out), "--max-steps", "3", "--workers", "0", "--threads", "1", "--quiet",
            "--val-fraction", "0.4"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env={**os.environ, "OMP_NUM_THREADS": "1",
+                                                                               "DDP_RECORD_DIR": str(record)})
     assert r.returncode == 0, r.stderr[-3000:]
     assert "trained 3 steps" in r.stdout and r.stdout.count("trained") == 1  # rank 0 alone reports
 
@@ -41,3 +49,18 @@ def test_two_process_ddp_ends_with_identical_weights_on_both_ranks(tmp_path_fact
     recs = [x for x in read_metrics(out / "metrics.jsonl") if x["split"] == "train"]
     assert [x["batch"] for x in recs] == [4, 4, 4]  # the global batch: 2 samples on each rank
     assert summary["steps_per_epoch"] == summary["train_samples"] // 4
+
+    # the ranks' batches inside train(): 2 samples a step on each rank, disjoint, together the whole epoch
+    ranks = [json.loads((record / f"rank{r}.json").read_text()) for r in range(2)]
+    steps = summary["step"]
+    assert summary["steps_per_epoch"] == steps and summary["train_samples"] == 4 * steps  # one epoch, no remainder
+    for rec in ranks:
+        assert [len(b) for b in rec["train"]] == [2] * steps
+    rows = [{r for b in rec["train"] for _, r in b} for rec in ranks]
+    assert len(rows[0]) == len(rows[1]) == 2 * steps and not rows[0] & rows[1]
+    assert {e for rec in ranks for b in rec["train"] for e, _ in b} == set(summary["train_episodes"])
+    assert len(rows[0] | rows[1]) == summary["train_samples"]  # every training frame, once
+    # validation: each rank its own share, none of training's frames, together every validation frame
+    val = [{r for b in rec["val"] for _, r in b} for rec in ranks]
+    assert val[0] and val[1] and not val[0] & val[1] and not (val[0] | val[1]) & (rows[0] | rows[1])
+    assert {e for rec in ranks for b in rec["val"] for e, _ in b} == set(summary["val_episodes"])

@@ -20,14 +20,33 @@ def test_tiny_study_end_to_end(tmp_path):
     z, m = open_dataset(zarr_root), open_dataset(mcap_root)
     assert z.manifest.teacher_sha256 and z.manifest.teacher_sha256 == m.manifest.teacher_sha256
     assert len(z) == len(m) > 0 and "teacher.cnn5" in z.schema
-    assert (out / "runs" / "driveadapter" / "last.pt").exists()
-    assert (out / "preview.mp4").stat().st_size > 0 and (out / "frame.png").stat().st_size > 0
+    # the run's checkpoint: a loadable model, trained on this teacher's features, its steps all logged
+    from distill.checkpoint import load_checkpoint, model_from_checkpoint
+    from distill.curves import read_metrics
+    from distill.teacher import checkpoint_sha256
+
+    run = out / "runs" / "driveadapter"
+    ckpt = load_checkpoint(run / "last.pt")
+    assert ckpt["step"] > 0 and ckpt["teacher_sha256"] == z.manifest.teacher_sha256
+    assert ckpt["teacher_sha256"] == checkpoint_sha256(out / "teacher" / "teacher.pt")
+    assert model_from_checkpoint(ckpt).student is not None
+    steps = [rec["step"] for rec in read_metrics(run / "metrics.jsonl") if rec["split"] == "train"]
+    assert steps == list(range(1, ckpt["step"] + 1))
+    # the pictures are pictures: a video of several distinct frames, a frame grid that is not blank
+    import imageio.v2 as imageio
+    import numpy as np
+
+    preview = imageio.get_reader(str(out / "preview.mp4"))
+    first, last = preview.get_data(0), preview.get_data(preview.count_frames() - 1)
+    assert preview.count_frames() > 1 and first.ndim == 3 and first.shape[2] == 3 and first.std() > 0
+    assert not np.array_equal(first, last)  # the episode moves
+    grid = imageio.imread(out / "frame.png")
+    assert grid.ndim == 3 and grid.shape[0] > 50 and grid.shape[1] > 50 and grid.std() > 0
     rows = json.loads((out / "results.json").read_text())
     assert [row["agent"] for row in rows] == ["Teacher + Rule", "DriveAdapter"]
     assert all(row["summary"]["episodes"] == 2 for row in rows)
     # the trained agent's first eval episode as a video, driven again the same way as in the evaluation
     assert rows[0]["videos"] == [] and len(rows[1]["videos"]) == 1
-    import imageio.v2 as imageio
     video = Path(rows[1]["videos"][0])
     assert video.parent == out / "eval" / "driveadapter" / "videos" and str(video) in r.stdout
     meta = json.loads((video.parent / "videos.json").read_text())[0]

@@ -66,4 +66,14 @@ def test_cli_eval_writes_videos_and_a_table(tmp_path):
     assert len(vids) == 1 and vids[0]["same_as_eval"] and vids[0]["frames"] > 1
     assert "video " in r.output and (tmp_path / "results.md").exists()
     bad = CliRunner().invoke(app, ["eval", "--agent", "expert", "--videos", "-1", "--out", str(tmp_path)])
-    assert bad.exit_code != 0
+    assert bad.exit_code == 2 and "--videos" in bad.output and "Traceback" not in bad.output  # click's usage error
+    assert bad.exception is None or isinstance(bad.exception, SystemExit)
+    # a known failure: one line naming what is wrong, the error's documented exit code, nothing written
+    from datatools.sim.benchmarks import BenchmarkError
+
+    unknown = CliRunner().invoke(app, ["eval", "--agent", "expert", "--benchmark", "no-such-bench", "--episodes", "1",
+                                       "--out", str(tmp_path / "never"), "--quiet"])
+    assert unknown.exit_code == BenchmarkError.exit_code != 0, unknown.output
+    assert "Traceback" not in unknown.output and len(unknown.output.strip().splitlines()) == 1
+    assert "unknown benchmark 'no-such-bench'" in unknown.output and "smoke" in unknown.output
+    assert not (tmp_path / "never" / "results.md").exists()

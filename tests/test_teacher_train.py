@@ -138,5 +138,8 @@ def test_cli_train_and_its_one_line_errors(tmp_path, expert_root):
     assert "c.pt" in r.output and (tmp_path / "c.pt.curves.png").exists()
     bad = CliRunner().invoke(app, ["teacher", "train", "--data", str(tmp_path / "nothing"), "--out",
                                    str(tmp_path / "d.pt"), "--quiet"])
-    assert bad.exit_code != 0 and "Traceback" not in bad.output
-    assert len(bad.output.strip().splitlines()) == 1 and "no dataset" in bad.output
+    from schemas.errors import DatasetNotFoundError
+
+    assert bad.exit_code == DatasetNotFoundError.exit_code == 2 and "Traceback" not in bad.output
+    assert len(bad.output.strip().splitlines()) == 1 and f"no dataset at {tmp_path / 'nothing'}" in bad.output
+    assert not (tmp_path / "d.pt").exists()
