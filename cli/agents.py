@@ -4,7 +4,7 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
-from schemas.errors import DrivekitError
+from schemas.errors import DrivekitError, NotFoundError
 
 AGENT_HELP = ("expert | constant | teacher:PATH.pt | distill:RUN_DIR_OR_CKPT "
               "(a bare .pt path means teacher:PATH)")
@@ -23,12 +23,12 @@ def agent_factory(spec: str):
         kind, arg = "teacher", spec
     if kind == "teacher":
         if not Path(arg).is_file():
-            raise DrivekitError(f"teacher checkpoint {arg} not found")
+            raise NotFoundError(f"teacher checkpoint {arg} not found")
         from distill.teacher.policy import TeacherPolicy
         return functools.partial(TeacherPolicy, arg), "teacher"
     if kind == "distill":
         if not Path(arg).exists():
-            raise DrivekitError(f"distill checkpoint {arg} not found")
+            raise NotFoundError(f"distill checkpoint {arg} not found")
         from distill.agent import DistillAgent
         return functools.partial(DistillAgent, arg), f"distill:{Path(arg).name}"
     raise DrivekitError(f"unknown agent {spec!r}; use {AGENT_HELP}")

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from cli.common import console, handle_errors, fail
+from cli.common import console, echo_json, handle_errors, fail, show_progress
 
 
 def policy_factory(spec: str):
@@ -20,7 +20,9 @@ def policy_factory(spec: str):
         return functools.partial(RuleBasedExpert), None, {}
     path = Path(spec)
     if not path.is_file():
-        fail(f"--policy: {spec} is neither 'expert' nor a teacher checkpoint file", 2)
+        from schemas.errors import NotFoundError
+
+        fail(f"--policy: {spec} is neither 'expert' nor a teacher checkpoint file", NotFoundError.exit_code)
     from distill.teacher.checkpoint import load_teacher
     from distill.teacher.policy import TeacherPolicy
     from schemas import FrameSchemaConfig, get_layout
@@ -58,6 +60,7 @@ def register(app: typer.Typer) -> None:
         shard_frames: int = typer.Option(256, help="frames per shard (whole episodes only)"),
         quiet: bool = typer.Option(False, help="no progress bar"),
         backend: str = typer.Option("local", help="local (process pool) or ray (Ray tasks; RAY_ADDRESS picks the cluster)"),
+        json_out: bool = typer.Option(False, "--json", help="print the summary as one JSON document (docs/cli.md)"),
     ) -> None:
         """Drive a benchmark split with a policy + the safety rule and write Zarr or MCAP shards."""
         from rich.table import Table
@@ -87,11 +90,18 @@ def register(app: typer.Typer) -> None:
             expert_factory = functools.partial(RuleBasedExpert)
         plans = plan_episodes(pairs, episodes, prefix=f"{benchmark}-{split}-")
         summary = run_collect(out, plans, cfg, factory, fmt=fmt, workers=workers, resume=resume,
-                              expert_factory=expert_factory, max_shard_frames=shard_frames, progress=not quiet,
+                              expert_factory=expert_factory, max_shard_frames=shard_frames, progress=show_progress(quiet),
                               backend=backend,
                               manifest_extra={"teacher_sha256": sha, "teacher": teacher_info,
                                               "sim": {"benchmark": benchmark, "split": split},
                                               "collector": {"policy": policy if sha is None else "teacher"}})
+        if json_out:
+            from dataclasses import asdict
+
+            echo_json({**asdict(summary), "frames_per_s": summary.frames_per_s})
+            if summary.failed:
+                raise typer.Exit(1)
+            return
         t = Table(title=f"collected into {out}")
         for c in ("planned", "skipped (resume)", "done", "failed", "frames", "frames/s", "seconds"):
             t.add_column(c, justify="right")

@@ -6,7 +6,10 @@ from typing import Optional
 
 import typer
 
-from cli.common import console, err_console, fail, handle_errors
+from cli.common import (ShardProgress, console, echo_csv, echo_json, err_console, fail, handle_errors,
+                        show_progress)
+
+JSON_HELP = "print one JSON document instead of tables (schema: docs/cli.md)"
 
 
 def register(app: typer.Typer) -> None:
@@ -16,12 +19,11 @@ def register(app: typer.Typer) -> None:
              json_out: bool = typer.Option(False, "--json", help="print the summary as JSON")) -> None:
         """Counts, fields (dtype, shape, codec, bytes per frame) and episode outcomes."""
         from dataclasses import asdict
-        import json
 
         from datatools.inspect import dataset_info
         d = dataset_info(root)
         if json_out:
-            typer.echo(json.dumps(asdict(d), indent=2))
+            echo_json(asdict(d))
             return
         for t in d.tables():
             console.print(t)
@@ -31,16 +33,27 @@ def register(app: typer.Typer) -> None:
     def episodes(root: str = typer.Argument(..., help="dataset root"),
                  where: Optional[str] = typer.Option(None, "--where", help="filter, e.g. \"outcome == 'collision' "
                                                                            "and route_completion > 0.5\""),
-                 limit: int = typer.Option(50, help="rows to print (0: all)")) -> None:
+                 limit: int = typer.Option(50, help="rows of the table to print (0: all; --json and csv print all)"),
+                 json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
+                 fmt: str = typer.Option("table", "--format", help="table, csv or json")) -> None:
         """List episodes (episodes.parquet), optionally filtered."""
         from rich.table import Table
 
         from datatools.store import filter_table, open_dataset
+        if fmt not in ("table", "csv", "json"):
+            raise typer.BadParameter(f"{fmt!r} is not one of table, csv, json", param_hint="--format")
         t = filter_table(open_dataset(root).episodes, where)
+        if json_out or fmt == "json":
+            echo_json({"count": t.num_rows, "episodes": t.to_pylist()})
+            return
+        if fmt == "csv":
+            echo_csv(t.column_names, t.to_pylist())
+            return
         table = Table(title=f"{t.num_rows} episode(s)")
         cols = ["episode_id", "scenario", "seed", "outcome", "route_completion", "num_frames", "shard"]
         for c in cols:
-            table.add_column(c, justify="right" if c in ("seed", "route_completion", "num_frames") else "left")
+            table.add_column(c, justify="right" if c in ("seed", "route_completion", "num_frames") else "left",
+                             overflow="fold")
         rows = t.select(cols).to_pylist()
         for r in rows[:limit or None]:
             table.add_row(*(f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in cols))
@@ -52,10 +65,18 @@ def register(app: typer.Typer) -> None:
     @handle_errors
     def validate(root: str = typer.Argument(..., help="dataset root"),
                  values: bool = typer.Option(True, "--values/--no-values",
-                                             help="scan float fields for NaN/inf")) -> None:
+                                             help="scan float fields for NaN/inf"),
+                 json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
+                 quiet: bool = typer.Option(False, "--quiet", help="no progress bar")) -> None:
         """Check schema, versions, every chunk's checksum, counts and the index; exit 1 listing each problem."""
         from datatools.store import validate_dataset
-        rep = validate_dataset(root, check_values=values)
+        with ShardProgress(show_progress(quiet)) as bar:
+            rep = validate_dataset(root, check_values=values, on_shard=bar)
+        if json_out:
+            echo_json(rep.to_json())
+            if not rep.ok:
+                raise typer.Exit(1)
+            return
         for w in rep.warnings:
             err_console.print(f"[yellow]warning:[/] {w}", highlight=False, soft_wrap=True)
         for p in rep.problems:
@@ -66,10 +87,18 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     @handle_errors
-    def repair(root: str = typer.Argument(..., help="local dataset root")) -> None:
+    def repair(root: str = typer.Argument(..., help="local dataset root"),
+               json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
+               quiet: bool = typer.Option(False, "--quiet", help="no progress bar")) -> None:
         """Salvage complete episodes from interrupted and damaged shards, quarantine the rest, rebuild the index."""
+        from dataclasses import asdict
+
         from datatools.store import repair_dataset
-        rep = repair_dataset(root)
+        with ShardProgress(show_progress(quiet)) as bar:
+            rep = repair_dataset(root, on_shard=bar)
+        if json_out:
+            echo_json(asdict(rep))
+            return
         for a in rep.actions:
             console.print(f"- {a}", highlight=False, soft_wrap=True)
         console.print(rep.summary(), highlight=False, soft_wrap=True)
@@ -79,32 +108,52 @@ def register(app: typer.Typer) -> None:
     def convert(src: str = typer.Argument(..., help="source dataset root"),
                 dst: str = typer.Argument(..., help="new dataset root"),
                 to: str = typer.Option(..., "--to", help="zarr or mcap"),
-                check: bool = typer.Option(False, "--check", help="compare every frame after converting")) -> None:
+                check: bool = typer.Option(False, "--check", help="compare every frame after converting"),
+                json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
+                quiet: bool = typer.Option(False, "--quiet", help="no progress bar")) -> None:
         """Convert a dataset between Zarr and MCAP shard by shard, without loss."""
+        from dataclasses import asdict
+
         from datatools.store import convert_dataset
-        console.print(convert_dataset(src, dst, to, check=check).summary(), highlight=False, soft_wrap=True)
+        with ShardProgress(show_progress(quiet)) as bar:
+            rep = convert_dataset(src, dst, to, check=check, on_shard=bar)
+        if json_out:
+            echo_json(asdict(rep))
+            return
+        console.print(rep.summary(), highlight=False, soft_wrap=True)
 
     @app.command()
     @handle_errors
     def index(root: str = typer.Argument(..., help="dataset root"),
               rebuild: bool = typer.Option(False, "--rebuild",
-                                           help="rebuild index.parquet and episodes.parquet")) -> None:
+                                           help="rebuild index.parquet and episodes.parquet"),
+              json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
+              quiet: bool = typer.Option(False, "--quiet", help="no progress bar")) -> None:
         """Show, or rebuild from the shards, the episode and frame tables."""
         from datatools.store import finalize_dataset, open_dataset
         if rebuild:
-            m = finalize_dataset(root)
+            with ShardProgress(show_progress(quiet)) as bar:
+                m = finalize_dataset(root, on_shard=bar)
             c = m.counts
+            if json_out:
+                echo_json({"root": root, "rebuilt": True, **c})
+                return
             console.print(f"rebuilt {root}: {c['episodes']} episodes, {c['frames']} frames, {c['shards']} shards",
                           highlight=False, soft_wrap=True)
             return
         ds = open_dataset(root)
+        if json_out:
+            echo_json({"root": root, "rebuilt": False, "episodes": ds.episodes.num_rows, "frames": len(ds),
+                       "shards": len(ds.shard_names), "trimmed_frames": len(ds.trimmed_rows())})
+            return
         console.print(f"{root}: {ds.episodes.num_rows} episodes, {len(ds)} frames, {len(ds.shard_names)} shards "
                       f"(trimmed: {len(ds.trimmed_rows())} frames)", highlight=False, soft_wrap=True)
 
     @app.command()
     @handle_errors
     def show(root: str = typer.Argument(..., help="dataset root"),
-             frame: int = typer.Option(0, "--frame", "-f", help="global frame row"),
+             frame: int = typer.Option(0, "--frame", "-f", help="global frame row (negative counts from the end: "
+                                                                "-1 is the last frame)"),
              out: Path = typer.Option(Path("frame.png"), "--out", "-o", help="PNG to write")) -> None:
         """Render one frame (cameras, every BEV channel, teacher maps) to a PNG."""
         from datatools.inspect import render_frame_grid, save_png
@@ -120,10 +169,12 @@ def register(app: typer.Typer) -> None:
     def video(root: str = typer.Argument(..., help="dataset root"),
               episode: str = typer.Option(..., "--episode", "-e", help="episode id"),
               out: Path = typer.Option(Path("episode.mp4"), "--out", "-o", help="mp4 to write"),
-              fps: Optional[float] = typer.Option(None, help="frames per second (default: the dataset's)")) -> None:
+              fps: Optional[float] = typer.Option(None, help="frames per second (default: the dataset's)"),
+              quiet: bool = typer.Option(False, "--quiet", help="no progress bar")) -> None:
         """Export one episode as an mp4 of frame grids."""
         from datatools.inspect import export_episode_video
-        n = export_episode_video(root, episode, out, fps=fps)
+        with ShardProgress(show_progress(quiet), unit="frames") as bar:
+            n = export_episode_video(root, episode, out, fps=fps, on_frame=lambda d, t: bar("video", d, t))
         console.print(f"wrote {out} ({n} frames)", highlight=False, soft_wrap=True)
 
     @app.command()

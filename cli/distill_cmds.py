@@ -5,7 +5,7 @@ from typing import Optional
 
 import typer
 
-from cli.common import console, handle_errors
+from cli.common import console, handle_errors, show_progress
 
 
 def register(app: typer.Typer) -> None:
@@ -43,7 +43,7 @@ def register(app: typer.Typer) -> None:
         s = train(DistillConfig.from_yaml(config), data, teacher, out, epochs=epochs, max_steps=max_steps,
                   resume=resume, workers=workers, batch_size=batch_size, val_fraction=val_fraction,
                   eval_every=eval_every, trimmed=trim, device=device, threads=threads,
-                  progress=not quiet)
+                  progress=show_progress(quiet))
         import os
 
         if os.environ.get("RANK", "0") != "0":
@@ -76,7 +76,7 @@ def register(app: typer.Typer) -> None:
 
             episodes = open_dataset(data).episodes["episode_id"].to_pylist()
         res = evaluate_open_loop(run, data, episodes=episodes, batch_size=batch_size, workers=workers,
-                                 device=device, progress=not quiet, trimmed=trim, out=out)
+                                 device=device, progress=show_progress(quiet), trimmed=trim, out=out)
         console.print(rich_table(res))
         if res.bev_note:
             console.print(f"BEV mIoU: none ({res.bev_note})", highlight=False)

@@ -5,7 +5,9 @@ from typing import List, Optional
 
 import typer
 
-from cli.common import console, handle_errors
+from cli.common import console, echo_json, err_console, handle_errors, show_progress
+
+JSON_HELP = "print the summary as one JSON document (schema: docs/cli.md); the log goes to stderr"
 
 
 def register(app: typer.Typer) -> None:
@@ -26,6 +28,7 @@ def register(app: typer.Typer) -> None:
         out: str = typer.Option("runs/eval", help="folder for per-episode JSON and the summary"),
         quiet: bool = typer.Option(False, help="no progress bar"),
         videos: int = typer.Option(0, min=0, help="also write the first K episodes of each agent as mp4"),
+        json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
     ) -> None:
         """Drive agents closed-loop and report route completion, infraction score and driving score."""
         from pathlib import Path
@@ -38,16 +41,22 @@ def register(app: typer.Typer) -> None:
             factory, name = agent_factory(spec)
             sub = Path(out) / f"{name.replace(':', '_').replace('/', '_')}{'' if rule else '-norule'}"
             results.append(evaluate_policy(factory, benchmark, split, use_rule=rule, workers=workers,
-                                           episodes=episodes, max_steps=max_steps, out_dir=sub, progress=not quiet,
-                                           agent_name=name, videos=videos))
+                                           episodes=episodes, max_steps=max_steps, out_dir=sub,
+                                           progress=show_progress(quiet), agent_name=name, videos=videos))
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / "results.md").write_text(markdown_table(results))
+        if json_out:
+            echo_json({"out": out, "benchmark": benchmark, "split": split,
+                       "agents": [{**r.to_dict(), "videos": r.videos} for r in results]})
+            if any(r.failures for r in results):
+                raise typer.Exit(1)
+            return
         console.print(rich_table(results))
         for r in results:
             for v in r.videos:
                 same = "" if v["same_as_eval"] else f" [yellow](drove differently: eval {v['eval_outcome']})[/]"
                 console.print(f"video {v['path']}: {r.agent}, {v['outcome']}, RC {100 * v['route_completion']:.0f}%"
                               f"{same}", highlight=False)
-        Path(out).mkdir(parents=True, exist_ok=True)
-        (Path(out) / "results.md").write_text(markdown_table(results))
         console.print(f"per-episode JSON and summaries under {out}/, table in {out}/results.md")
         if any(r.failures for r in results):
             for r in results:
@@ -79,11 +88,11 @@ def register_study(app: typer.Typer) -> None:
     def demo(out: str = typer.Option("demo-out", help="folder for everything the demo writes"),
              scale: float = typer.Option(1.0, help="multiply episode counts and training steps"),
              workers: Optional[int] = typer.Option(None, help="simulator processes"),
-             quiet: bool = typer.Option(False, help="no progress bars")) -> None:
+             quiet: bool = typer.Option(False, help="no progress bars"),
+             json_out: bool = typer.Option(False, "--json", help=JSON_HELP)) -> None:
         """The main job end to end at tiny size: expert data, teacher, distillation data (Zarr + MCAP),
         DriveAdapter training, closed-loop evaluation; prints where everything is."""
-        from distill.pipeline import run_study
-        _print_study(run_study("demo", out, scale=scale, workers=workers, progress=not quiet))
+        _run_study("demo", out, scale, workers, quiet, json_out)
 
     @app.command()
     @handle_errors
@@ -91,7 +100,21 @@ def register_study(app: typer.Typer) -> None:
               experiment: str = typer.Option("study", help="configs/experiments/NAME.yaml or a YAML path"),
               scale: float = typer.Option(1.0, help="multiply episode counts and training steps (bigger machines)"),
               workers: Optional[int] = typer.Option(None, help="simulator processes"),
-              quiet: bool = typer.Option(False, help="no progress bars")) -> None:
+              quiet: bool = typer.Option(False, help="no progress bars"),
+              json_out: bool = typer.Option(False, "--json", help=JSON_HELP)) -> None:
         """The paper's Tables 1, 4 and 5 on our benchmark: every agent trained and evaluated closed loop."""
-        from distill.pipeline import run_study
-        _print_study(run_study(experiment, out, scale=scale, workers=workers, progress=not quiet))
+        _run_study(experiment, out, scale, workers, quiet, json_out)
+
+
+def _run_study(experiment: str, out: str, scale: float, workers, quiet: bool, json_out: bool) -> None:
+    from dataclasses import asdict
+
+    from distill.pipeline import run_study
+
+    # with --json, stdout holds the JSON alone: the stage log goes to stderr
+    log = (lambda s: err_console.print(s, highlight=False, soft_wrap=True)) if json_out else print
+    r = run_study(experiment, out, scale=scale, workers=workers, progress=show_progress(quiet), log=log)
+    if json_out:
+        echo_json(asdict(r))
+    else:
+        _print_study(r)

@@ -5,7 +5,7 @@ from typing import List, Optional
 
 import typer
 
-from cli.common import console, handle_errors
+from cli.common import console, handle_errors, show_progress
 
 teacher_app = typer.Typer(help="Train the privileged Roach teacher: behaviour cloning of the expert, DAgger.",
                           no_args_is_help=True)
@@ -41,7 +41,7 @@ def train(
     from distill.teacher.train import train_teacher
 
     r = train_teacher(data, out, _config(config), epochs=epochs, init_from=init, resume=resume, max_steps=max_steps,
-                      progress=not quiet, num_threads=threads)
+                      progress=show_progress(quiet), num_threads=threads)
     state = "finished" if r.finished else f"stopped at step {r.steps} (run again to resume)"
     console.print(f"teacher {state}: {r.checkpoint} (sha256 {r.sha256[:12]}), {r.steps} steps, "
                   f"{r.train_frames} train / {r.val_frames} validation frames, {r.seconds:.0f} s", highlight=False)
@@ -76,7 +76,7 @@ def dagger(
     log = (lambda s: None) if quiet else (lambda s: console.print(s, highlight=False))
     results = run_dagger(out, _config(config), rounds=rounds, episodes_per_round=episodes_per_round,
                          expert_episodes=expert_episodes, epochs=epochs, benchmark=benchmark, workers=workers,
-                         eval_episodes=eval_episodes or None, progress=not quiet, log=log)
+                         eval_episodes=eval_episodes or None, progress=show_progress(quiet), log=log)
     t = Table(title=f"teacher DAgger: {out} (closed loop on {eval_episodes} {benchmark} eval episodes)")
     for c in ("round", "expert p", "episodes", "frames", "teacher: DS / RC / collisions",
               "teacher + rule: DS / RC / collisions / rule share"):
@@ -107,5 +107,5 @@ def register(app: typer.Typer) -> None:
         """Recompute the teacher taps + alpha/beta/value of a dataset with another teacher, into a new root."""
         from distill.teacher.featurize import featurize as run
 
-        rep = run(root, teacher, out, batch=batch, progress=not quiet, num_threads=threads)
+        rep = run(root, teacher, out, batch=batch, progress=show_progress(quiet), num_threads=threads)
         console.print(rep.summary(), highlight=False)

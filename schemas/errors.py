@@ -21,10 +21,14 @@ class FrameValueError(SchemaError):
     """A frame holds a bad value (NaN/inf, wrong shape or dtype); the message names the field."""
 
 
-class DatasetNotFoundError(DrivekitError):
-    """A path that should hold a dataset does not."""
+class NotFoundError(DrivekitError):
+    """A path the command needs (a dataset, a shard, a checkpoint, a recipe) does not exist."""
 
-    exit_code = 2
+    exit_code = 7
+
+
+class DatasetNotFoundError(NotFoundError):
+    """A path that should hold a dataset does not."""
 
 
 class CorruptShardError(DrivekitError):
@@ -43,6 +47,20 @@ class StorageFullError(DrivekitError):
     """The disk filled up while writing; the partial shard was discarded, committed shards are intact."""
 
     exit_code = 6
+
+
+# Every exit status of `drivekit`; the CLI's --help and the README list this table.
+EXIT_CODES: dict[int, str] = {
+    0: "success",
+    1: "failure: validate found problems, an episode failed, or another drivekit error",
+    2: "usage error: unknown command or option, bad option value",
+    3: "a file declares a schema or manifest version this drivekit does not know",
+    4: "a shard or checkpoint is corrupt or truncated",
+    5: "the teacher checkpoint's sha256 differs from the dataset's",
+    6: "the disk filled up while writing",
+    7: "not found: a dataset, shard, checkpoint, recipe or file",
+    130: "interrupted (Ctrl-C)",
+}
 
 
 def short_reason(e: BaseException, limit: int = 120) -> str:

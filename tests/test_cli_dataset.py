@@ -73,8 +73,8 @@ def one_line_error(out: str) -> str:
 
 
 def test_errors_are_one_line(synth_root, tmp_path):
-    assert "does not exist" in one_line_error(run("info", tmp_path / "nope", code=2))
-    assert "dataset.json not found" in one_line_error(run("validate", tmp_path, code=2))
+    assert "does not exist" in one_line_error(run("info", tmp_path / "nope", code=7))
+    assert "dataset.json not found" in one_line_error(run("validate", tmp_path, code=7))
     assert "out of range" in one_line_error(run("show", synth_root, "--frame", 999, code=2))
     assert "unknown column" in one_line_error(run("episodes", synth_root, "--where", "nope == 1", code=1))
     assert "not a comparison" in one_line_error(run("episodes", synth_root, "--where", "open('x')", code=1))
@@ -104,5 +104,5 @@ def test_corrupt_shard_in_cli(tmp_path):
 def test_console_script_prints_no_traceback(tmp_path):
     res = subprocess.run([sys.executable, "-m", "cli.main", "validate", str(tmp_path / "missing")],
                          capture_output=True, text=True, cwd=ROOT, timeout=120)
-    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert res.returncode == 7 and "Traceback" not in res.stderr
     assert res.stderr.strip().startswith("error: no dataset at")

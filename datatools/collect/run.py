@@ -6,6 +6,7 @@ drives the rest, so a resumed run ends with exactly the planned episodes.
 """
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
 import os
 import queue as queue_mod
@@ -20,6 +21,8 @@ from schemas import SHARDS_DIR, MANIFEST_NAME, EPISODES_NAME
 from schemas.errors import DrivekitError
 from datatools.collect.collector import CollectConfig, EpisodeRunner, COLLECTOR_VERSION
 from datatools.collect.plan import EpisodePlan, split_by_family
+
+log = logging.getLogger(__name__)
 
 PolicyFactory = Callable[[], object]
 
@@ -187,7 +190,8 @@ def drive(plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFa
         raise DrivekitError(f"unknown encoder {encoder!r}; use process or thread")
     manager = ctx.Manager() if progress else None
     events = manager.Queue() if manager is not None else None
-    bar = _Progress(len(plans), enabled=progress, label=label)
+    # closed-loop evaluation (root None) stores no frame: its bar counts episodes and their outcomes
+    bar = _Progress(len(plans), enabled=progress, label=label, count_frames=root is not None)
     try:
         with bar, ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, max_tasks_per_child=1) as pool:
             # worker indices continue after earlier runs' so shard names never collide
@@ -200,7 +204,12 @@ def drive(plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFa
                 _drain(events, bar)
                 for f in [f for f in pending if f.done()]:
                     pending.discard(f)
-                    _merge(summary, f.result())
+                    r = f.result()
+                    _merge(summary, r)
+                    log.info("worker task done: %d episode(s), %d frame(s), %d failed", r["done"], r["frames"],
+                             r["failed"])
+                    for msg in r["failures"]:
+                        log.warning("episode failed: %s", msg)
                 if pending:
                     time.sleep(0.05)
             _drain(events, bar)
@@ -241,7 +250,9 @@ def _drive_ray(tasks, summary, t0, cfg, root, fmt, policy_factory, expert_factor
                           max_shard_frames, None) for i, t in enumerate(tasks)]
     from rich.progress import track
 
-    for ref in track(refs, description="collect (ray)"):
+    from rich.console import Console
+
+    for ref in track(refs, description="collect (ray)", console=Console(stderr=True)):
         _merge(summary, ray.get(ref))
     summary.seconds = time.perf_counter() - t0
     return summary
@@ -269,20 +280,24 @@ def _drain(events, bar) -> None:
 class _Progress:
     """rich progress bar: episodes done, frames/s, failures."""
 
-    def __init__(self, total: int, enabled: bool = True, label: str = "collect"):
+    def __init__(self, total: int, enabled: bool = True, label: str = "collect", count_frames: bool = True):
         self.enabled = enabled
         self.label = label
         self.total = total
+        self.count_frames = count_frames
         self.frames = 0
         self.failed = 0
+        self.outcomes: dict[str, int] = {}
         self.t0 = time.perf_counter()
 
     def __enter__(self):
         if self.enabled:
+            from rich.console import Console
             from rich.progress import Progress, BarColumn, TextColumn, TimeElapsedColumn, MofNCompleteColumn
 
-            self.p = Progress(TextColumn(self.label), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                              TimeElapsedColumn(), transient=False)
+            self.p = Progress(TextColumn(self.label), BarColumn(), MofNCompleteColumn(), TextColumn("episodes"),
+                              TextColumn("{task.fields[info]}"), TimeElapsedColumn(), transient=False,
+                              console=Console(stderr=True))
             self.p.__enter__()
             self.task = self.p.add_task("collect", total=self.total, info="")
         return self
@@ -293,12 +308,18 @@ class _Progress:
         if kind == "frame":
             self.frames += val
         elif kind == "episode":
+            self.outcomes[val] = self.outcomes.get(val, 0) + 1
             self.p.advance(self.task)
         elif kind == "failed":
             self.failed += 1
             self.p.advance(self.task)
-        fps = self.frames / max(1e-6, time.perf_counter() - self.t0)
-        self.p.update(self.task, info=f"{self.frames} frames  {fps:.1f} frames/s  {self.failed} failed")
+        if self.count_frames:
+            fps = self.frames / max(1e-6, time.perf_counter() - self.t0)
+            info = f"{self.frames} frames  {fps:.1f} frames/s  {self.failed} failed"
+        else:
+            info = "  ".join(f"{k} {v}" for k, v in sorted(self.outcomes.items()))
+            info += f"{'  ' if info else ''}{self.failed} failed"
+        self.p.update(self.task, info=info)
 
     def __exit__(self, *a):
         if self.enabled:

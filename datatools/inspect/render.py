@@ -117,8 +117,9 @@ def save_png(img: np.ndarray, path) -> None:
 
 
 def export_episode_video(root, episode_id: str, path, fps: float | None = None, scale: float = 0.5,
-                         features: tuple[str, ...] = ("cnn1", "cnn3")) -> int:
-    """Write one episode as an mp4 of frame grids; returns the number of frames written."""
+                         features: tuple[str, ...] = ("cnn1", "cnn3"), on_frame=None) -> int:
+    """Write one episode as an mp4 of frame grids; returns the number of frames written.
+    `on_frame(done, total)`, if given, after each frame."""
     import imageio.v2 as imageio
 
     from datatools.store.reader import Dataset, open_dataset
@@ -128,6 +129,8 @@ def export_episode_video(root, episode_id: str, path, fps: float | None = None, 
               or f.name.split(".", 1)[1] in features]
     n = 0
     writer = None
+    ids = ds.episodes["episode_id"].to_pylist()
+    total = int(ds.episodes["num_frames"][ids.index(episode_id)].as_py()) if episode_id in ids else 0
     try:
         for frame in ds.episode_frames(episode_id, fields):
             img = render_frame_grid(frame, ds.schema, features)
@@ -140,6 +143,8 @@ def export_episode_video(root, episode_id: str, path, fps: float | None = None, 
                 writer = imageio.get_writer(str(path), fps=fps, codec="libx264", quality=7, macro_block_size=16)
             writer.append_data(img)
             n += 1
+            if on_frame is not None:
+                on_frame(n, total)
     finally:
         if writer is not None:
             writer.close()

@@ -41,7 +41,8 @@ def _converted_id(name: str, to: str) -> str:
     return name[: -len(SUFFIXES[fmt])] + SUFFIXES[to]
 
 
-def convert_dataset(src, dst, to: str, check: bool = False) -> ConvertReport:
+def convert_dataset(src, dst, to: str, check: bool = False, on_shard=None) -> ConvertReport:
+    """`on_shard(stage, done, total)`, if given, after each shard ("convert", then "check")."""
     if to not in FORMATS or not format_available(to):
         have = ", ".join(f for f in FORMATS if format_available(f))
         raise SchemaError(f"cannot convert to {to!r}; available: {have}")
@@ -60,13 +61,14 @@ def convert_dataset(src, dst, to: str, check: bool = False) -> ConvertReport:
     rep = ConvertReport(s_loc.url, d_loc.url, to)
     infos = rewrite_shards(s_loc, d_loc, schema, schema, to,
                            lambda reader, rec, writer: copy_episode(reader, rec, writer, schema),
-                           rename=lambda name: _converted_id(name, to))
+                           rename=lambda name: _converted_id(name, to),
+                           on_shard=(lambda d, t: on_shard("convert", d, t)) if on_shard else None)
     rep.shards = len(infos)
     rep.episodes = sum(len(i.episodes) for i in infos)
     rep.frames = sum(i.num_frames for i in infos)
     finalize_dataset(d_loc.url)
     if check:
-        _compare(s_loc, d_loc, schema, to)
+        _compare(s_loc, d_loc, schema, to, on_shard)
         rep.checked = True
     return rep
 
@@ -77,8 +79,11 @@ def _same(a, b) -> bool:
     return np.array_equal(np.asarray(a), np.asarray(b))
 
 
-def _compare(s_loc: DatasetLocation, d_loc: DatasetLocation, schema, to: str) -> None:
-    for name in s_loc.committed_shards():
+def _compare(s_loc: DatasetLocation, d_loc: DatasetLocation, schema, to: str, on_shard=None) -> None:
+    names = s_loc.committed_shards()
+    for i, name in enumerate(names):
+        if on_shard is not None:
+            on_shard("check", i, len(names))
         with open_shard(s_loc.shard_path(name), schema) as a, \
                 open_shard(d_loc.shard_path(_converted_id(name, to)), schema) as b:
             if [r.to_dict() for r in a.episodes] != [r.to_dict() for r in b.episodes] or a.num_frames != b.num_frames:

@@ -7,6 +7,8 @@ committed shards and updates the manifest counts.
 """
 from __future__ import annotations
 
+import logging
+
 import errno
 import json
 import queue
@@ -337,21 +339,26 @@ class DatasetWriter:
 
 
 # ------------------------------------------------------------------------------------------ finalize
-def finalize_dataset(root, cache_dir=None) -> DatasetManifest:
+def finalize_dataset(root, cache_dir=None, on_shard=None) -> DatasetManifest:
     """Rebuild index.parquet + episodes.parquet from the committed shards and update the manifest counts.
 
     A shard that cannot be opened is left out (and named in a warning); `drivekit validate` reports it and
-    `drivekit repair` salvages it."""
+    `drivekit repair` salvages it. `on_shard("index", done, total)`, if given, after each shard opened."""
     loc = DatasetLocation(root, cache_dir)
     m = loc.read_manifest()
     schema = m.frame_schema
     readers, skipped = [], []
-    for name in loc.committed_shards():
+    names = loc.committed_shards()
+    for i, name in enumerate(names):
+        if on_shard is not None:
+            on_shard("index", i, len(names))
         try:
             readers.append((name, open_shard(loc.shard_path(name), schema)))
         except (CorruptShardError, UnknownVersionError) as e:
             skipped.append(f"{name} ({e})")
     episodes, index = build_tables(readers, schema)
+    if on_shard is not None:
+        on_shard("index", len(names), len(names))
     for _, r in readers:
         r.close()
     loc.write_table(EPISODES_NAME, episodes)
@@ -360,6 +367,8 @@ def finalize_dataset(root, cache_dir=None) -> DatasetManifest:
     outcomes = episodes["outcome"].to_pylist()
     m.stats = {**m.stats, "outcomes": {o: outcomes.count(o) for o in sorted(set(outcomes))}}
     loc.write_manifest(m)
+    logging.getLogger(__name__).info("index of %s rebuilt: %d episodes, %d frames, %d shards", loc.url,
+                                     *m.counts.values())
     if skipped:
         warnings.warn("shards left out of the index: " + "; ".join(skipped), stacklevel=2)
     return m

@@ -12,6 +12,7 @@ finds its earlier work instead of salvaging twice.
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import zlib
 from dataclasses import dataclass, field
@@ -23,6 +24,8 @@ from .dataset import finalize_dataset
 from .formats import FORMATS, format_of, new_shard_id, open_shard, parse_shard_id, shard_id_of_tmp
 from .location import QUARANTINE_DIR, DatasetLocation, remove_path
 
+log = logging.getLogger(__name__)
+
 
 @dataclass
 class RepairReport:
@@ -31,6 +34,9 @@ class RepairReport:
     salvaged_episodes: int = 0
     quarantined: list[str] = field(default_factory=list)
     removed: list[str] = field(default_factory=list)
+    # one entry per salvaged shard: {"from": shards/NAME, "into": shards/NEW, "episodes": [ids], "frames": n}
+    salvaged: list[dict] = field(default_factory=list)
+    quarantine_reasons: dict[str, str] = field(default_factory=dict)
 
     def summary(self) -> str:
         if not (self.salvaged_episodes or self.quarantined or self.removed):
@@ -63,7 +69,8 @@ def _holds_frames(path: Path, fmt: str) -> bool:
     return path.exists() and (path.is_dir() or path.stat().st_size > 4096)
 
 
-def repair_dataset(root) -> RepairReport:
+def repair_dataset(root, on_shard=None) -> RepairReport:
+    """`on_shard("repair", done, total)`, if given, after each shard checked."""
     loc = DatasetLocation(root)
     if not loc.is_local:
         raise DrivekitError(f"{root}: repair works on a local dataset root (copy it locally first)")
@@ -80,7 +87,9 @@ def repair_dataset(root) -> RepairReport:
             dst = quarantine / f"{p.name}.{hashlib.sha1(str(os.stat(p).st_mtime_ns).encode()).hexdigest()[:6]}"
         os.replace(p, dst)
         rep.quarantined.append(p.name)
+        rep.quarantine_reasons[p.name] = why
         rep.actions.append(f"quarantined shards/{p.name}: {why}")
+        log.info("%s", rep.actions[-1])
 
     def salvage(p: Path, fmt: str) -> int:
         """Salvage into a derived id; returns the number of episodes now safe in the salvaged shard."""
@@ -92,8 +101,11 @@ def repair_dataset(root) -> RepairReport:
         if info is None:
             return 0
         rep.salvaged_episodes += len(info.episodes)
+        rep.salvaged.append({"from": f"shards/{p.name}", "into": f"shards/{new_id}", "frames": info.num_frames,
+                             "episodes": [e.meta.episode_id for e in info.episodes]})
         rep.actions.append(f"salvaged {len(info.episodes)} episode(s), {info.num_frames} frames, "
                            f"from shards/{p.name} into shards/{new_id}")
+        log.info("%s", rep.actions[-1])
         return len(info.episodes)
 
     for name in loc.temp_shards():
@@ -115,7 +127,10 @@ def repair_dataset(root) -> RepairReport:
         else:
             move_aside(p, "interrupted write; holds frames of an unfinished or unreadable episode")
 
-    for name in loc.committed_shards():
+    names = loc.committed_shards()
+    for i, name in enumerate(names):
+        if on_shard is not None:
+            on_shard("repair", i, len(names))
         p = shards_dir / name
         try:
             with open_shard(p, schema) as r:
@@ -132,7 +147,9 @@ def repair_dataset(root) -> RepairReport:
         rep.removed.append(p.name)
         rep.actions.append(f"removed {p.name}: leftover of an interrupted metadata write")
 
-    finalize_dataset(loc.url)
+    if on_shard is not None:
+        on_shard("repair", len(names), len(names))
+    finalize_dataset(loc.url, on_shard=on_shard)
     rep.actions.append("rebuilt index.parquet, episodes.parquet and the manifest counts")
     return rep
 

@@ -1,6 +1,8 @@
 """Copying episodes between shards of any format (salvage, repair, convert, featurize)."""
 from __future__ import annotations
 
+import logging
+
 import shutil
 import tempfile
 from pathlib import Path
@@ -56,10 +58,12 @@ def copy_episode(reader: ShardReader, rec: EpisodeRecord, writer: ShardWriter, s
 
 
 def rewrite_shards(s_loc, d_loc, src_schema: FrameSchema, dst_schema: FrameSchema, fmt: str,
-                   per_episode: Callable, rename: Callable[[str], str] = lambda name: name) -> list:
+                   per_episode: Callable, rename: Callable[[str], str] = lambda name: name,
+                   on_shard: Callable[[int, int], None] | None = None) -> list:
     """Every committed shard of `s_loc` read and written anew under `d_loc` (format `fmt`, `dst_schema`),
     episode by episode through `per_episode(reader, record, writer)`; each new shard commits atomically
-    (staged locally for a remote root). Returns the new shards' ShardInfo, in order."""
+    (staged locally for a remote root); `on_shard(done, total)` after each. Returns the new shards' ShardInfo,
+    in order."""
     from schemas import SHARDS_DIR
 
     from .formats import FORMATS, open_shard
@@ -68,7 +72,8 @@ def rewrite_shards(s_loc, d_loc, src_schema: FrameSchema, dst_schema: FrameSchem
     shards_dir = d_loc.local_root / SHARDS_DIR if d_loc.is_local else staging
     infos = []
     try:
-        for name in s_loc.committed_shards():
+        names = s_loc.committed_shards()
+        for i, name in enumerate(names):
             new_id = rename(name)
             with open_shard(s_loc.shard_path(name), src_schema) as reader:
                 writer = FORMATS[fmt].writer(shards_dir, new_id, dst_schema)
@@ -81,6 +86,9 @@ def rewrite_shards(s_loc, d_loc, src_schema: FrameSchema, dst_schema: FrameSchem
                     raise
             if staging is not None:
                 d_loc.upload_shard(staging / new_id, new_id)
+            logging.getLogger(__name__).info("wrote shards/%s from %s (%d of %d)", new_id, name, i + 1, len(names))
+            if on_shard is not None:
+                on_shard(i + 1, len(names))
     finally:
         if staging is not None:
             shutil.rmtree(staging, ignore_errors=True)

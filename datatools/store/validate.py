@@ -1,6 +1,7 @@
 """validate_dataset: everything that can be wrong with a dataset root, one line per problem."""
 from __future__ import annotations
 
+import logging
 from collections import defaultdict
 from dataclasses import dataclass, field
 
@@ -14,27 +15,58 @@ from .location import DatasetLocation
 from .transfer import read_fields_any
 
 VALUE_BLOCK_ROWS = 64
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Finding:
+    """One problem or warning: a stable code for scripts, the file it is about (relative to the root), the text."""
+
+    code: str
+    file: str | None
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.file}: {self.message}" if self.file else self.message
 
 
 @dataclass
 class ValidationReport:
     root: str
-    problems: list[str] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)  # one line each, str() of `findings`' problems
     warnings: list[str] = field(default_factory=list)
     shards: int = 0
     episodes: int = 0
     frames: int = 0
+    findings: list[Finding] = field(default_factory=list)
+    warning_findings: list[Finding] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
         return not self.problems
+
+    def problem(self, code: str, file: str | None, message: str) -> None:
+        f = Finding(code, file, message)
+        log.debug("problem %s: %s", code, f)
+        self.findings.append(f)
+        self.problems.append(str(f))
+
+    def warning(self, code: str, file: str | None, message: str) -> None:
+        f = Finding(code, file, message)
+        self.warning_findings.append(f)
+        self.warnings.append(str(f))
+
+    def to_json(self) -> dict:
+        return {"root": self.root, "ok": self.ok, "shards": self.shards, "episodes": self.episodes,
+                "frames": self.frames, "problems": [vars(f) for f in self.findings],
+                "warnings": [vars(f) for f in self.warning_findings]}
 
     def summary(self) -> str:
         state = "ok" if self.ok else f"{len(self.problems)} problem(s)"
         return f"{self.root}: {state} ({self.shards} shards, {self.episodes} episodes, {self.frames} frames)"
 
 
-def _non_finite(reader, schema, shard: str) -> list[str]:
+def _non_finite(reader, schema, shard: str) -> list[tuple[str, str]]:
     """Fields holding NaN or inf, with the first bad row (the writer refuses them; a bad copy may not)."""
     names = [f.name for f in schema if f.np_dtype is not None and f.np_dtype.kind == "f"]
     out = []
@@ -46,46 +78,53 @@ def _non_finite(reader, schema, shard: str) -> list[str]:
             finite = np.isfinite(np.asarray(v).reshape(len(rows), -1)).all(axis=1)
             if not finite.all():
                 bad_seen.add(n)
-                out.append(f"{shard}: field {n!r} holds NaN/inf at row {int(rows[np.argmin(finite)])}")
+                out.append((shard, f"field {n!r} holds NaN/inf at row {int(rows[np.argmin(finite)])}"))
     return out
 
 
-def validate_dataset(root, check_values: bool = True, cache_dir=None) -> ValidationReport:
+def validate_dataset(root, check_values: bool = True, cache_dir=None, on_shard=None) -> ValidationReport:
     """Schema and versions, every shard's verify() (all chunks, checksums), NaN/inf in float fields,
     episodes split across shards or duplicated, interrupted writes (temp shards), manifest counts, and
-    whether index.parquet / episodes.parquet match the shards."""
+    whether index.parquet / episodes.parquet match the shards. `on_shard("validate", done, total)`, if given,
+    after each shard."""
     loc = DatasetLocation(root, cache_dir)
     m = loc.read_manifest()  # missing dataset / unknown manifest version: raised, one line in the CLI
     schema = m.frame_schema
     rep = ValidationReport(loc.url)
     for name in loc.temp_shards():
-        rep.problems.append(f"shards/{name}: interrupted write (temp shard); run `drivekit repair`")
+        rep.problem("temp_shard", f"shards/{name}", "interrupted write (temp shard); run `drivekit repair`")
     for name in loc.stray_entries():
-        rep.warnings.append(f"shards/{name}: not a shard; ignored")
+        rep.warning("not_a_shard", f"shards/{name}", "not a shard; ignored")
     for name in loc.quarantined():
-        rep.warnings.append(f"shards/.quarantine/{name}: quarantined by repair (kept, not read)")
+        rep.warning("quarantined", f"shards/.quarantine/{name}", "quarantined by repair (kept, not read)")
     if loc.is_local:
         for p in sorted(loc.local_root.glob(TMP_PREFIX + "*")):
-            rep.problems.append(f"{p.name}: leftover of an interrupted metadata write; run `drivekit repair`")
+            rep.problem("metadata_leftover", p.name, "leftover of an interrupted metadata write; run `drivekit repair`")
 
     where: dict[str, list[str]] = defaultdict(list)
     shard_frames: dict[str, int] = {}
-    for name in loc.committed_shards():
+    names = loc.committed_shards()
+    for i, name in enumerate(names):
+        if on_shard is not None:
+            on_shard("validate", i, len(names))
+        log.info("validating shards/%s (%d of %d)", name, i + 1, len(names))
         if format_of(name) != m.format:
-            rep.warnings.append(f"shards/{name}: a {format_of(name)} shard in a {m.format} dataset")
+            rep.warning("format_mismatch", f"shards/{name}", f"a {format_of(name)} shard in a {m.format} dataset")
         try:
             reader = open_shard(loc.shard_path(name), schema)
         except (CorruptShardError, SchemaError, UnknownVersionError) as e:
-            rep.problems.append(f"shards/{name}: {str(e).split(': ', 1)[-1]}")
+            rep.problem("shard_unreadable", f"shards/{name}", str(e).split(': ', 1)[-1])
             continue
         except DrivekitError as e:  # e.g. the format's module is not available
-            rep.problems.append(f"shards/{name}: {e}")
+            rep.problem("shard_unreadable", f"shards/{name}", str(e))
             continue
         try:
-            rep.problems += [p if p.startswith(name) else f"{name}: {p}" for p in reader.verify()]
+            for p in reader.verify():
+                rep.problem("shard_corrupt", f"shards/{name}", p[len(name):].lstrip(": ") if p.startswith(name) else p)
             if check_values:
                 try:
-                    rep.problems += _non_finite(reader, schema, name)
+                    for _, msg in _non_finite(reader, schema, name):
+                        rep.problem("non_finite", f"shards/{name}", msg)
                 except CorruptShardError:
                     pass  # already reported by verify()
             rep.shards += 1
@@ -95,30 +134,34 @@ def validate_dataset(root, check_values: bool = True, cache_dir=None) -> Validat
                 where[rec.meta.episode_id].append(name)
         finally:
             reader.close()
+    if on_shard is not None:
+        on_shard("validate", len(names), len(names))
     rep.episodes = sum(len(s) for s in where.values())  # episode records; duplicates are reported below
     for ep, shards in sorted(where.items()):
         if len(shards) > 1:
             kind = "split across" if len(set(shards)) > 1 else "duplicated in"
-            rep.problems.append(f"episode {ep!r} is {kind} shards {', '.join(sorted(set(shards)))}")
+            rep.problem("episode_split" if len(set(shards)) > 1 else "episode_duplicated", None,
+                        f"episode {ep!r} is {kind} shards {', '.join(sorted(set(shards)))}")
 
     counts = m.counts or {}
     for key, have in (("shards", rep.shards), ("episodes", rep.episodes), ("frames", rep.frames)):
         if counts.get(key) != have:
-            rep.problems.append(f"{MANIFEST_NAME}: counts.{key} is {counts.get(key)} but the shards hold {have}; "
-                                "run `drivekit index ROOT --rebuild`")
+            rep.problem("counts_mismatch", MANIFEST_NAME, f"counts.{key} is {counts.get(key)} but the shards hold "
+                        f"{have}; run `drivekit index ROOT --rebuild`")
     try:
         episodes, index = read_tables(loc)
     except (SchemaError, UnknownVersionError) as e:
-        rep.problems.append(str(e))
+        rep.problem("tables_unreadable", None, str(e))
         return rep
     if index is None or episodes is None:
-        rep.problems.append("index.parquet / episodes.parquet missing; run `drivekit index ROOT --rebuild`")
+        rep.problem("tables_missing", None, "index.parquet / episodes.parquet missing; run `drivekit index ROOT --rebuild`")
         return rep
     idx_counts = dict(zip(*np.unique(np.asarray(index["shard"].to_pylist(), dtype=object), return_counts=True))) \
         if index.num_rows else {}
     if {k: int(v) for k, v in idx_counts.items()} != shard_frames:
-        rep.problems.append("index.parquet does not match the shards (rows per shard differ); "
-                            "run `drivekit index ROOT --rebuild`")
+        rep.problem("index_mismatch", "index.parquet", "does not match the shards (rows per shard differ); "
+                    "run `drivekit index ROOT --rebuild`")
     if sorted(episodes["episode_id"].to_pylist()) != sorted(e for e, s in where.items() for _ in s):
-        rep.problems.append("episodes.parquet does not match the shards' episodes; run `drivekit index ROOT --rebuild`")
+        rep.problem("episodes_mismatch", "episodes.parquet",
+                    "does not match the shards' episodes; run `drivekit index ROOT --rebuild`")
     return rep

@@ -36,8 +36,10 @@ class _FrameBar:
         if self.enabled:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+            from rich.console import Console
+
             self.p = Progress(TextColumn("featurize"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
-                              TimeElapsedColumn())
+                              TimeElapsedColumn(), console=Console(stderr=True))
             self.p.__enter__()
             self.task = self.p.add_task("featurize", total=self.total or None)
         return self

@@ -491,8 +491,10 @@ class _Bar:
         if self.enabled:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+            from rich.console import Console
+
             self.p = Progress(TextColumn("train teacher"), BarColumn(), MofNCompleteColumn(),
-                              TextColumn("{task.fields[info]}"), TimeElapsedColumn())
+                              TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=Console(stderr=True))
             self.p.__enter__()
             self.task = self.p.add_task("train", total=self.total, completed=self.start, info="")
         return self
