@@ -146,6 +146,10 @@ class DistillConfig:
 
     @staticmethod
     def from_yaml(path: str | Path) -> "DistillConfig":
+        """A recipe YAML path, or a shipped recipe's name (`driveadapter` = configs/distill/driveadapter.yaml)."""
+        from schemas.paths import resolve_config
+
+        path = resolve_config("distill", path)
         return DistillConfig.from_dict(load_yaml_with_base(path), source=str(path))
 
 

@@ -83,5 +83,7 @@ class TeacherTrainConfig:
 
     @staticmethod
     def from_yaml(path: str | Path | None = None) -> "TeacherTrainConfig":
-        path = Path(path) if path is not None else configs_dir() / "teacher" / "default.yaml"
+        from schemas.paths import resolve_config
+
+        path = resolve_config("teacher", path) if path is not None else configs_dir() / "teacher" / "default.yaml"
         return _build(TeacherTrainConfig, load_yaml_with_base(path), str(path))
