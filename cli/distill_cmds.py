@@ -16,7 +16,7 @@ def register(app: typer.Typer) -> None:
     @distill.command("train")
     @handle_errors
     def train_cmd(
-        config: str = typer.Argument(..., help="distillation recipe (configs/distill/NAME.yaml)"),
+        config: str = typer.Argument(..., help="distillation recipe: a shipped name (driveadapter, bc_student, ...; see configs/distill) or a YAML path"),
         data: str = typer.Option(..., "--data", help="dataset root with teacher features"),
         teacher: str = typer.Option(..., "--teacher", help="the teacher checkpoint PATH.pt that featurized it"),
         out: str = typer.Option(..., "--out", help="run folder: checkpoints, metrics.jsonl, curves/"),
@@ -78,6 +78,14 @@ def register(app: typer.Typer) -> None:
         res = evaluate_open_loop(run, data, episodes=episodes, batch_size=batch_size, workers=workers,
                                  device=device, progress=show_progress(quiet), trimmed=trim, out=out)
         console.print(rich_table(res))
+        bev = (res.groups.get("all") or {}).get("bev")
+        if bev:
+            console.print("BEV IoU per class (all frames): " + ", ".join(
+                f"{c} {'n/a' if v is None else f'{v:.3f}'}" for c, v in bev["iou"].items()), highlight=False,
+                soft_wrap=True)
+            if bev["absent"]:
+                console.print(f"mIoU averages the {len(bev['iou']) - len(bev['absent'])} class(es) present in the "
+                              f"ground truth; n/a: never in it", highlight=False, soft_wrap=True)
         if res.bev_note:
             console.print(f"BEV mIoU: none ({res.bev_note})", highlight=False)
         if res.taps_not_stored:

@@ -65,10 +65,32 @@ def register(app: typer.Typer) -> None:
             raise typer.Exit(1)
 
 
+def capped_note(out) -> str | None:
+    """Why success can read 0 in a study table: the experiment caps episodes (from <out>/experiment.json)."""
+    import json
+    from pathlib import Path
+
+    try:
+        cap = json.loads((Path(out) / "experiment.json").read_text()).get("eval", {}).get("max_steps")
+    except (OSError, ValueError):
+        return None
+    if not cap:
+        return None
+    return (f"Episodes are capped at {cap} policy steps ({cap / 10:.0f} s at 10 Hz) to keep this short. An "
+            "episode still driving at the cap ends as a timeout, which is not a success: `success` can be 0 for "
+            "every row, the expert's included, while RC (the share of the route driven) is high.")
+
+
 def _print_study(r) -> None:
     from pathlib import Path
 
-    lines = [f"done in {r.seconds / 60:.1f} min",
+    lines = [f"done in {r.seconds / 60:.1f} min"]
+    reused = getattr(r, "reused", [])
+    if reused:
+        lines.append(f"reused {len(reused)} stage(s) already done in {r.out} (another --out, or deleting them, "
+                     "redoes them):")
+        lines += [f"  - {x}" for x in reused]
+    lines += [
              "  datasets:   " + ", ".join(f"{k} {v}" for k, v in r.datasets.items()),
              f"  teacher:    {r.teacher}  (curves {r.teacher}.curves.png)"]
     for name, run in r.runs.items():
@@ -79,6 +101,9 @@ def _print_study(r) -> None:
         for v in row.get("videos", []):
             lines.append(f"  video:      {v}  ({row['agent']} driving, closed loop)")
     lines += [f"  frame grid: {r.out}/frame.png", f"  results:    {r.results_md}", "", Path(r.results_md).read_text()]
+    note = capped_note(r.out)
+    if note:
+        lines.append(note)
     typer.echo("\n".join(lines))  # plain echo: paths must not be wrapped
 
 

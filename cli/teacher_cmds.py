@@ -29,7 +29,7 @@ def _figures(summary: dict | None, rule: bool) -> str:
 def train(
     data: List[str] = typer.Option(..., "--data", help="dataset root with expert actions (repeat for several)"),
     out: str = typer.Option(..., "--out", help="teacher checkpoint to write (PATH.pt)"),
-    config: Optional[str] = typer.Option(None, "--config", help="teacher recipe YAML (default configs/teacher/default.yaml)"),
+    config: Optional[str] = typer.Option(None, "--config", help="teacher recipe: a shipped name (configs/teacher) or a YAML path (default: default)"),
     epochs: Optional[int] = typer.Option(None, "--epochs", help="epochs (default: the recipe's)"),
     init: Optional[str] = typer.Option(None, "--init", help="start from this teacher checkpoint (warm start)"),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="continue from OUT.state when it exists"),
@@ -45,9 +45,9 @@ def train(
     state = "finished" if r.finished else f"stopped at step {r.steps} (run again to resume)"
     console.print(f"teacher {state}: {r.checkpoint} (sha256 {r.sha256[:12]}), {r.steps} steps, "
                   f"{r.train_frames} train / {r.val_frames} validation frames, {r.seconds:.0f} s", highlight=False)
-    if r.final:
-        console.print("validation: " + ", ".join(f"{k} {v:.4f}" for k, v in r.final.items() if k.startswith("val")),
-                      highlight=False)
+    val = {k: v for k, v in (r.final or {}).items() if k.startswith("val")}
+    if val:
+        console.print("validation: " + ", ".join(f"{k} {v:.4f}" for k, v in val.items()), highlight=False)
     console.print(f"metrics {r.metrics}\ncurves  {r.curves}", highlight=False)
 
 
@@ -62,7 +62,7 @@ def dagger(
     benchmark: str = typer.Option("default", "--benchmark", help="benchmark whose train split is driven"),
     eval_episodes: int = typer.Option(18, "--eval-episodes",
                                       help="eval-split episodes (spread over scenarios) per round's figures; 0: none"),
-    config: Optional[str] = typer.Option(None, "--config", help="teacher recipe YAML"),
+    config: Optional[str] = typer.Option(None, "--config", help="teacher recipe: a shipped name or a YAML path"),
     workers: int = typer.Option(2, "--workers", help="simulator processes"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
 ) -> None:

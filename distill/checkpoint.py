@@ -2,7 +2,8 @@
 adapt, the frame schema the student reads, the optimizer, scheduler and RNG states a resume needs).
 
 Written atomically (temp file, fsync, rename) and loaded with ``torch.load(weights_only=True)``, so a checkpoint
-can never run code. A run folder holds last.pt (the latest) and best.pt (lowest validation loss).
+can never run code. A run folder holds last.pt (the latest, with the optimizer, scheduler and RNG states a resume
+needs) and best.pt (lowest validation loss: the weights and everything needed to drive, no optimizer state).
 """
 from __future__ import annotations
 
@@ -25,6 +26,8 @@ from .model import DistillModel, build_distill_model
 CHECKPOINT_FORMAT = "drivekit.distill"
 CHECKPOINT_VERSION = 1
 LAST, BEST = "last.pt", "best.pt"
+# what only a resume needs: kept in last.pt, left out of best.pt (the optimizer state is twice the weights)
+RESUME_ONLY = ("optimizer", "scheduler", "rng")
 
 
 class DistillCheckpointError(DrivekitError):

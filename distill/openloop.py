@@ -13,8 +13,10 @@ evaluated frames and split by `rule_override` (frames where the safety rule over
     action_vs_final    mean |a_pred - action.final_native|: the applied native action (after the rule, with any
                        exploration noise the collector added)
     bev              per seg class (layout.seg_classes()) IoU of sigmoid(seg_logits) > 0.5 against the ground-truth
-                     BEV, pixels summed over frames; mIoU over the classes with a positive pixel in the prediction
-                     or the target. None when the recipe has no segmentation term (the seg head is not trained)
+                     BEV, pixels summed over frames; mIoU over the classes present in the ground truth (a
+                     positive target pixel); a class the ground truth never has is n/a (None), left out of the
+                     mean (a class highway-env never draws would otherwise add a 0 or nothing to learn).
+                     None when the recipe has no segmentation term (the seg head is not trained)
 
     drivekit distill eval-open RUN --data ROOT [--out DIR]      writes DIR/openloop.json and DIR/openloop.md
 """
@@ -95,6 +97,7 @@ class _Sums:
         self.abs_final = np.zeros(2)
         self.inter = None if num_classes is None else np.zeros(num_classes, np.int64)
         self.union = None if num_classes is None else np.zeros(num_classes, np.int64)
+        self.target = None if num_classes is None else np.zeros(num_classes, np.int64)
 
     def add(self, keep: torch.Tensor, per_frame: dict) -> None:
         n = int(keep.sum())
@@ -110,6 +113,7 @@ class _Sums:
         if self.inter is not None:
             self.inter += per_frame["inter"][keep].sum(0).numpy()
             self.union += per_frame["union"][keep].sum(0).numpy()
+            self.target += per_frame["target"][keep].sum(0).numpy()
 
     def metrics(self, class_names: list[str]) -> dict:
         n = self.frames
@@ -123,9 +127,11 @@ class _Sums:
         out["action_vs_final"] = dict(zip(ACTION_DIMS, (self.abs_final / n).tolist()))
         out["bev"] = None
         if self.inter is not None:
-            iou = {c: (int(i) / int(u) if u else None) for c, i, u in zip(class_names, self.inter, self.union)}
+            iou = {c: (int(i) / int(u) if t else None)
+                   for c, i, u, t in zip(class_names, self.inter, self.union, self.target)}
             present = [v for v in iou.values() if v is not None]
-            out["bev"] = {"miou": float(np.mean(present)) if present else None, "iou": iou}
+            out["bev"] = {"miou": float(np.mean(present)) if present else None, "iou": iou,
+                          "absent": [c for c, v in iou.items() if v is None]}
         return out
 
 
@@ -152,6 +158,7 @@ def _per_frame(out: dict, batch: dict, taps: list[str], with_seg: bool) -> dict:
         g = batch["seg_target"].to(p.device).bool()
         pf["inter"] = (p & g).flatten(2).sum(2).cpu()
         pf["union"] = (p | g).flatten(2).sum(2).cpu()
+        pf["target"] = g.flatten(2).sum(2).cpu()
     return pf
 
 
@@ -318,8 +325,9 @@ def markdown_table(res: OpenLoopResult) -> str:
         lines.append(f"BEV mIoU: none ({res.bev_note}).")
     elif res.groups["all"]["bev"] is not None:
         lines += ["| BEV class | IoU (all frames) |", "|---|---|"]
-        lines += [f"| {c} | {_fmt(v)} |" for c, v in res.groups["all"]["bev"]["iou"].items()]
-        lines.append("\n(- : no positive pixel in prediction or target; left out of the mean)")
+        lines += [f"| {c} | {'n/a' if v is None else _fmt(v)} |" for c, v in res.groups["all"]["bev"]["iou"].items()]
+        lines.append("\n(n/a: the class never occurs in the ground truth of these frames; mIoU is the mean over "
+                     "the classes that do)")
     if res.taps_not_stored:
         lines.append(f"\nNo teacher feature stored for tap(s) {', '.join(res.taps_not_stored)}: not aligned.")
     lines.append("\nActions in the native [-1, 1] convention; override: frames where the safety rule changed the "

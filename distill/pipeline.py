@@ -60,6 +60,7 @@ class StudyResult:
     preview: str | None
     seconds: float
     rows: list = field(default_factory=list)
+    reused: list = field(default_factory=list)  # what a rerun into the same folder found done and kept
 
 
 def distill_schema(exp: dict) -> FrameSchemaConfig:
@@ -95,6 +96,9 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     tcfg_d = exp["teacher"]
     teacher_dir = out / "teacher"
     teacher = teacher_dir / "teacher.pt"
+    reused = []
+    if teacher.exists():
+        reused.append(f"teacher {teacher}")
     if not teacher.exists():
         tcfg = TeacherTrainConfig.from_yaml()
         tcfg = replace(tcfg, max_episode_steps=tcfg_d.get("max_episode_steps"),
@@ -118,7 +122,9 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
 
     sha = checkpoint_sha256(teacher)
     cfg = CollectConfig(store_every=int(d.get("store_every", 5)), max_steps=d.get("max_steps"), schema=distill_schema(exp))
-    if not (DatasetLocation(zarr_root).exists("dataset.json") and _complete(zarr_root, len(plans))):
+    if DatasetLocation(zarr_root).exists("dataset.json") and _complete(zarr_root, len(plans)):
+        reused.append(f"distillation data {zarr_root}")
+    else:
         log(f"[2/5] distillation data: {len(plans)} episodes, teacher + rule, into {zarr_root}")
         collect(zarr_root, plans, cfg, functools.partial(TeacherPolicy, str(teacher)), workers=workers, resume=True,
                 progress=progress, manifest_extra={"teacher_sha256": sha, "teacher": {"path": str(teacher), "sha256": sha},
@@ -127,7 +133,9 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     datasets["zarr"] = str(zarr_root)
     if "mcap" in d.get("formats", []):
         mcap_root = out / "data" / "distill-mcap"
-        if not (mcap_root / "dataset.json").exists():
+        if (mcap_root / "dataset.json").exists():
+            reused.append(f"MCAP copy {mcap_root}")
+        else:
             log(f"      lossless copy as MCAP: {mcap_root}")
             convert_dataset(zarr_root, mcap_root, to="mcap")
         datasets["mcap"] = str(mcap_root)
@@ -139,6 +147,7 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
         run_dir = out / "runs" / name
         runs[name] = str(run_dir)
         if (run_dir / "last.pt").exists() and (run_dir / "done").exists():
+            reused.append(f"trained agent {run_dir}")
             continue
         cfg_a = DistillConfig.from_yaml(configs_dir() / "distill" / f"{name}.yaml")
         if tr.get("student"):
@@ -177,6 +186,7 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
                 results.append(EvalResult(d["agent"], d["benchmark"], d["split"], d["use_rule"], d["summary"],
                                           d["per_family"], failures=d.get("failures", []),
                                           videos=[{"path": str(v)} for v in vids]))
+                reused.append(f"closed-loop results {eval_dir / row}")
                 continue
         log(f"[4/5] closed loop: {ROW_NAMES.get(row, row)} ({'with' if rule else 'without'} rule), {n_eval} episodes")
         factory, _ = agent_factory(spec)
@@ -187,7 +197,9 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
         results.append(r)
     md = markdown_table(results, title_col="method")
     header = (f"# {exp['name']}: closed loop on `{bench}`/{ev.get('split', 'eval')} (held-out seeds), "
-              f"{n_eval} episodes per row, scale {scale}\n\n")
+              f"{n_eval} episodes per row, scale {scale}"
+              + (f", at most {ev['max_steps']} steps each (still driving at the cap: a timeout, not a success)"
+                 if ev.get("max_steps") else "") + "\n\n")
     (out / "results.md").write_text(header + md)
     (out / "results.json").write_text(json.dumps([r.to_dict() for r in results], indent=2))
 
@@ -207,7 +219,7 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     ds = open_dataset(zarr_root)
     save_png(render_frame_grid(ds.read_frame(min(5, len(ds) - 1)), ds.schema), out / "frame.png")
     return StudyResult(str(out), str(teacher), datasets, runs, str(out / "results.md"), str(out / "results.json"),
-                       preview, time.perf_counter() - t_start, [r.to_dict() for r in results])
+                       preview, time.perf_counter() - t_start, [r.to_dict() for r in results], reused)
 
 
 def _complete(root: Path, n: int) -> bool:

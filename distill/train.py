@@ -13,7 +13,8 @@ Per batch (paper Sec. 3, losses in distill/losses.py):
                                                                           its share of the batches
 
 The output folder holds last.pt (everything a resume needs: model, optimizer, scheduler, step, RNG states,
-config, teacher sha256, frame schema), best.pt (lowest validation loss), config.yaml, metrics.jsonl (one
+config, teacher sha256, frame schema), best.pt (lowest validation loss; weights only, no optimizer state),
+config.yaml, metrics.jsonl (one
 record per step, plus validation records), curves/<term>.png and, with TensorBoard installed, tensorboard/
 (`tensorboard --logdir <out>/tensorboard`). Checkpoints are written atomically.
 The schedule follows the configured epochs; --max-steps only stops early, so a run stopped by --max-steps
@@ -41,7 +42,7 @@ from datatools.store import open_dataset
 from schemas.errors import DrivekitError
 from schemas.manifest import atomic_write_bytes
 
-from .checkpoint import BEST, LAST, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from .checkpoint import BEST, LAST, RESUME_ONLY, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .config import DistillConfig
 from .curves import MetricsLog, plot_curves
 from .inputs import TrainCollate, batch_to, input_fields, model_inputs, target_fields
@@ -308,7 +309,7 @@ def _train(config, data: Path, teacher_path: Path, out: Path, *, epochs, max_ste
         if main:
             save_checkpoint(out / LAST, p)
             if best:
-                save_checkpoint(out / BEST, p)
+                save_checkpoint(out / BEST, {k: v for k, v in p.items() if k not in RESUME_ONLY})
 
     def mean_over_ranks(values: dict, weight: float = 1.0) -> dict:
         if world == 1:

@@ -52,7 +52,7 @@ def test_validate_repair_show_video(synth_root, tmp_path):
     png = tmp_path / "f.png"
     run("show", synth_root, "--frame", 13, "-o", png)
     img = cv2.imread(str(png))
-    assert img is not None and img.shape[0] > 192 * 3 and img.std() > 5
+    assert img is not None and img.shape[0] > 192 * 2 + 144 and img.shape[1] >= 192 * 8 and img.std() > 5
     mp4 = tmp_path / "e.mp4"
     assert "12 frames" in run("video", synth_root, "--episode", "synth-s0-00001", "-o", mp4)
     assert mp4.stat().st_size > 1000

@@ -35,3 +35,13 @@ def test_tiny_study_end_to_end(tmp_path):
     assert imageio.get_reader(str(video)).count_frames() == meta["frames"] > 1
     md = (out / "results.md").read_text()
     assert "| DriveAdapter |" in md and str(out / "results.md") in r.stdout
+    assert "capped at 30 policy steps" in r.stdout and "at most 30 steps each" in md
+    # a rerun into the same folder says what it reuses; --json gives the summary alone on stdout
+    again = subprocess.run([sys.executable, "-m", "cli.main", "study", "--experiment", "tiny", "--out", str(out),
+                            "--quiet", "--json"], capture_output=True, text=True, timeout=900,
+                           cwd=Path(__file__).resolve().parents[1])
+    assert again.returncode == 0, again.stderr[-3000:]
+    summary = json.loads(again.stdout)
+    assert summary["out"] == str(out) and [row["agent"] for row in summary["rows"]] == ["Teacher + Rule", "DriveAdapter"]
+    kinds = [x.split(" ")[0] for x in summary["reused"]]
+    assert kinds == ["teacher", "distillation", "MCAP", "trained", "closed-loop", "closed-loop"], summary["reused"]

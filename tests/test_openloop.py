@@ -128,10 +128,12 @@ def test_metrics_equal_a_recomputation_by_hand(runs, collection):
                 (native[~o, i] - final[~o, i]).abs().mean().item(), rel=1e-5, abs=1e-7)
     pred = out["seg_logits"] > 0  # sigmoid > 0.5
     tgt = batch["seg_target"].bool()
-    inter, union = (pred & tgt).sum((0, 2, 3)), (pred | tgt).sum((0, 2, 3))
-    ious = [(i / u).item() for i, u in zip(inter, union) if u > 0]
+    inter, union, gt = (pred & tgt).sum((0, 2, 3)), (pred | tgt).sum((0, 2, 3)), tgt.sum((0, 2, 3))
+    # the mean over the classes present in the ground truth; the others are n/a
+    ious = [(i / u).item() for i, u, g in zip(inter, union, gt) if g > 0]
     assert res.groups["all"]["bev"]["miou"] == pytest.approx(float(np.mean(ious)), rel=1e-6)
-    assert sum(v is None for v in res.groups["all"]["bev"]["iou"].values()) == int((union == 0).sum())
+    assert sum(v is None for v in res.groups["all"]["bev"]["iou"].values()) == int((gt == 0).sum())
+    assert len(res.groups["all"]["bev"]["absent"]) == int((gt == 0).sum())
 
 
 def test_training_lowers_the_alignment_error_of_the_trained_taps(runs, collection):

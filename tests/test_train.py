@@ -99,7 +99,13 @@ def test_resume_takes_the_same_next_step_as_an_uninterrupted_run(collection, tmp
     for key in ("loss/total", "loss/align", "loss/action", "loss/seg", "lr", "grad_norm"):
         assert a[3][key] == b[3][key], key  # bit-identical step 4
     assert resumed.rank_weight_sha256 == full.rank_weight_sha256
-    assert (tmp_path / "cut" / "best.pt").exists()
+    best, last = tmp_path / "cut" / "best.pt", tmp_path / "cut" / "last.pt"
+    # the optimizer state (Adam: two moments per weight) lives in last.pt only
+    best_ckpt = load_checkpoint(best)
+    assert "optimizer" not in best_ckpt and "scheduler" not in best_ckpt and "model" in best_ckpt
+    assert "optimizer" in load_checkpoint(last)
+    assert best.stat().st_size < last.stat().st_size
+    model_from_checkpoint(best_ckpt)  # best.pt alone still builds the agent
     val = [r for r in read_metrics(tmp_path / "cut" / "metrics.jsonl") if r["split"] == "val"]
     assert val and all(np.isfinite(r["loss/total"]) for r in val)
     assert [e.step for e in _tensorboard_scalars(tmp_path / "cut" / "tensorboard", "train/loss/total")] == [1, 2, 3, 4]

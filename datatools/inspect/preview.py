@@ -9,9 +9,10 @@ import cv2
 import numpy as np
 
 from schemas import FrameSchema, FrameSchemaConfig
-from datatools.inspect.render import bev_colour
+from datatools.inspect.render import banner_strip, bev_colour, frame_lines, text_panel
 
 PANEL = 192  # px per panel row
+OUTCOME_SECONDS = 2.0  # the last frames of a video that state the episode's outcome
 
 
 class _ListSink:
@@ -54,19 +55,17 @@ def preview_panel(frame: dict, schema: FrameSchema) -> np.ndarray:
         img = cv2.cvtColor(frame[f"camera.{cam.name}.image"], cv2.COLOR_RGB2BGR)
         h = PANEL // 2
         img = cv2.resize(img, (int(img.shape[1] * h / img.shape[0]), h))
-        cv2.putText(img, cam.name, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(img, f"camera {cam.name}", (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1,
+                    cv2.LINE_AA)
         cams.append(img)
     top = np.concatenate(cams, axis=1) if cams else np.zeros((PANEL // 2, 2 * PANEL, 3), np.uint8)
     lidar = lidar_top_view(frame["lidar.points"], frame["lidar.num_points"], schema) if "lidar.points" in frame \
         else np.zeros((schema.layout.size_px, schema.layout.size_px, 3), np.uint8)
     bev = bev_colour(frame["bev.masks"], schema)
-    txt = np.zeros((PANEL, PANEL, 3), np.uint8)
-    lines = [f"step {int(frame['step'])}", f"speed {float(frame['speed']):.1f} m/s",
-             "final t/s/b " + " ".join(f"{x:+.2f}" for x in frame["action.final"]),
-             f"rule {'OVERRIDE' if frame['rule_override'] else '-'}",
-             f"route {100 * float(frame['route.completion']):.0f}%"]
-    for i, line in enumerate(lines):
-        cv2.putText(txt, line, (6, 20 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
+    for img, name in ((lidar, "LiDAR from above"), (bev, "BEV (ground truth)")):
+        cv2.putText(img, name, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    lines = [ln for ln in frame_lines(frame) if not ln.startswith("episode ")]
+    txt = text_panel(lines, lidar.shape[0], PANEL)[: lidar.shape[0]]
     bottom = np.concatenate([lidar, bev, txt], axis=1)
     w = max(top.shape[1], bottom.shape[1])
     pad = lambda a: np.pad(a, ((0, 0), (0, w - a.shape[1]), (0, 0)))  # noqa: E731
@@ -91,6 +90,13 @@ def preview_episode(scenario: str, seed: int, out, *, png: bool = False, max_ste
     sink = _ListSink()
     outcome = runner.run(EpisodePlan(episode_id or f"preview-{scenario}-s{seed}", scenario, seed), sink)
     panels = [preview_panel(f, runner.schema) for f in sink.frames]
+    # the last seconds of a video say how the episode ended
+    words = f"outcome: {outcome.outcome}, route driven {100 * outcome.route_completion:.0f}%"
+    n_last = max(1, int(round(OUTCOME_SECONDS * fps / every)))
+    for i in range(max(0, len(panels) - n_last), len(panels)):
+        panels[i] = np.concatenate([banner_strip(words, panels[i].shape[1]), panels[i]], axis=0)
+    if len(panels) > n_last:  # every frame of a video the same size
+        panels[:-n_last] = [np.pad(p, ((40, 0), (0, 0), (0, 0))) for p in panels[:-n_last]]
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if png:
@@ -103,5 +109,5 @@ def preview_episode(scenario: str, seed: int, out, *, png: bool = False, max_ste
             for p in panels:
                 p = np.pad(p, ((0, h - p.shape[0]), (0, w - p.shape[1]), (0, 0)))
                 wr.append_data(cv2.cvtColor(p, cv2.COLOR_BGR2RGB))
-    return {"frames": len(panels), "outcome": outcome.outcome, "route_completion": outcome.route_completion,
-            "path": str(out)}
+    return {"frames": len(panels), "written_frames": 1 if png else len(panels), "outcome": outcome.outcome,
+            "route_completion": outcome.route_completion, "path": str(out)}

@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from schemas import FrameSchema, SchemaError
+from schemas import COMMANDS, RULE_IDS, FrameSchema, SchemaError
 
 TILE = 192
 CAMERA_HEIGHT = 144
@@ -19,10 +19,74 @@ BEV_COLOURS = (("road", (90, 90, 90)), ("route", (200, 120, 40)), ("lane", (255,
                ("vehicle.t-1", (40, 180, 40)), ("pedestrian.t-1", (40, 200, 220)), ("tl.t-1", (40, 40, 220)))
 
 
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+TEXT_SCALE = 0.45
+LINE_PX = 19
+
+
 def _label(img: np.ndarray, text: str) -> np.ndarray:
     img = np.ascontiguousarray(img)
-    cv2.rectangle(img, (0, 0), (img.shape[1], 14), (0, 0, 0), -1)
-    cv2.putText(img, text, (3, 11), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.rectangle(img, (0, 0), (img.shape[1], 17), (0, 0, 0), -1)
+    cv2.putText(img, text, (3, 13), FONT, TEXT_SCALE, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
+
+
+CHANNEL_WORDS = {"road": "road surface", "route": "route ahead", "lane": "lane markings"}
+KIND_WORDS = {"vehicle": "vehicles", "pedestrian": "pedestrians", "tl": "traffic lights"}
+
+
+def channel_label(c, layout) -> str:
+    """A BEV channel's tile label in words: `vehicle.t-16: 1.5 s ago`, `road surface`."""
+    if c.name in CHANNEL_WORDS:
+        return CHANNEL_WORDS[c.name]
+    kind = c.name.split(".")[0]
+    if c.history is not None and layout.history_steps and layout.queue_hz:
+        ago = (-layout.history_steps[c.history] - 1) / layout.queue_hz
+        return f"{KIND_WORDS.get(kind, kind)}, {'now' if ago <= 0 else f'{ago:.1f} s ago'}"
+    return c.name
+
+
+def _action_words(a) -> str:
+    t, s, b = (float(x) for x in np.asarray(a, np.float64).reshape(-1)[:3])
+    return f"throttle {t:.2f}, steer {s:+.2f}, brake {b:.2f}"
+
+
+def frame_lines(frame: dict) -> list[str]:
+    """A frame's measurements and actions in words and units (what the text panel of a picture shows)."""
+    lines = []
+    if "episode_id" in frame:
+        lines.append(f"episode {frame['episode_id']}")
+    if "step" in frame:
+        lines.append(f"policy step {int(frame['step'])}")
+    if "speed" in frame:
+        lines.append(f"speed {float(frame['speed']):.1f} m/s")
+    if "command" in frame:
+        c = int(frame["command"])
+        lines.append(f"command: {COMMANDS.get(c, f'unknown ({c})').replace('_', ' ')}")
+    if "route.completion" in frame:
+        lines.append(f"route driven: {100 * float(frame['route.completion']):.0f}%")
+    if "action.final" in frame:
+        lines.append("applied: " + _action_words(frame["action.final"]))
+    if "action.teacher" in frame:
+        lines.append("policy's own: " + _action_words(frame["action.teacher"]))
+    if "rule_override" in frame:
+        if bool(frame["rule_override"]):
+            why = RULE_IDS.get(int(frame.get("rule_id", 0)), "?").replace("_", " ")
+            lines.append(f"safety rule: overrode the policy ({why})")
+        else:
+            lines.append("safety rule: did not fire")
+    if "event.collision" in frame:
+        lines.append("collision: yes" if bool(frame["event.collision"]) else "collision: no")
+    return lines
+
+
+def text_panel(lines: list[str], height: int, min_width: int) -> np.ndarray:
+    """Lines of text on black, as wide as the longest line needs (never cut at the edge)."""
+    width = max([min_width] + [cv2.getTextSize(ln, FONT, TEXT_SCALE, 1)[0][0] + 12 for ln in lines])
+    height = max(height, 8 + LINE_PX * len(lines))
+    img = np.zeros((height, width, 3), np.uint8)
+    for i, line in enumerate(lines):
+        cv2.putText(img, line, (6, 18 + LINE_PX * i), FONT, TEXT_SCALE, (230, 230, 230), 1, cv2.LINE_AA)
     return img
 
 
@@ -46,23 +110,12 @@ def _feature_tile(x: np.ndarray, name: str) -> np.ndarray:
     a = np.asarray(x, np.float32).mean(axis=0)
     a = a / (a.max() + 1e-8) * 255
     img = cv2.applyColorMap(a.astype(np.uint8), cv2.COLORMAP_VIRIDIS)
-    return _label(cv2.resize(img, (TILE, TILE), interpolation=cv2.INTER_NEAREST), f"{name} mean of {x.shape[0]}")
+    return _label(cv2.resize(img, (TILE, TILE), interpolation=cv2.INTER_NEAREST),
+                  f"teacher {name}, mean of {x.shape[0]} ch")
 
 
-def _text_tile(frame: dict) -> np.ndarray:
-    img = np.zeros((TILE, TILE * 2, 3), np.uint8)
-    lines = []
-    for k in ("episode_id", "step", "speed", "command", "action.final", "action.teacher", "rule_override",
-              "rule_id", "route.completion", "event.collision"):
-        if k in frame:
-            v = frame[k]
-            if not isinstance(v, str):
-                a = np.asarray(v)
-                v = np.round(a, 3).tolist() if a.dtype.kind == "f" else a.tolist()
-            lines.append(f"{k}: {v}")
-    for i, line in enumerate(lines):
-        cv2.putText(img, line, (6, 18 + 17 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (230, 230, 230), 1, cv2.LINE_AA)
-    return img
+def _text_tile(frame: dict, notes: list[str]) -> np.ndarray:
+    return text_panel(frame_lines(frame) + notes, TILE, TILE * 2)
 
 
 def _rows(tiles: list[np.ndarray], width: int) -> list[np.ndarray]:
@@ -83,32 +136,53 @@ def _rows(tiles: list[np.ndarray], width: int) -> list[np.ndarray]:
     return out
 
 
-def render_frame_grid(frame: dict, schema: FrameSchema, features: tuple[str, ...] = FEATURE_TAPS) -> np.ndarray:
-    """An RGB uint8 picture of one frame: cameras, colour BEV, each BEV channel labelled, a few teacher maps."""
+def render_frame_grid(frame: dict, schema: FrameSchema, features: tuple[str, ...] = FEATURE_TAPS,
+                      banner: str | None = None) -> np.ndarray:
+    """An RGB uint8 picture of one frame: cameras, colour BEV, each BEV channel the simulator produces
+    (labelled; the others are named once in the text panel), a few teacher maps, measurements and actions in
+    words. `banner`: a line drawn large across the top (an episode's outcome on its last frames)."""
     tiles_top = []
     for cam in schema.config.cameras:
         key = f"camera.{cam.name}.image"
         if key in frame:
             img = cv2.cvtColor(np.asarray(frame[key], np.uint8), cv2.COLOR_RGB2BGR)
             w = round(img.shape[1] * CAMERA_HEIGHT / img.shape[0])
-            tiles_top.append(_label(cv2.resize(img, (w, CAMERA_HEIGHT), interpolation=cv2.INTER_AREA), cam.name))
+            tiles_top.append(_label(cv2.resize(img, (w, CAMERA_HEIGHT), interpolation=cv2.INTER_AREA), f"camera {cam.name}"))
     tiles = []
+    notes = []
     if "bev.masks" in frame:
         masks = np.asarray(frame["bev.masks"], np.uint8)
         if masks.shape != schema.layout.shape:
             raise SchemaError(f"bev.masks has shape {masks.shape}, "
                               f"layout {schema.layout.name} is {schema.layout.shape}")
-        tiles.append(_label(cv2.resize(bev_colour(masks, schema), (TILE, TILE), interpolation=cv2.INTER_NEAREST), "BEV"))
+        tiles.append(_label(cv2.resize(bev_colour(masks, schema), (TILE, TILE), interpolation=cv2.INTER_NEAREST),
+                            f"BEV, {schema.layout.size_px / schema.layout.px_per_m:.0f} m across"))
+        absent = [c.name for c in schema.layout.channels if not c.produced]
         for ch, c in zip(masks, schema.layout.channels):
-            tiles.append(_label(_grey_tile(ch), c.name + ("" if c.produced else " (n/a)")))
+            if c.produced:
+                tiles.append(_label(_grey_tile(ch), channel_label(c, schema.layout)))
+        if absent:
+            kinds = sorted({KIND_WORDS.get(n.split(".")[0], n.split(".")[0]) for n in absent})
+            notes.append(f"not shown: {len(absent)} BEV channels ({', '.join(kinds)}),")
+            notes.append("  which highway-env never has (always empty)")
     for tap in features:
         key = f"teacher.{tap}"
         if key in frame and np.ndim(frame[key]) == 3:
             tiles.append(_feature_tile(frame[key], tap))
-    tiles.append(_text_tile(frame))
-    width = max(TILE * COLUMNS, sum(t.shape[1] for t in tiles_top))
+    tiles.append(_text_tile(frame, notes))
+    width = max(TILE * COLUMNS, sum(t.shape[1] for t in tiles_top), max(t.shape[1] for t in tiles))
     rows = _rows(tiles_top, width) + _rows(tiles, width)
+    if banner:
+        rows.insert(0, banner_strip(banner, width))
     return cv2.cvtColor(np.concatenate(rows, axis=0), cv2.COLOR_BGR2RGB)
+
+
+def banner_strip(text: str, width: int) -> np.ndarray:
+    """A strip of large white text on dark red (BGR)."""
+    img = np.zeros((40, width, 3), np.uint8)
+    img[:] = (30, 30, 140)
+    cv2.putText(img, text, (10, 28), FONT, 0.8, (255, 255, 255), 2, cv2.LINE_AA)
+    return img
 
 
 def save_png(img: np.ndarray, path) -> None:
@@ -116,8 +190,8 @@ def save_png(img: np.ndarray, path) -> None:
         raise SchemaError(f"could not write {path}")
 
 
-def export_episode_video(root, episode_id: str, path, fps: float | None = None, scale: float = 0.5,
-                         features: tuple[str, ...] = ("cnn1", "cnn3"), on_frame=None) -> int:
+def export_episode_video(root, episode_id: str, path, fps: float | None = None, scale: float = 1.0,
+                         features: tuple[str, ...] = FEATURE_TAPS, on_frame=None) -> int:
     """Write one episode as an mp4 of frame grids; returns the number of frames written.
     `on_frame(done, total)`, if given, after each frame."""
     import imageio.v2 as imageio
@@ -130,10 +204,17 @@ def export_episode_video(root, episode_id: str, path, fps: float | None = None, 
     n = 0
     writer = None
     ids = ds.episodes["episode_id"].to_pylist()
-    total = int(ds.episodes["num_frames"][ids.index(episode_id)].as_py()) if episode_id in ids else 0
+    total, banner = 0, None
+    if episode_id in ids:
+        row = ds.episodes.slice(ids.index(episode_id), 1).to_pylist()[0]
+        total = int(row["num_frames"])
+        banner = f"outcome: {row['outcome']}, route driven {100 * float(row['route_completion']):.0f}%"
+    last = max(1, int(round(2.0 * fps)))  # the last 2 seconds state the outcome
     try:
         for frame in ds.episode_frames(episode_id, fields):
-            img = render_frame_grid(frame, ds.schema, features)
+            img = render_frame_grid(frame, ds.schema, features, banner=banner if n >= total - last else None)
+            if banner and n < total - last:  # the same size as the frames with the banner
+                img = np.pad(img, ((40, 0), (0, 0), (0, 0)))
             if scale != 1:
                 img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
             h, w = (math.ceil(d / 16) * 16 for d in img.shape[:2])  # codecs want multiples of 16

@@ -27,7 +27,8 @@ class Finding:
     message: str
 
     def __str__(self) -> str:
-        return f"{self.file}: {self.message}" if self.file else self.message
+        return f"{self.file}: {self.message}" if self.file and not self.message.startswith(self.file) \
+            else self.message
 
 
 @dataclass
@@ -159,9 +160,9 @@ def validate_dataset(root, check_values: bool = True, cache_dir=None, on_shard=N
     idx_counts = dict(zip(*np.unique(np.asarray(index["shard"].to_pylist(), dtype=object), return_counts=True))) \
         if index.num_rows else {}
     if {k: int(v) for k, v in idx_counts.items()} != shard_frames:
-        rep.problem("index_mismatch", "index.parquet", "does not match the shards (rows per shard differ); "
+        rep.problem("index_mismatch", "index.parquet", "index.parquet does not match the shards (rows per shard differ); "
                     "run `drivekit index ROOT --rebuild`")
     if sorted(episodes["episode_id"].to_pylist()) != sorted(e for e, s in where.items() for _ in s):
         rep.problem("episodes_mismatch", "episodes.parquet",
-                    "does not match the shards' episodes; run `drivekit index ROOT --rebuild`")
+                    "episodes.parquet does not match the shards' episodes; run `drivekit index ROOT --rebuild`")
     return rep
