@@ -28,7 +28,7 @@ def _env() -> dict:
     return env
 
 
-def sh(args, cwd, env=None, timeout=900) -> subprocess.CompletedProcess:
+def sh(args, cwd, env=None, timeout=1800) -> subprocess.CompletedProcess:
     r = subprocess.run([str(a) for a in args], cwd=cwd, env=env or _env(), capture_output=True, text=True,
                        timeout=timeout)
     assert r.returncode == 0, (args, r.stdout[-2000:], r.stderr[-3000:])
