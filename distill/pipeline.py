@@ -63,6 +63,7 @@ class StudyResult:
     seconds: float
     rows: list = field(default_factory=list)
     study: dict = field(default_factory=dict)  # summary.json / results.md / ds.png with intervals
+    reused: list = field(default_factory=list)  # what a rerun into the same folder found done and kept
 
 
 def distill_schema(exp: dict) -> FrameSchemaConfig:
@@ -106,6 +107,9 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     tcfg_d = exp["teacher"]
     teacher_dir = out / "teacher"
     teacher = teacher_dir / "teacher.pt"
+    reused = []
+    if teacher.exists():
+        reused.append(f"teacher {teacher}")
     if not teacher.exists():
         tcfg = TeacherTrainConfig.from_yaml()
         tcfg = replace(tcfg, bev_layout=exp.get("bev_layout", tcfg.bev_layout),
@@ -131,7 +135,9 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
 
     sha = checkpoint_sha256(teacher)
     cfg = CollectConfig(store_every=int(d.get("store_every", 5)), max_steps=d.get("max_steps"), schema=distill_schema(exp))
-    if not (DatasetLocation(zarr_root).exists("dataset.json") and _complete(zarr_root, len(plans))):
+    if DatasetLocation(zarr_root).exists("dataset.json") and _complete(zarr_root, len(plans)):
+        reused.append(f"distillation data {zarr_root}")
+    else:
         log(f"[2/5] distillation data: {len(plans)} episodes, teacher + rule, into {zarr_root}")
         collect(zarr_root, plans, cfg, functools.partial(TeacherPolicy, str(teacher)), workers=workers, resume=True,
                 progress=progress, manifest_extra={"teacher_sha256": sha, "teacher": {"path": str(teacher), "sha256": sha},
@@ -140,7 +146,9 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     datasets["zarr"] = str(zarr_root)
     if "mcap" in d.get("formats", []):
         mcap_root = out / "data" / "distill-mcap"
-        if not (mcap_root / "dataset.json").exists():
+        if (mcap_root / "dataset.json").exists():
+            reused.append(f"MCAP copy {mcap_root}")
+        else:
             log(f"      lossless copy as MCAP: {mcap_root}")
             convert_dataset(zarr_root, mcap_root, to="mcap")
         datasets["mcap"] = str(mcap_root)
@@ -149,8 +157,12 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     # 4. agents ------------------------------------------------------------------------------------------------
     tr = exp["train"]
     runs = {name: str(out / "runs" / name) for name in exp["agents"]}
-    todo = [name for name in exp["agents"]
-            if not ((out / "runs" / name / "last.pt").exists() and (out / "runs" / name / "done").exists())]
+    todo = []
+    for name in exp["agents"]:
+        if (out / "runs" / name / "last.pt").exists() and (out / "runs" / name / "done").exists():
+            reused.append(f"trained agent {runs[name]}")
+        else:
+            todo.append(name)
     jobs = [dict(name=name, zarr_root=str(zarr_root), teacher=str(teacher), run_dir=runs[name], tr=tr, scale=scale,
                  progress=progress) for name in todo]
     parallel = max(1, min(int(tr.get("parallel", 1)), len(jobs)))
@@ -202,6 +214,7 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
                 results.append(EvalResult(d["agent"], d["benchmark"], d["split"], d["use_rule"], d["summary"],
                                           d["per_family"], failures=d.get("failures", []),
                                           videos=[{"path": str(v)} for v in vids]))
+                reused.append(f"closed-loop results {eval_dir / row}")
                 continue
         log(f"[4/5] closed loop: {ROW_NAMES.get(row, row)} ({'with' if rule else 'without'} rule), {n_eval} episodes")
         factory, _ = agent_factory(spec)
@@ -213,7 +226,9 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     stage_done("eval")
     md = markdown_table(results, title_col="method")
     header = (f"# {exp['name']}: closed loop on `{bench}`/{ev.get('split', 'eval')} (held-out seeds), "
-              f"{n_eval} episodes per row, scale {scale}\n\n")
+              f"{n_eval} episodes per row, scale {scale}"
+              + (f", at most {ev['max_steps']} steps each (still driving at the cap: a timeout, not a success)"
+                 if ev.get("max_steps") else "") + "\n\n")
     (out / "results.md").write_text(header + md)
     (out / "results.json").write_text(json.dumps([r.to_dict() for r in results], indent=2))
 
@@ -248,7 +263,8 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     ds = open_dataset(zarr_root)
     save_png(render_frame_grid(ds.read_frame(min(5, len(ds) - 1)), ds.schema), out / "frame.png")
     return StudyResult(str(out), str(teacher), datasets, runs, str(out / "results.md"), str(out / "results.json"),
-                       preview, time.perf_counter() - t_start, [r.to_dict() for r in results], study=study_files)
+                       preview, time.perf_counter() - t_start, [r.to_dict() for r in results], study=study_files,
+                       reused=reused)
 
 
 def _train_agent(name: str, zarr_root: str, teacher: str, run_dir: str, tr: dict, scale: float,

@@ -72,11 +72,16 @@ def test_tiny_study_end_to_end(tmp_path):
     assert abs(s["driveadapter_vs_teacher_rule_ds"] - ds["driveadapter"] / ds["teacher+rule"]) < 1e-9
     assert (out / "study" / "ds.png").stat().st_size > 0 and "[" in (out / "study" / "results.md").read_text()
 
-    # resume: a second run over the same folder trains and evaluates nothing again
     before = (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns
-    r2 = subprocess.run([sys.executable, "-m", "cli.main", "study", "--experiment", "tiny", "--out", str(out), "--quiet"],
-                        capture_output=True, text=True, timeout=900, cwd=Path(__file__).resolve().parents[1])
-    assert r2.returncode == 0, r2.stderr[-3000:]
-    assert "[3/5] training" not in r2.stdout and "[4/5] closed loop" not in r2.stdout
-    assert (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns == before
+    assert "capped at 30 policy steps" in r.stdout and "at most 30 steps each" in md
+    # a rerun into the same folder says what it reuses; --json gives the summary alone on stdout
+    again = subprocess.run([sys.executable, "-m", "cli.main", "study", "--experiment", "tiny", "--out", str(out),
+                            "--quiet", "--json"], capture_output=True, text=True, timeout=900,
+                           cwd=Path(__file__).resolve().parents[1])
+    assert again.returncode == 0, again.stderr[-3000:]
+    summary = json.loads(again.stdout)
+    assert summary["out"] == str(out) and [row["agent"] for row in summary["rows"]] == ["Teacher + Rule", "DriveAdapter"]
+    kinds = [x.split(" ")[0] for x in summary["reused"]]
+    assert kinds == ["teacher", "distillation", "MCAP", "trained", "closed-loop", "closed-loop"], summary["reused"]
+    assert (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns == before  # nothing trained again
     assert json.loads((out / "study" / "summary.json").read_text())["agents"] == s["agents"]
