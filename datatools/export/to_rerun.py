@@ -47,7 +47,7 @@ def export_rerun(root, out, *, episodes: list[str] | None = None, overwrite: boo
     """Write the dataset at `root` (or the listed episodes) as one Rerun recording at `out`.
     Returns counts: episodes, frames, and the number of entities logged per kind."""
     rr = require("rerun", "rerun")
-    from datatools.inspect.render import bev_colour
+    from datatools.bev.colour import bev_colour
     from datatools.store import open_dataset
 
     out = Path(out)

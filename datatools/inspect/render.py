@@ -9,14 +9,13 @@ import cv2
 import numpy as np
 
 from schemas import COMMANDS, RULE_IDS, FrameSchema, SchemaError
+from datatools.bev.colour import BEV_COLOURS, bev_colour  # noqa: F401 (the palette, shared with viewers)
 
 TILE = 192
 CAMERA_HEIGHT = 144
 COLUMNS = 8
 FEATURE_TAPS = ("cnn0", "cnn1", "cnn2", "cnn3")
 # colour BEV in Roach's style: (channel prefix, BGR)
-BEV_COLOURS = (("road", (90, 90, 90)), ("route", (200, 120, 40)), ("lane", (255, 255, 255)),
-               ("vehicle.t-1", (40, 180, 40)), ("pedestrian.t-1", (40, 200, 220)), ("tl.t-1", (40, 40, 220)))
 
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -92,17 +91,6 @@ def text_panel(lines: list[str], height: int, min_width: int) -> np.ndarray:
 
 def _grey_tile(channel: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(cv2.resize(channel, (TILE, TILE), interpolation=cv2.INTER_NEAREST), cv2.COLOR_GRAY2BGR)
-
-
-def bev_colour(masks: np.ndarray, schema: FrameSchema) -> np.ndarray:
-    """The BEV as one BGR picture (later layers drawn over earlier ones)."""
-    names = schema.layout.channel_names
-    out = np.zeros(masks.shape[1:] + (3,), np.uint8)
-    for name, colour in BEV_COLOURS:
-        if name in names:
-            m = masks[names.index(name)] > 0
-            out[m] = colour
-    return out
 
 
 def _feature_tile(x: np.ndarray, name: str) -> np.ndarray:

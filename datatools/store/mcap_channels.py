@@ -341,7 +341,7 @@ class BevColourTopic(TopicCodec):
     view_only = True
 
     def __init__(self, schema: FrameSchema, spec: FieldSpec):
-        from datatools.inspect.render import bev_colour  # the one palette (datatools.inspect imports no store)
+        from datatools.bev.colour import bev_colour  # the one palette
 
         self.colour = lambda masks: bev_colour(masks, schema)
         self.spec = spec
