@@ -140,6 +140,6 @@ def test_cli_train_and_its_one_line_errors(tmp_path, expert_root):
                                    str(tmp_path / "d.pt"), "--quiet"])
     from schemas.errors import DatasetNotFoundError
 
-    assert bad.exit_code == DatasetNotFoundError.exit_code == 2 and "Traceback" not in bad.output
+    assert bad.exit_code == DatasetNotFoundError.exit_code == 7 and "Traceback" not in bad.output  # 7: not found
     assert len(bad.output.strip().splitlines()) == 1 and f"no dataset at {tmp_path / 'nothing'}" in bad.output
     assert not (tmp_path / "d.pt").exists()
