@@ -33,5 +33,38 @@ for _mod in (dataset_cmds, sim_cmds, collect_cmds, teacher_cmds, distill_cmds, e
     _mod.register(app)
 
 
+def main() -> None:
+    """The `drivekit` entry point: run the command, then leave without the native teardown race.
+
+    pyarrow's CPU and I/O thread pools (C++ std::threads, started by the first parquet read) are destroyed by
+    C++ static destructors after Python has finalized; a pool worker still joinable then makes libstdc++ call
+    std::terminate ("terminate called without an active exception", exit 134), intermittently and more often
+    on a loaded machine. So every exit path, success or error, runs Python's own exit handlers (zarr's event
+    loop, multiprocessing, temp files), flushes stdout/stderr and ends the process with os._exit: the exit
+    code is the command's, and no native destructor runs against a live thread."""
+    import atexit
+    import os
+    import sys
+
+    try:
+        app()
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if not isinstance(e.code, (int, type(None))):
+            print(e.code, file=sys.stderr)
+    except KeyboardInterrupt:
+        code = 130
+    try:
+        atexit._run_exitfuncs()
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except Exception:
+                pass
+        os._exit(code)
+
+
 if __name__ == "__main__":
-    app()
+    main()

@@ -24,6 +24,7 @@ from fsspec.implementations.local import LocalFileSystem
 
 from schemas import (MANIFEST_NAME, SHARDS_DIR, TMP_PREFIX, DatasetManifest, DatasetNotFoundError, SchemaError,
                      atomic_write_bytes)
+from schemas.errors import short_reason
 from schemas.manifest import read_manifest
 
 from .formats import format_of
@@ -83,7 +84,15 @@ class DatasetLocation:
     def read_table(self, rel: str) -> pa.Table | None:
         if not self.exists(rel):
             return None
-        return pq.read_table(io.BytesIO(self.read_bytes(rel)))
+        # an Arrow buffer, not a Python file object, and no thread pool: the tables are small, and a read
+        # through a Python file on Arrow's pools is what leaves native threads busy at interpreter exit
+        try:
+            return pq.read_table(pa.BufferReader(self.read_bytes(rel)), use_threads=False)
+        except (pa.ArrowException, OSError) as e:  # zero bytes, truncated footer, garbage
+            if isinstance(e, OSError) and not isinstance(e, pa.ArrowException) and e.errno is not None:
+                raise  # a real I/O error (permission, disk): the CLI reports it as such
+            raise SchemaError(f"{self.join(rel)}: unreadable table ({short_reason(e)}); "
+                              f"run `drivekit index {self.url} --rebuild`") from None
 
     def write_table(self, rel: str, table: pa.Table) -> None:
         buf = io.BytesIO()

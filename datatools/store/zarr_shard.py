@@ -419,17 +419,20 @@ class _ChunkDecoder:
             self.sync = False
 
     def decode(self, c: int) -> np.ndarray:
+        """Chunk c, decoded. Only chunks under a shard's recorded rows are ever asked for, and the writer
+        writes every one of those (write_empty_chunks, and end_episode flushes before recording the
+        episode): a missing chunk file is damage, never the fill value zarr would make up for it."""
+        key = self.md.encode_chunk_key((c,) + (0,) * (self.ndim - 1))
         if not self.sync:
+            if not _gather([self.array._async_array.store_path.store.exists(
+                    f"{self.array._async_array.store_path.path}/{key}".lstrip("/"))])[0]:
+                raise CorruptShardError(f"field {self.array.basename!r} chunk {c} is missing")
             r = self.chunk_shape[0]
             return self.array[c * r:(c + 1) * r]
-        key = self.md.encode_chunk_key((c,) + (0,) * (self.ndim - 1))
         try:
             raw = (self.dir / key).read_bytes()
-        except FileNotFoundError:  # never written: the fill value, as zarr would return
-            out = np.empty(self.chunk_shape, dtype=object if self.spec.dtype.to_native_dtype() == object
-                           else self.spec.dtype.to_native_dtype())
-            out.fill(self.spec.fill_value)
-            return out
+        except FileNotFoundError:
+            raise CorruptShardError(f"field {self.array.basename!r} chunk {c} is missing") from None
         buf = self.prototype.buffer.from_bytes(raw)
         for codec in self.bytes_bytes:
             buf = codec._decode_sync(buf, self.spec)
@@ -567,8 +570,8 @@ class ZarrShardReader:
         try:
             decoder = self._decoders.get(name) or self._decoders.setdefault(name, _ChunkDecoder(self.array(name)))
             data = decoder.decode(c)[: self._chunk_slice(name, c).stop - c * self.chunk_rows(name)]
-        except CorruptShardError:
-            raise
+        except CorruptShardError as e:
+            raise CorruptShardError(f"{self.path}: {e}") from None
         except Exception as e:  # crc32c mismatch, truncated chunk, codec error
             raise CorruptShardError(f"{self.path}: field {name!r} chunk {c} unreadable "
                                     f"({type(e).__name__}: {e})") from None
