@@ -62,10 +62,13 @@ class DatasetManifest:
         if d["version"] != MANIFEST_VERSION:
             raise UnknownVersionError(f"{source}: manifest version {d['version']!r} is not known "
                                       f"(this drivekit reads version {MANIFEST_VERSION}); upgrade drivekit")
-        sv = d.get("schema", {}).get("version")
+        schema = d.get("schema")
+        sv = schema.get("version") if isinstance(schema, dict) else FRAME_SCHEMA_VERSION
         if sv != FRAME_SCHEMA_VERSION:
             raise UnknownVersionError(f"{source}: frame schema version {sv!r} is not known "
                                       f"(this drivekit reads version {FRAME_SCHEMA_VERSION}); upgrade drivekit")
+        from .manifest_model import check_manifest
+        check_manifest(d, source)  # every member's type, in one place
         known = set(DatasetManifest.__dataclass_fields__)
         return DatasetManifest(**{k: v for k, v in d.items() if k in known})
 
