@@ -31,7 +31,7 @@ def register(app: typer.Typer) -> None:
     def episodes(root: str = typer.Argument(..., help="dataset root"),
                  where: Optional[str] = typer.Option(None, "--where", help="filter, e.g. \"outcome == 'collision' "
                                                                            "and route_completion > 0.5\""),
-                 limit: int = typer.Option(50, help="rows to print (0: all)")) -> None:
+                 limit: int = typer.Option(50, min=0, help="rows to print (0: all)")) -> None:
         """List episodes (episodes.parquet), optionally filtered."""
         from rich.table import Table
 
@@ -105,7 +105,7 @@ def register(app: typer.Typer) -> None:
     @handle_errors
     def show(root: str = typer.Argument(..., help="dataset root"),
              frame: int = typer.Option(0, "--frame", "-f", help="global frame row"),
-             out: Path = typer.Option(Path("frame.png"), "--out", "-o", help="PNG to write")) -> None:
+             out: Path = typer.Option(Path("frame.png"), "--out", "-o", dir_okay=False, help="PNG to write")) -> None:
         """Render one frame (cameras, every BEV channel, teacher maps) to a PNG."""
         from datatools.inspect import render_frame_grid, save_png
         from datatools.store import open_dataset
@@ -119,8 +119,8 @@ def register(app: typer.Typer) -> None:
     @handle_errors
     def video(root: str = typer.Argument(..., help="dataset root"),
               episode: str = typer.Option(..., "--episode", "-e", help="episode id"),
-              out: Path = typer.Option(Path("episode.mp4"), "--out", "-o", help="mp4 to write"),
-              fps: Optional[float] = typer.Option(None, help="frames per second (default: the dataset's)")) -> None:
+              out: Path = typer.Option(Path("episode.mp4"), "--out", "-o", dir_okay=False, help="mp4 to write"),
+              fps: Optional[float] = typer.Option(None, min=0.1, help="frames per second (default: the dataset's)")) -> None:
         """Export one episode as an mp4 of frame grids."""
         from datatools.inspect import export_episode_video
         n = export_episode_video(root, episode, out, fps=fps)

@@ -20,9 +20,9 @@ def register(app: typer.Typer) -> None:
         benchmark: str = typer.Option("default", help="benchmark name (configs/benchmarks/NAME.yaml)"),
         split: str = typer.Option("eval", help="benchmark split (held-out seeds)"),
         rule: bool = typer.Option(True, "--rule/--no-rule", help="apply the safety rule on the agent's action"),
-        workers: int = typer.Option(1, help="simulator processes"),
-        episodes: Optional[int] = typer.Option(None, help="episodes (default: the split's pairs once)"),
-        max_steps: Optional[int] = typer.Option(None, help="cap on policy steps per episode"),
+        workers: int = typer.Option(1, min=1, help="simulator processes"),
+        episodes: Optional[int] = typer.Option(None, min=1, help="episodes (default: the split's pairs once)"),
+        max_steps: Optional[int] = typer.Option(None, min=1, help="cap on policy steps per episode"),
         out: str = typer.Option("runs/eval", help="folder for per-episode JSON and the summary"),
         quiet: bool = typer.Option(False, help="no progress bar"),
         videos: int = typer.Option(0, min=0, help="also write the first K episodes of each agent as mp4"),
@@ -77,8 +77,8 @@ def register_study(app: typer.Typer) -> None:
     @app.command()
     @handle_errors
     def demo(out: str = typer.Option("demo-out", help="folder for everything the demo writes"),
-             scale: float = typer.Option(1.0, help="multiply episode counts and training steps"),
-             workers: Optional[int] = typer.Option(None, help="simulator processes"),
+             scale: float = typer.Option(1.0, min=0.01, help="multiply episode counts and training steps"),
+             workers: Optional[int] = typer.Option(None, min=1, help="simulator processes"),
              quiet: bool = typer.Option(False, help="no progress bars")) -> None:
         """The main job end to end at tiny size: expert data, teacher, distillation data (Zarr + MCAP),
         DriveAdapter training, closed-loop evaluation; prints where everything is."""
@@ -89,8 +89,8 @@ def register_study(app: typer.Typer) -> None:
     @handle_errors
     def study(out: str = typer.Option("runs/study", help="folder for everything the study writes"),
               experiment: str = typer.Option("study", help="configs/experiments/NAME.yaml or a YAML path"),
-              scale: float = typer.Option(1.0, help="multiply episode counts and training steps (bigger machines)"),
-              workers: Optional[int] = typer.Option(None, help="simulator processes"),
+              scale: float = typer.Option(1.0, min=0.01, help="multiply episode counts and training steps (bigger machines)"),
+              workers: Optional[int] = typer.Option(None, min=1, help="simulator processes"),
               quiet: bool = typer.Option(False, help="no progress bars")) -> None:
         """The paper's Tables 1, 4 and 5 on our benchmark: every agent trained and evaluated closed loop."""
         from distill.pipeline import run_study

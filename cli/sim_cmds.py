@@ -18,8 +18,8 @@ def register(app: typer.Typer) -> None:
                 seed: int = typer.Option(3, help="simulator seed"),
                 out: str = typer.Option("preview.mp4", "-o", "--out", help="output .mp4 (or .png with --png)"),
                 png: bool = typer.Option(False, "--png", help="write one frame grid as PNG instead of a video"),
-                max_steps: Optional[int] = typer.Option(None, help="cap on policy steps"),
-                every: int = typer.Option(1, help="render every K-th policy step")) -> None:
+                max_steps: Optional[int] = typer.Option(None, min=1, help="cap on policy steps"),
+                every: int = typer.Option(1, min=1, help="render every K-th policy step")) -> None:
         """Drive the expert on one scenario: cameras, LiDAR top view and BEV side by side."""
         from datatools.inspect.preview import preview_episode
 

@@ -30,11 +30,11 @@ def train(
     data: List[str] = typer.Option(..., "--data", help="dataset root with expert actions (repeat for several)"),
     out: str = typer.Option(..., "--out", help="teacher checkpoint to write (PATH.pt)"),
     config: Optional[str] = typer.Option(None, "--config", help="teacher recipe YAML (default configs/teacher/default.yaml)"),
-    epochs: Optional[int] = typer.Option(None, "--epochs", help="epochs (default: the recipe's)"),
+    epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="epochs (default: the recipe's)"),
     init: Optional[str] = typer.Option(None, "--init", help="start from this teacher checkpoint (warm start)"),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="continue from OUT.state when it exists"),
-    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="stop after this many optimizer steps"),
-    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads"),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, help="stop after this many optimizer steps"),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ) -> None:
     """Behaviour cloning of the expert on privileged BEV + measurements (resumable)."""
@@ -55,15 +55,15 @@ def train(
 @handle_errors
 def dagger(
     out: str = typer.Option(..., "--out", help="run folder (data, checkpoints, curves, figures)"),
-    rounds: Optional[int] = typer.Option(None, "--rounds", help="DAgger rounds after the BC round (default: recipe)"),
-    episodes_per_round: Optional[int] = typer.Option(None, "--episodes-per-round", help="episodes per DAgger round"),
-    expert_episodes: Optional[int] = typer.Option(None, "--expert-episodes", help="expert episodes of round 0"),
-    epochs: Optional[int] = typer.Option(None, "--epochs", help="epochs of every round's training"),
+    rounds: Optional[int] = typer.Option(None, "--rounds", min=0, help="DAgger rounds after the BC round (default: recipe)"),
+    episodes_per_round: Optional[int] = typer.Option(None, "--episodes-per-round", min=1, help="episodes per DAgger round"),
+    expert_episodes: Optional[int] = typer.Option(None, "--expert-episodes", min=1, help="expert episodes of round 0"),
+    epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="epochs of every round's training"),
     benchmark: str = typer.Option("default", "--benchmark", help="benchmark whose train split is driven"),
-    eval_episodes: int = typer.Option(18, "--eval-episodes",
+    eval_episodes: int = typer.Option(18, "--eval-episodes", min=0,
                                       help="eval-split episodes (spread over scenarios) per round's figures; 0: none"),
     config: Optional[str] = typer.Option(None, "--config", help="teacher recipe YAML"),
-    workers: int = typer.Option(2, "--workers", help="simulator processes"),
+    workers: int = typer.Option(2, "--workers", min=1, help="simulator processes"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
 ) -> None:
     """From scratch: expert data (BEV-only), behaviour cloning, then DAgger rounds; prints per-round figures."""
@@ -100,8 +100,8 @@ def register(app: typer.Typer) -> None:
         root: str = typer.Argument(..., help="dataset root whose teacher features to recompute"),
         teacher: str = typer.Option(..., "--teacher", help="teacher checkpoint PATH.pt"),
         out: Optional[str] = typer.Option(None, "--out", help="new dataset root (default: ROOT-teacher-<sha12>)"),
-        batch: int = typer.Option(64, "--batch", help="frames per teacher forward pass"),
-        threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads"),
+        batch: int = typer.Option(64, "--batch", min=1, help="frames per teacher forward pass"),
+        threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
         quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
     ) -> None:
         """Recompute the teacher taps + alpha/beta/value of a dataset with another teacher, into a new root."""

@@ -170,11 +170,13 @@ def load_yaml_with_base(path: str | Path, _seen: tuple = ()) -> dict:
     if path.resolve() in _seen:
         raise ConfigError(f"{path}: `base:` chain loops back to itself")
     try:
-        d = yaml.safe_load(path.read_text()) or {}
+        d = yaml.safe_load(path.read_text())
     except FileNotFoundError:
         raise ConfigError(f"config file {path} does not exist") from None
     except yaml.YAMLError as e:
         raise ConfigError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if d is None or d == {}:
+        raise ConfigError(f"{path}: the recipe is empty (no keys); give at least `base:` or one setting")
     if not isinstance(d, dict):
         raise ConfigError(f"{path}: a config must be a mapping of keys to values")
     base = d.pop("base", None)

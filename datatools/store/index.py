@@ -146,21 +146,51 @@ _CMP = {ast.Eq: pc.equal, ast.NotEq: pc.not_equal, ast.Lt: pc.less, ast.LtE: pc.
         ast.Gt: pc.greater, ast.GtE: pc.greater_equal}
 
 
+MAX_WHERE_CHARS = 10_000
+MAX_WHERE_DEPTH = 64
+
+
+def _short(expr: str, limit: int = 80) -> str:
+    return repr(expr if len(expr) <= limit else expr[:limit - 3] + "...")
+
+
+def _depth(tree: ast.AST) -> int:
+    """Nesting depth of a syntax tree, without recursion."""
+    deepest, todo = 0, [(tree, 1)]
+    while todo:
+        node, d = todo.pop()
+        deepest = max(deepest, d)
+        todo += [(c, d + 1) for c in ast.iter_child_nodes(node)]
+    return deepest
+
+
 def parse_where(expr: str, columns: list[str]) -> pc.Expression:
     """A pyarrow expression from a small Python-like filter: comparisons (== != < <= > >=, in, not in)
     of columns with literals, joined by and / or / not. Nothing is evaluated: the syntax tree is walked
     and anything else is refused."""
+    if len(expr) > MAX_WHERE_CHARS:
+        raise QueryError(f"--where: the filter is {len(expr)} characters long; at most {MAX_WHERE_CHARS} are read")
     try:
         tree = ast.parse(expr.strip(), mode="eval")
     except SyntaxError as e:
-        raise QueryError(f"--where {expr!r}: not a valid expression ({e.msg})") from None
+        raise QueryError(f"--where {_short(expr)}: not a valid expression ({e.msg})") from None
+    except (RecursionError, MemoryError):
+        raise QueryError(f"--where {_short(expr)}: nested too deeply") from None
+    depth = _depth(tree)
+    if depth > MAX_WHERE_DEPTH:
+        raise QueryError(f"--where {_short(expr)}: nested {depth} levels deep; at most {MAX_WHERE_DEPTH}")
 
     def literal(node):
+        value = None
         if isinstance(node, ast.Constant) and isinstance(node.value, (str, int, float, bool)):
-            return node.value
-        if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub) and isinstance(node.operand, ast.Constant) \
-                and isinstance(node.operand.value, (int, float)):
-            return -node.operand.value
+            value = node.value
+        elif isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub) \
+                and isinstance(node.operand, ast.Constant) and isinstance(node.operand.value, (int, float)):
+            value = -node.operand.value
+        if value is not None:
+            if isinstance(value, int) and not isinstance(value, bool) and not -2 ** 63 <= value < 2 ** 63:
+                raise QueryError(f"--where {_short(expr)}: {value} does not fit a 64-bit integer column")
+            return value
         raise QueryError(f"--where {expr!r}: expected a literal, got {ast.unparse(node)!r}")
 
     def column(node):
