@@ -12,6 +12,7 @@ import io
 import json
 import os
 import posixpath
+import re
 import shutil
 import tempfile
 import uuid
@@ -24,7 +25,7 @@ from fsspec.implementations.local import LocalFileSystem
 
 from schemas import (MANIFEST_NAME, SHARDS_DIR, TMP_PREFIX, DatasetManifest, DatasetNotFoundError, SchemaError,
                      atomic_write_bytes)
-from schemas.errors import short_reason
+from schemas.errors import DrivekitError, short_reason
 from schemas.manifest import read_manifest
 
 from .formats import format_of
@@ -36,10 +37,21 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("DRIVEKIT_CACHE") or Path(tempfile.gettempdir()) / "drivekit-cache")
 
 
+def _is_url(root: str) -> bool:
+    """A URL with a scheme (`s3://...`, `memory://...`, `simplecache::s3://...`); anything else is a local path."""
+    return bool(re.match(r"[A-Za-z][A-Za-z0-9+.\-]*(://|::)", root)) and "://" in root or root.startswith("file:")
+
+
 class DatasetLocation:
     def __init__(self, root, cache_dir: str | os.PathLike | None = None):
         self.url = os.fspath(root)
-        self.fs, self.path = fsspec.core.url_to_fs(self.url)
+        if _is_url(self.url):
+            try:
+                self.fs, self.path = fsspec.core.url_to_fs(self.url)
+            except (ImportError, ValueError) as e:  # e.g. s3:// without s3fs, an unknown protocol
+                raise DrivekitError(f"{self.url}: cannot open this URL ({short_reason(e)})") from None
+        else:  # a local path is a local path: no fsspec URL chaining on `::`
+            self.fs, self.path = LocalFileSystem(), os.path.abspath(self.url)
         self.is_local = isinstance(self.fs, LocalFileSystem)
         self.local_root = Path(self.path) if self.is_local else None
         key = hashlib.sha1(self.url.encode()).hexdigest()[:16]

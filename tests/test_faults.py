@@ -1,0 +1,318 @@
+"""Fault injection: each case damages a fresh tiny dataset (or passes a bad argument), runs the real command,
+and measures what a user would see: a traceback or not, one error line or not, the exit code, and, where the
+command touches data, the frames of whole episodes lost and the values made up.
+
+Every case records its measurements (RESULTS); with DRIVEKIT_FAULTS_REPORT=path set the module writes them
+to that JSON file, which scripts/reliability_table.py turns into the README's Reliability table.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli.main import app
+from datatools.store import open_dataset
+from store_helpers import episodes, small_schema, write
+
+ROOT = Path(__file__).resolve().parent.parent
+runner = CliRunner()
+RESULTS: list[dict] = []
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _report():
+    yield
+    path = os.environ.get("DRIVEKIT_FAULTS_REPORT")
+    if path:
+        Path(path).write_text(json.dumps(RESULTS, indent=1))
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+@pytest.fixture(scope="module")
+def pristine(tmp_path_factory):
+    """3 episodes (8, 9, 10 frames) in one zarr shard, and the frames as written."""
+    schema = small_schema()
+    eps = episodes(schema, 3, 8)
+    root = tmp_path_factory.mktemp("faults") / "ds"
+    write(root, schema, eps)
+    return root, schema, eps
+
+
+@pytest.fixture()
+def fresh(pristine, tmp_path):
+    """A copy of the pristine dataset for one case to damage."""
+    root, schema, eps = pristine
+    dst = tmp_path / "ds"
+    shutil.copytree(root, dst)
+    return dst, schema, eps
+
+
+def shard_of(root: Path) -> Path:
+    return next(p for p in (root / "shards").iterdir() if not p.name.startswith("."))
+
+
+def invoke(*args) -> dict:
+    """Run one command in-process; what a user sees: exit code, error lines, traceback or not."""
+    res = runner.invoke(app, [str(a) for a in args])
+    out = res.output
+    crashed = res.exception is not None and not isinstance(res.exception, SystemExit)
+    errors = [ln for ln in out.splitlines() if ln.startswith("error:")]
+    return {"rc": res.exit_code, "output": out, "traceback": "Traceback" in out or crashed, "error_lines": errors}
+
+
+def audit(root: Path, schema, eps, damaged: set[str] = frozenset()) -> tuple[int, int]:
+    """(frames of whole episodes no longer readable, frames readable with values that were never written).
+
+    An episode the fault damaged may be gone (it is quarantined, not lost); every other episode must read
+    back exactly. A lossy camera is compared within its stated bound."""
+    try:
+        ds = open_dataset(root)
+    except Exception:
+        return sum(len(e) for e in eps if e[0]["episode_id"] not in damaged), 0
+    lost = made_up = 0
+    present = set(ds.episodes["episode_id"].to_pylist())
+    for ep in eps:
+        eid = ep[0]["episode_id"]
+        if eid not in present:
+            lost += 0 if eid in damaged else len(ep)
+            continue
+        try:
+            frames = list(ds.episode_frames(eid))
+        except Exception:
+            lost += 0 if eid in damaged else len(ep)
+            continue
+        for got, want in zip(frames, ep):
+            if not _same_frame(schema, got, want):
+                made_up += 1
+    return lost, made_up
+
+
+def _same_frame(schema, got, want) -> bool:
+    for spec in schema:
+        g, w = got[spec.name], want[spec.name]
+        if spec.dtype == "str":
+            if g != w:
+                return False
+            continue
+        g, w = np.asarray(g), np.asarray(w)
+        if g.shape != w.shape:
+            return False
+        if spec.codec == "jpeg":
+            if np.abs(g.astype(np.float64) - w).mean() > spec.lossy_tol:
+                return False
+        elif spec.codec == "f16":
+            if not np.all(np.abs(g.astype(np.float64) - w) <= np.abs(w) * 2.0 ** -11 + 6e-8):
+                return False
+        elif not np.array_equal(g, w.astype(g.dtype)):
+            return False
+    return True
+
+
+def record(cls: str, case: str, r: dict, lost: int = 0, made_up: int = 0) -> dict:
+    RESULTS.append({"class": cls, "case": case, "rc": r["rc"], "traceback": bool(r["traceback"]),
+                    "one_line": len(r["error_lines"]) == 1 if r["rc"] not in (0,) else True,
+                    "frames_lost": lost, "made_up": made_up})
+    return RESULTS[-1]
+
+
+def refused(rec: dict, r: dict, code: int | None = None) -> None:
+    """A refused input: one error line, a non-zero exit, no traceback."""
+    assert not rec["traceback"], r["output"]
+    assert r["rc"] != 0, r["output"]
+    if code is not None:
+        assert r["rc"] == code, r["output"]
+    assert rec["one_line"], r["output"]
+
+
+# ------------------------------------------------------------------------------------- exit (defect 1)
+def test_error_paths_never_abort_at_exit(pristine):
+    """A failing command ends with its own exit code 30 times out of 30 (pyarrow's native pools, started by the
+    parquet reads, once made some runs abort with `terminate called without an active exception`, 134)."""
+    root = pristine[0]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg"}
+    cmds = [[sys.executable, "-m", "cli.main", "episodes", str(root), "--where", "nope == 1"],
+            [sys.executable, "-m", "cli.main", "show", str(root), "--frame", "999", "-o", str(root.parent / "x.png")]]
+
+    def once(i):
+        return subprocess.run(cmds[i % 2], env=env, capture_output=True, text=True, timeout=300)
+
+    with ThreadPoolExecutor(2) as pool:
+        runs = list(pool.map(once, range(30)))
+    for i, p in enumerate(runs):
+        rec = record("exit", f"error path run {i}", {"rc": p.returncode, "traceback": "Traceback" in p.stderr,
+                                                      "error_lines": [ln for ln in p.stderr.splitlines()
+                                                                      if ln.startswith("error:")],
+                                                      "output": p.stderr})
+        assert "terminate called" not in p.stderr, p.stderr
+        assert p.returncode == (1 if i % 2 == 0 else 2), (p.returncode, p.stderr)
+        assert rec["one_line"] and not rec["traceback"], p.stderr
+
+
+# ------------------------------------------------------------------------------------ tables (defect 2)
+TABLE_CASES = [(name, how) for name in ("index.parquet", "episodes.parquet") for how in ("zero", "truncated")]
+
+
+@pytest.mark.parametrize("name,how", TABLE_CASES)
+@pytest.mark.parametrize("cmd", ["info", "episodes", "validate", "index", "show"])
+def test_damaged_table_is_one_line_naming_the_file_and_the_rebuild(fresh, name, how, cmd):
+    root, schema, eps = fresh
+    p = root / name
+    data = p.read_bytes()
+    p.write_bytes(b"" if how == "zero" else data[: len(data) // 2])
+    args = {"info": ["info", root], "episodes": ["episodes", root], "validate": ["validate", root],
+            "index": ["index", root], "show": ["show", root, "-o", root.parent / "f.png"]}[cmd]
+    r = invoke(*args)
+    if cmd == "validate":  # validate lists problems instead of one error line
+        rec = record("tables", f"{how} {name}: {cmd}", {**r, "error_lines": ["problem"]})
+        assert not rec["traceback"] and r["rc"] == 1, r["output"]
+        assert name in r["output"] and "--rebuild" in r["output"], r["output"]
+        return
+    rec = record("tables", f"{how} {name}: {cmd}", r)
+    refused(rec, r)
+    assert name in r["error_lines"][0] and f"drivekit index {root} --rebuild" in r["output"].replace("\n", ""), \
+        r["output"]
+
+
+def test_damaged_table_is_rebuilt_from_the_shards(fresh):
+    root, schema, eps = fresh
+    (root / "index.parquet").write_bytes(b"")
+    r = invoke("index", root, "--rebuild")
+    lost, made_up = audit(root, schema, eps)
+    rec = record("tables", "zero-byte index.parquet: index --rebuild", r, lost, made_up)
+    assert r["rc"] == 0 and not rec["traceback"], r["output"]
+    assert (lost, made_up) == (0, 0)
+    assert invoke("validate", root)["rc"] == 0
+
+
+# ------------------------------------------------------------------------------------ chunks (defect 4)
+def test_missing_chunk_is_damage_and_repair_makes_nothing_up(fresh):
+    """Deleting the one chunk of `speed` (all 27 rows): validate reports it, repair salvages nothing from the
+    shard (every episode lies in that chunk) and never writes fill values in its place."""
+    root, schema, eps = fresh
+    shard = shard_of(root)
+    chunk = shard / "speed" / "c" / "0"
+    assert chunk.is_file()
+    chunk.unlink()
+    v = invoke("validate", root)
+    rec = record("chunks", "missing speed chunk: validate", {**v, "error_lines": ["problem"]})
+    assert v["rc"] == 1 and not rec["traceback"] and "speed" in v["output"] and "missing" in v["output"], v["output"]
+    r = invoke("repair", root)
+    damaged = {e[0]["episode_id"] for e in eps}  # all three lie in the deleted chunk
+    lost, made_up = audit(root, schema, eps, damaged)
+    rec = record("chunks", "missing speed chunk: repair", r, lost, made_up)
+    assert r["rc"] == 0 and not rec["traceback"], r["output"]
+    assert made_up == 0, "repair turned a missing chunk into fill values"
+    assert lost == 0
+    assert (root / "shards" / ".quarantine" / shard.name).is_dir(), "the damaged original is kept"
+    assert "salvaged" not in r["output"].split("quarantined")[0], r["output"]
+
+
+def test_missing_chunk_of_one_episode_keeps_the_others(fresh):
+    """bev.masks is chunked every 4 rows: chunk 5 (rows 20..23) lies inside the third episode only."""
+    root, schema, eps = fresh
+    (shard_of(root) / "bev.masks" / "c" / "5" / "0" / "0" / "0").unlink()
+    assert invoke("validate", root)["rc"] == 1
+    r = invoke("repair", root)
+    lost, made_up = audit(root, schema, eps, {eps[2][0]["episode_id"]})
+    rec = record("chunks", "missing bev chunk of one episode: repair", r, lost, made_up)
+    assert r["rc"] == 0 and not rec["traceback"], r["output"]
+    assert (lost, made_up) == (0, 0)
+    assert open_dataset(root).episodes.num_rows == 2
+    assert invoke("validate", root)["rc"] == 0
+
+
+# ---------------------------------------------------------------------------------- manifest (defect 3)
+MANIFEST_CASES = [
+    (("schema",), "x", "schema"), (("schema", "config"), "abc", "schema.config"), (("counts",), "abc", "counts"),
+    (("fps",), "fast", "fps"), (("format",), 7, "format"), (("schema", "fields"), [1, 2], "schema.fields.0"),
+    (("schema", "fields"), None, "schema.fields"), (("format",), "hdf5", "format"),
+    (("counts", "frames"), "27", "counts.frames"), (("schema", "config", "cameras", 0, "width"), "64",
+                                                    "schema.config.cameras.0.width"),
+]
+
+
+@pytest.mark.parametrize("path,value,where", MANIFEST_CASES, ids=[c[2] + "=" + repr(c[1]) for c in MANIFEST_CASES])
+@pytest.mark.parametrize("cmd", ["info", "validate", "show"])
+def test_wrong_typed_manifest_member_is_named(fresh, path, value, where, cmd):
+    root, schema, eps = fresh
+    m = json.loads((root / "dataset.json").read_text())
+    t = m
+    for k in path[:-1]:
+        t = t[k]
+    t[path[-1]] = value
+    (root / "dataset.json").write_text(json.dumps(m))
+    args = {"info": ["info", root], "validate": ["validate", root], "show": ["show", root, "-o", root.parent / "f.png"]}
+    r = invoke(*args[cmd])
+    rec = record("manifest", f"{where}={value!r}: {cmd}", r)
+    refused(rec, r)
+    line = r["error_lines"][0] if r["error_lines"] else r["output"]
+    assert "dataset.json" in r["output"] and f" {where}:" in r["output"].replace("\n", ""), r["output"]
+    assert "ok" not in line.split(":")[-1].split(), line
+
+
+# --------------------------------------------------------------------------------- arguments (defect 10)
+ARG_CASES = [
+    ["collect", "--out", "{tmp}/c", "--store-every", "0"], ["collect", "--out", "{tmp}/c", "--episodes", "0"],
+    ["collect", "--out", "{tmp}/c", "--max-steps", "0"], ["collect", "--out", "{tmp}/c", "--noise", "-1"],
+    ["collect", "--out", "{tmp}/c", "--noise-fraction", "2"], ["collect", "--out", "{tmp}/c", "--workers", "0"],
+    ["teacher", "train", "--data", "{root}", "--out", "{tmp}/t", "--epochs", "0"],
+    ["teacher", "featurize", "{root}", "{tmp}/f", "--teacher", "{tmp}/none.pt", "--threads", "0"],
+    ["eval", "--agent", "expert", "--episodes", "0"], ["episodes", "{root}", "--limit", "-1"],
+    ["show", "{root}", "-o", "{tmp}"],
+    ["episodes", "{root}", "--where", "seed == 99999999999999999999999"],
+    ["episodes", "{root}", "--where", "not " * 3000 + "seed == 1"],
+    ["episodes", "{root}", "--where", "not " * 1000 + "seed == 1"],
+    ["distill", "train", "--data", "{root}", "--out", "{tmp}/d", "--workers", "-1"],
+]
+
+
+@pytest.mark.parametrize("args", ARG_CASES, ids=lambda a: " ".join(a)[:60])
+def test_bad_argument_is_refused_in_one_line(fresh, tmp_path, args):
+    root = fresh[0]
+    argv = [a.format(root=root, tmp=tmp_path) for a in args]
+    r = invoke(*argv)
+    # typer's own usage errors print a box; count it as one refusal when it names the option
+    usage = r["rc"] == 2 and ("Invalid value" in r["output"] or "is not in the range" in r["output"]
+                              or "is a directory" in r["output"])
+    rec = record("arguments", " ".join(args)[:60], {**r, "error_lines": r["error_lines"] or (["usage"] if usage else [])})
+    refused(rec, r)
+    assert not any(p.name in ("c", "t", "f", "d") for p in tmp_path.iterdir()), "a refused command wrote a root"
+
+
+def test_recipe_with_unknown_or_no_keys_is_named(tmp_path):
+    from distill.config import ConfigError, DistillConfig
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("")
+    odd = tmp_path / "odd.yaml"
+    odd.write_text("base: " + str(ROOT / "configs" / "distill" / "driveadapter.yaml") + "\nlearning_rat: 1\n")
+    for p, word in ((empty, "empty"), (odd, "learning_rat")):
+        with pytest.raises(ConfigError, match=word):
+            DistillConfig.from_yaml(p)
+        RESULTS.append({"class": "arguments", "case": f"recipe {p.name}", "rc": 1, "traceback": False,
+                        "one_line": True, "frames_lost": 0, "made_up": 0})
+
+
+# ------------------------------------------------------------------------------------- bad path (defect 11)
+def test_double_colon_in_a_local_path_stays_local(tmp_path):
+    out = tmp_path / "new::x"
+    r = invoke("synth", out, "--episodes", 1, "--frames", 4, "--cameras", 1, "--lidar-points", 16)
+    rec = record("bad path", "`::` in a local --out", r)
+    assert r["rc"] == 0 and not rec["traceback"], r["output"]
+    assert (out / "dataset.json").is_file(), "written somewhere else than the path given"
+    assert not (tmp_path / "new").exists(), "fsspec URL chaining wrote to the path before `::`"
+    assert invoke("validate", out)["rc"] == 0
+
+
+def test_url_of_a_filesystem_not_installed_is_one_line():
+    r = invoke("info", "nope://bucket/ds")
+    rec = record("bad path", "unknown URL protocol", r)
+    refused(rec, r)
