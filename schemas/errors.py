@@ -52,3 +52,9 @@ def short_reason(e: BaseException, limit: int = 120) -> str:
     if len(first) > limit:
         first = first[: limit - 3] + "..."
     return f"{type(e).__name__}: {first}"
+
+
+class RootLockedError(DrivekitError):
+    """Another writer holds the dataset root's lock; the message names it (pid, host, start time)."""
+
+    exit_code = 7

@@ -265,13 +265,14 @@ ARG_CASES = [
     ["collect", "--out", "{tmp}/c", "--max-steps", "0"], ["collect", "--out", "{tmp}/c", "--noise", "-1"],
     ["collect", "--out", "{tmp}/c", "--noise-fraction", "2"], ["collect", "--out", "{tmp}/c", "--workers", "0"],
     ["teacher", "train", "--data", "{root}", "--out", "{tmp}/t", "--epochs", "0"],
-    ["teacher", "featurize", "{root}", "{tmp}/f", "--teacher", "{tmp}/none.pt", "--threads", "0"],
+    ["featurize", "{root}", "--out", "{tmp}/f", "--teacher", "{tmp}/none.pt", "--threads", "0"],
     ["eval", "--agent", "expert", "--episodes", "0"], ["episodes", "{root}", "--limit", "-1"],
     ["show", "{root}", "-o", "{tmp}"],
     ["episodes", "{root}", "--where", "seed == 99999999999999999999999"],
     ["episodes", "{root}", "--where", "not " * 3000 + "seed == 1"],
     ["episodes", "{root}", "--where", "not " * 1000 + "seed == 1"],
-    ["distill", "train", "--data", "{root}", "--out", "{tmp}/d", "--workers", "-1"],
+    ["distill", "train", str(ROOT / "configs" / "distill" / "driveadapter.yaml"), "--data", "{root}",
+     "--teacher", "{tmp}/none.pt", "--out", "{tmp}/d", "--workers", "-1"],
 ]
 
 
@@ -316,3 +317,35 @@ def test_url_of_a_filesystem_not_installed_is_one_line():
     r = invoke("info", "nope://bucket/ds")
     rec = record("bad path", "unknown URL protocol", r)
     refused(rec, r)
+
+
+# ---------------------------------------------------------------------------------- concurrency (defect 6)
+def test_second_writer_is_refused_naming_the_holder(fresh):
+    """A real second process holds the root's lock: repair and index --rebuild are refused in one line naming
+    its pid and host; once it is gone (SIGKILL), its stale lock is taken over."""
+    import signal
+    import socket
+    import time
+    root, schema, eps = fresh
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from datatools.store.lock import root_lock\n"
+                               "with root_lock(sys.argv[1], 'collect'):\n    print('held', flush=True); time.sleep(600)",
+                               str(root)], env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        for cmd in (["repair", root], ["index", root, "--rebuild"]):
+            r = invoke(*cmd)
+            rec = record("concurrency", f"second writer: {cmd[0]}", r)
+            refused(rec, r, code=7)
+            assert f"pid {holder.pid} on {socket.gethostname()}" in r["output"] and "collect" in r["output"], r["output"]
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    assert (root / ".drivekit.lock").is_file(), "a killed holder leaves its lock"
+    time.sleep(0.1)
+    r = invoke("index", root, "--rebuild")
+    lost, made_up = audit(root, schema, eps)
+    rec = record("concurrency", "stale lock of a killed writer taken over", r, lost, made_up)
+    assert r["rc"] == 0 and not rec["traceback"], r["output"]
+    assert not (root / ".drivekit.lock").exists(), "the lock is released after the command"
+    assert (lost, made_up) == (0, 0)

@@ -20,6 +20,7 @@ from schemas import SHARDS_DIR, MANIFEST_NAME, EPISODES_NAME
 from schemas.errors import DrivekitError
 from datatools.collect.collector import CollectConfig, EpisodeRunner, COLLECTOR_VERSION
 from datatools.collect.plan import EpisodePlan, split_by_family
+from datatools.store.lock import holds_root_lock
 
 PolicyFactory = Callable[[], object]
 
@@ -124,6 +125,7 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
     return results
 
 
+@holds_root_lock("collect")
 def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFactory, *,
             fmt: str = "zarr", workers: int = 1, resume: bool = False, expert_factory: PolicyFactory | None = None,
             manifest_extra: dict | None = None, max_shard_frames: int = 256, progress: bool = True,

@@ -18,6 +18,7 @@ from .dataset import finalize_dataset
 from .formats import FORMATS, SUFFIXES, format_available, format_of, open_shard
 from .location import DatasetLocation
 from .transfer import COPY_BLOCK_ROWS, copy_episode, read_block, rewrite_shards
+from .lock import holds_root_lock
 
 
 @dataclass
@@ -41,6 +42,7 @@ def _converted_id(name: str, to: str) -> str:
     return name[: -len(SUFFIXES[fmt])] + SUFFIXES[to]
 
 
+@holds_root_lock("convert", "dst")
 def convert_dataset(src, dst, to: str, check: bool = False) -> ConvertReport:
     if to not in FORMATS or not format_available(to):
         have = ", ".join(f for f in FORMATS if format_available(f))

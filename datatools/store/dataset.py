@@ -27,6 +27,7 @@ from .base import EpisodeMeta, EpisodeOutcome, ShardInfo
 from .formats import FORMATS, format_available, new_shard_id, open_shard, parse_shard_id
 from .index import build_tables
 from .location import DatasetLocation, remove_path
+from .lock import holds_root_lock
 
 DEFAULT_MAX_SHARD_FRAMES = 2048
 DEFAULT_MAX_SHARD_BYTES = 1 << 30
@@ -337,6 +338,7 @@ class DatasetWriter:
 
 
 # ------------------------------------------------------------------------------------------ finalize
+@holds_root_lock("index --rebuild")
 def finalize_dataset(root, cache_dir=None) -> DatasetManifest:
     """Rebuild index.parquet + episodes.parquet from the committed shards and update the manifest counts.
 

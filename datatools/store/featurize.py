@@ -22,6 +22,7 @@ from schemas.taps import ALL_TAPS
 from .dataset import finalize_dataset
 from .location import DatasetLocation, remove_path
 from .transfer import COPY_BLOCK_ROWS, copy_episode, rewrite_shards
+from .lock import holds_root_lock
 
 FeatureFn = Callable[[np.ndarray, np.ndarray], dict]
 TEACHER_VALUES = ("teacher.alpha", "teacher.beta", "teacher.value")
@@ -74,6 +75,7 @@ def _teacher_fields(out: dict, schema: FrameSchema, n: int) -> dict[str, np.ndar
     return res
 
 
+@holds_root_lock("featurize", "dst")
 def featurize_dataset(src, dst, features: FeatureFn, teacher_sha256: str, teacher_info: dict | None = None, *,
                       taps: tuple[str, ...] = ALL_TAPS, block: int = COPY_BLOCK_ROWS,
                       progress: Callable[[int], None] | None = None) -> FeaturizeReport:

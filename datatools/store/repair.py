@@ -22,6 +22,7 @@ from schemas import SHARDS_DIR, TMP_PREFIX, CorruptShardError, DrivekitError, Sc
 from .dataset import finalize_dataset
 from .formats import FORMATS, format_of, new_shard_id, open_shard, parse_shard_id, shard_id_of_tmp
 from .location import QUARANTINE_DIR, DatasetLocation, remove_path
+from .lock import holds_root_lock
 
 
 @dataclass
@@ -63,6 +64,7 @@ def _holds_frames(path: Path, fmt: str) -> bool:
     return path.exists() and (path.is_dir() or path.stat().st_size > 4096)
 
 
+@holds_root_lock("repair")
 def repair_dataset(root) -> RepairReport:
     loc = DatasetLocation(root)
     if not loc.is_local:
