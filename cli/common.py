@@ -22,14 +22,14 @@ def handle_errors(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from schemas.errors import DrivekitError
+        from schemas.errors import DrivekitError, one_line
 
         try:
             return fn(*args, **kwargs)
         except typer.Exit:
             raise
         except DrivekitError as e:
-            fail(str(e), e.exit_code)
+            fail(one_line(e), e.exit_code)
         except FileNotFoundError as e:
             fail(f"no such file or directory: {e.filename or e}", 2)
         except OSError as e:

@@ -58,3 +58,18 @@ class RootLockedError(DrivekitError):
     """Another writer holds the dataset root's lock; the message names it (pid, host, start time)."""
 
     exit_code = 7
+
+
+def one_line(e: BaseException) -> str:
+    """The message of an error for one line on stderr. An error re-raised by torch from a DataLoader worker
+    carries the worker's whole traceback ("Caught X in DataLoader worker process N. Original Traceback ...");
+    its last line is the worker's own message, which is what the user needs."""
+    text = str(e)
+    if "Original Traceback" not in text:
+        return text
+    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+    last = lines[-1].strip() if lines else text
+    import re
+    last = re.sub(r"^[A-Za-z_][\w.]*(Error|Exception|Warning|Exit|Interrupt): ", "", last)
+    worker = re.search(r"DataLoader worker process (\d+)", text)
+    return f"{last} (in data loader worker {worker.group(1)})" if worker else last

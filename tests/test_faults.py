@@ -349,3 +349,30 @@ def test_second_writer_is_refused_naming_the_holder(fresh):
     assert r["rc"] == 0 and not rec["traceback"], r["output"]
     assert not (root / ".drivekit.lock").exists(), "the lock is released after the command"
     assert (lost, made_up) == (0, 0)
+
+
+# ------------------------------------------------------------------------------ data loader workers (defect 8)
+class _BadSet:
+    """A dataset whose item 3 fails the way a damaged shard does."""
+
+    def __len__(self):
+        return 8
+
+    def __getitem__(self, i):
+        if i == 3:
+            from schemas.errors import CorruptShardError
+            raise CorruptShardError("shards/w00.zarr: field 'speed' chunk 0 is missing")
+        return i
+
+
+def test_worker_error_is_one_line_without_the_worker_traceback():
+    torch = pytest.importorskip("torch")
+    from schemas.errors import CorruptShardError, one_line
+    loader = torch.utils.data.DataLoader(_BadSet(), batch_size=2, num_workers=2)
+    with pytest.raises(CorruptShardError) as ei:
+        list(loader)
+    assert "Original Traceback" in str(ei.value)  # what torch hands back
+    msg = one_line(ei.value)
+    RESULTS.append({"class": "loader workers", "case": "CorruptShardError in a worker", "rc": 4,
+                    "traceback": "Traceback" in msg, "one_line": "\n" not in msg, "frames_lost": 0, "made_up": 0})
+    assert msg == "shards/w00.zarr: field 'speed' chunk 0 is missing (in data loader worker 1)", msg
