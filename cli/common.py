@@ -34,8 +34,8 @@ def handle_errors(fn):
             fail(f"no such file or directory: {e.filename or e}", 2)
         except OSError as e:
             if e.errno == errno.ENOSPC:
-                fail(f"disk full while writing{(' ' + str(e.filename)) if e.filename else ''}; "
-                     "committed shards are intact, the partial shard was discarded", 6)
+                fail(f"disk full while writing{(' ' + str(e.filename)) if e.filename else ''}; that write is "
+                     "incomplete: free some space and run the command again", 6)
             fail(f"{e.strerror or e}{(': ' + str(e.filename)) if e.filename else ''}", 1)
         except KeyboardInterrupt:
             fail("interrupted", 130)

@@ -53,6 +53,7 @@ class _ShardSink:
         self.shards_dir, self.schema, self.fmt, self.worker, self.seq = shards_dir, schema, fmt, worker, seq
         self.max_frames, self.max_bytes, self.options, self.on_commit = max_frames, max_bytes, options, on_commit
         self.shard = None
+        self._opening: str | None = None  # the id of the shard being created (named in a disk-full error)
         self.committed: list[ShardInfo] = []
 
     def _guard(self, fn, *args):
@@ -65,14 +66,20 @@ class _ShardSink:
             self.shard = None
             if lost is not None:
                 lost.abort()  # frees the space the partial shard took
-            name = getattr(lost, "shard_id", "?")
-            raise StorageFullError(f"disk full while writing shard {name}; the partial shard was discarded, "
-                                   f"{len(self.committed)} committed shard(s) are intact") from None
+            name = getattr(lost, "shard_id", None) or self._opening
+            try:
+                kept = sum(1 for p in self.shards_dir.iterdir() if not p.name.startswith("."))
+            except OSError:
+                kept = len(self.committed)
+            raise StorageFullError(f"disk full while writing shard {name or '(not yet named)'} in {self.shards_dir}; "
+                                   f"that partial shard was discarded, the {kept} committed shard(s) there "
+                                   "are intact") from None
 
     def begin(self, meta: EpisodeMeta) -> None:
         def run():
             if self.shard is None:
                 shard_id = new_shard_id(self.worker, self.seq, self.fmt)
+                self._opening = shard_id
                 self.seq += 1
                 try:
                     self.shard = FORMATS[self.fmt].writer(self.shards_dir, shard_id, self.schema, **self.options)
