@@ -396,7 +396,9 @@ def _train(config, data: Path, teacher_path: Path, out: Path, *, epochs, max_ste
                     if last_val:
                         log.write({"split": "val", "step": step, "epoch": epoch,
                                    **{f"loss/{k}": v for k, v in last_val.items()}})
-                        improved = best_val is None or last_val["total"] < best_val
+                        # a NaN validation loss is never the best (NaN < x is False, but None < NaN was taken)
+                        improved = math.isfinite(last_val["total"]) and (best_val is None
+                                                                         or last_val["total"] < best_val)
                         best_val = last_val["total"] if improved else best_val
                 if step % checkpoint_every == 0 or end_of_epoch or finished or improved:
                     checkpoint(best=improved)

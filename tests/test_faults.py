@@ -376,3 +376,27 @@ def test_worker_error_is_one_line_without_the_worker_traceback():
     RESULTS.append({"class": "loader workers", "case": "CorruptShardError in a worker", "rc": 4,
                     "traceback": "Traceback" in msg, "one_line": "\n" not in msg, "frames_lost": 0, "made_up": 0})
     assert msg == "shards/w00.zarr: field 'speed' chunk 0 is missing (in data loader worker 1)", msg
+
+
+# ----------------------------------------------------------------------------------------- NaN (defect 7)
+def test_nan_in_training_data_is_named_per_batch(fresh):
+    """A NaN written into the stored `speed` of episode 2 (straight into the zarr array, as a bad copy
+    would): the training reader refuses the batch naming the field and the episode, workers or not."""
+    torch = pytest.importorskip("torch")
+    import zarr
+    from datatools.read import DriveDataset
+    from schemas.errors import FrameValueError, one_line
+    root, schema, eps = fresh
+    arr = zarr.open_array(shard_of(root) / "speed", mode="r+")
+    row = len(eps[0]) + len(eps[1]) + 2  # frame 2 of the third episode
+    arr[row] = np.nan
+    dd = DriveDataset(root, fields=["speed", "command"])
+    for workers in (0, 2):
+        loader = torch.utils.data.DataLoader(dd, batch_size=4, num_workers=workers)
+        with pytest.raises(FrameValueError) as ei:
+            list(loader)
+        msg = one_line(ei.value)
+        RESULTS.append({"class": "NaN", "case": f"NaN speed, {workers} workers", "rc": 1,
+                        "traceback": "Traceback" in msg, "one_line": "\n" not in msg, "frames_lost": 0, "made_up": 0})
+        assert "'speed'" in msg and eps[2][0]["episode_id"] in msg and "frame 2" in msg, msg
+        assert "\n" not in msg

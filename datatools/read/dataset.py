@@ -13,7 +13,21 @@ import torch
 from torch.utils.data import Dataset as TorchDataset, default_collate, get_worker_info
 
 from datatools.store.reader import Dataset, open_dataset
-from schemas import SchemaError
+from schemas import FrameValueError, SchemaError
+
+
+def _check_finite(ds: Dataset, got: dict, rows: np.ndarray) -> None:
+    """Refuse a batch holding NaN/inf, naming the field and the episode (a model fed NaN fails far from the
+    cause, or trains on it silently)."""
+    for name, v in got.items():
+        if not isinstance(v, np.ndarray) or v.dtype.kind != "f" or not v.size:
+            continue
+        finite = np.isfinite(v.reshape(len(rows), -1)).all(axis=1)
+        if not finite.all():
+            row = int(rows[int(np.argmin(finite))])
+            episode = ds.index["episode_id"][row].as_py()
+            raise FrameValueError(f"{ds.root}: field {name!r} holds NaN/inf in episode {episode!r} "
+                                  f"(frame {int(ds.frame[row])}); run `drivekit validate` on the dataset")
 
 PAD_SUFFIX = "_is_pad"
 _TORCH_DTYPES = {np.dtype(k): v for k, v in (("bool", torch.bool), ("uint8", torch.uint8), ("int8", torch.int8),
@@ -103,6 +117,7 @@ class DriveDataset(TorchDataset):
             rows = np.clip(want, self._first[g][:, None], self._last[g][:, None])
             unique, inverse = np.unique(rows.reshape(-1), return_inverse=True)
             got = self.ds.read_fields(names, unique, keep_float16=self.keep_float16, empty=empty)
+            _check_finite(self.ds, got, unique)
             windowed = deltas != (0,) or any(n in self.history for n in names)
             inv = inverse.reshape(rows.shape) if windowed else inverse.reshape(-1)
             for n in names:
