@@ -73,11 +73,18 @@ class DatasetManifest:
         return DatasetManifest(**{k: v for k, v in d.items() if k in known})
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write a small file atomically: temp file in the same folder, fsync, rename."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=TMP_PREFIX + path.name + ".")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; the file gets the mode an open() would give
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -400,3 +400,20 @@ def test_nan_in_training_data_is_named_per_batch(fresh):
                         "traceback": "Traceback" in msg, "one_line": "\n" not in msg, "frames_lost": 0, "made_up": 0})
         assert "'speed'" in msg and eps[2][0]["episode_id"] in msg and "frame 2" in msg, msg
         assert "\n" not in msg
+
+
+# ---------------------------------------------------------------------------------- file modes (defect 13)
+def test_metadata_files_respect_the_umask(tmp_path):
+    old = os.umask(0o022)
+    try:
+        root = tmp_path / "ds"
+        r = invoke("synth", root, "--episodes", 1, "--frames", 4, "--cameras", 1, "--lidar-points", 16)
+        assert r["rc"] == 0, r["output"]
+        from distill.checkpoint import save_checkpoint
+        save_checkpoint(tmp_path / "c.pt", {"x": 1})
+    finally:
+        os.umask(old)
+    for p in (root / "dataset.json", root / "index.parquet", root / "episodes.parquet", tmp_path / "c.pt"):
+        assert p.stat().st_mode & 0o777 == 0o644, (p, oct(p.stat().st_mode))
+    RESULTS.append({"class": "file modes", "case": "dataset.json, tables, checkpoint: 0644 under umask 022",
+                    "rc": 0, "traceback": False, "one_line": True, "frames_lost": 0, "made_up": 0})
