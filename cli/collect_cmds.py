@@ -44,6 +44,7 @@ def register(app: typer.Typer) -> None:
         episodes: Optional[int] = typer.Option(None, min=1, help="episodes to drive (default: the split's pairs once)"),
         workers: int = typer.Option(1, min=1, help="simulator processes"),
         resume: bool = typer.Option(False, help="continue a killed run: skip stored episodes, drop temp shards"),
+        append: bool = typer.Option(False, help="add episodes to a root collected with another config"),
         store_every: int = typer.Option(5, min=1, help="store every K-th policy step (5 = 2 Hz at 10 Hz)"),
         max_steps: Optional[int] = typer.Option(None, min=1, help="cap on policy steps per episode"),
         noise: float = typer.Option(0.0, min=0.0, help="std of Gaussian noise on the applied action"),
@@ -88,7 +89,7 @@ def register(app: typer.Typer) -> None:
         plans = plan_episodes(pairs, episodes, prefix=f"{benchmark}-{split}-")
         summary = run_collect(out, plans, cfg, factory, fmt=fmt, workers=workers, resume=resume,
                               expert_factory=expert_factory, max_shard_frames=shard_frames, progress=not quiet,
-                              backend=backend,
+                              backend=backend, append=append,
                               manifest_extra={"teacher_sha256": sha, "teacher": teacher_info,
                                               "sim": {"benchmark": benchmark, "split": split},
                                               "collector": {"policy": policy if sha is None else "teacher"}})

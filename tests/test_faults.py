@@ -417,3 +417,31 @@ def test_metadata_files_respect_the_umask(tmp_path):
         assert p.stat().st_mode & 0o777 == 0o644, (p, oct(p.stat().st_mode))
     RESULTS.append({"class": "file modes", "case": "dataset.json, tables, checkpoint: 0644 under umask 022",
                     "rc": 0, "traceback": False, "one_line": True, "frames_lost": 0, "made_up": 0})
+
+
+def test_collecting_into_a_root_with_another_config_needs_append(tmp_path):
+    """Real highway-env episodes: a second collect with another max_steps is refused naming the difference,
+    --append takes it, and the manifest records both runs."""
+    import functools
+    from datatools.collect import CollectConfig, collect, plan_episodes
+    from datatools.sim.expert import RuleBasedExpert
+    from schemas import CameraConfig, FrameSchemaConfig
+    from schemas.errors import DrivekitError
+    small = FrameSchemaConfig(cameras=(CameraConfig("front", width=32, height=24, x=1.5),), lidar_max_points=16,
+                              taps=())
+    root = tmp_path / "ds"
+    first = plan_episodes([("highway", 3)], prefix="a-")
+    collect(root, first, CollectConfig(max_steps=10, schema=small), functools.partial(RuleBasedExpert), progress=False)
+    second = plan_episodes([("highway", 4)], prefix="b-")
+    with pytest.raises(DrivekitError, match=r"max_steps: 10 -> 15.*--append") as ei:
+        collect(root, second, CollectConfig(max_steps=15, schema=small), functools.partial(RuleBasedExpert),
+                progress=False)
+    RESULTS.append({"class": "concurrency", "case": "collect into a root of another config", "rc": 1,
+                    "traceback": False, "one_line": "\n" not in str(ei.value), "frames_lost": 0, "made_up": 0})
+    assert open_dataset(root).episodes.num_rows == 1, "the refused run wrote nothing"
+    collect(root, second, CollectConfig(max_steps=15, schema=small), functools.partial(RuleBasedExpert),
+            progress=False, append=True)
+    ds = open_dataset(root)
+    assert ds.episodes.num_rows == 2
+    runs = ds.manifest.collector["runs"]
+    assert [r["collector"]["max_steps"] for r in runs] == [10, 15] and [r["episodes_done"] for r in runs] == [1, 1]

@@ -6,6 +6,7 @@ drives the rest, so a resumed run ends with exactly the planned episodes.
 """
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import os
 import queue as queue_mod
@@ -54,6 +55,37 @@ def episodes_present(root: str) -> set[str]:
     finalize_dataset(root)
     eps = loc.read_table(EPISODES_NAME)
     return set() if eps is None else set(eps["episode_id"].to_pylist())
+
+
+_RUN_KEYS = ("collector", "sim", "teacher_sha256")
+
+
+def config_differences(have, extra: dict) -> list[str]:
+    """What differs between the config a root was collected with and this run's (split, max_steps, sensors,
+    teacher, ...), one `key: old -> new` each."""
+    out = []
+    for key in _RUN_KEYS:
+        old, new = json.loads(json.dumps(getattr(have, key))), json.loads(json.dumps(extra.get(key)))
+        if isinstance(old, dict) or isinstance(new, dict):
+            old, new = dict(old or {}), dict(new or {})
+            old.pop("runs", None)
+            for k in sorted(set(old) | set(new)):
+                if old.get(k) != new.get(k):
+                    out.append(f"{key}.{k}: {old.get(k)!r} -> {new.get(k)!r}")
+        elif old != new:
+            out.append(f"{key}: {old!r} -> {new!r}")
+    return out
+
+
+def _record_run(loc, m, previous, extra: dict, summary, resume: bool) -> None:
+    """The manifest keeps one record per collect run into the root (config and episodes driven)."""
+    runs = list((previous.collector if previous else m.collector).get("runs", []))
+    runs.append({"collector": {k: v for k, v in extra.get("collector", {}).items() if k != "runs"},
+                 "sim": extra.get("sim", {}), "teacher_sha256": extra.get("teacher_sha256"),
+                 "episodes_done": summary.done, "resume": resume,
+                 "finished": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())})
+    m.collector = {**m.collector, "runs": runs}
+    loc.write_manifest(m)
 
 
 def discard_temp_shards(root: str) -> int:
@@ -129,7 +161,7 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
 def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFactory, *,
             fmt: str = "zarr", workers: int = 1, resume: bool = False, expert_factory: PolicyFactory | None = None,
             manifest_extra: dict | None = None, max_shard_frames: int = 256, progress: bool = True,
-            backend: str = "local", encoder: str | None = None) -> CollectSummary:
+            backend: str = "local", encoder: str | None = None, append: bool = False) -> CollectSummary:
     """Drive `plans` and write them into the dataset at `root`; with `resume`, finish a killed run.
     encoder: "process" | "thread" | None (auto: a child process per worker while there is a core to spare)."""
     from datatools.store.dataset import finalize_dataset
@@ -142,6 +174,12 @@ def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_fact
     manifest_extra.setdefault("fps", 10.0 / cfg.store_every)
     skipped = 0
     loc = DatasetLocation(root)
+    previous = loc.read_manifest() if loc.exists(MANIFEST_NAME) else None
+    if previous is not None:
+        diff = config_differences(previous, manifest_extra)
+        if diff and not append:
+            raise DrivekitError(f"{root} was collected with another config ({'; '.join(diff[:4])}); "
+                                "pass --append to add this run to it, or pick another --out")
     if loc.committed_shards() or loc.temp_shards():
         if resume:
             discard_temp_shards(root)
@@ -159,7 +197,8 @@ def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_fact
                     backend=backend, encoder=encoder)
     summary.planned += skipped
     summary.skipped = skipped
-    finalize_dataset(root)
+    m = finalize_dataset(root)
+    _record_run(loc, m, previous, manifest_extra, summary, resume)
     summary.seconds = time.perf_counter() - t0
     return summary
 
