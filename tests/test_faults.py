@@ -445,3 +445,21 @@ def test_collecting_into_a_root_with_another_config_needs_append(tmp_path):
     assert ds.episodes.num_rows == 2
     runs = ds.manifest.collector["runs"]
     assert [r["collector"]["max_steps"] for r in runs] == [10, 15] and [r["episodes_done"] for r in runs] == [1, 1]
+
+
+# --------------------------------------------------------------------------- foreign shards (defect 13, part)
+def test_repair_quarantines_a_shard_of_another_schema(fresh, tmp_path):
+    root, schema, eps = fresh
+    other_schema = small_schema(lidar_max_points=32)
+    other = tmp_path / "other"
+    write(other, other_schema, episodes(other_schema, 1, 5, seed=7, prefix="foreign"))
+    foreign = shard_of(other)
+    shutil.copytree(foreign, root / "shards" / ("w07" + foreign.name[3:]))
+    r = invoke("repair", root)
+    lost, made_up = audit(root, schema, eps)
+    rec = record("chunks", "shard of another schema copied in: repair", r, lost, made_up)
+    assert r["rc"] == 0 and not rec["traceback"], r["output"]
+    assert "another" in r["output"] or "schema" in r["output"], r["output"]
+    assert (lost, made_up) == (0, 0)
+    assert not any(e.startswith("foreign") for e in open_dataset(root).episodes["episode_id"].to_pylist())
+    assert invoke("validate", root)["rc"] == 0

@@ -124,6 +124,9 @@ def repair_dataset(root) -> RepairReport:
                 problems = r.verify()
         except (CorruptShardError, UnknownVersionError) as e:
             problems = [str(e)]
+        except SchemaError as e:  # another dataset's shard: quarantined whole, never adopted
+            move_aside(p, f"not this dataset's frame schema ({str(e).split(': ', 1)[-1]})")
+            continue
         if not problems:
             continue
         salvage(p, format_of(name))
