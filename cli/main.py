@@ -56,6 +56,8 @@ def main() -> None:
     except KeyboardInterrupt:
         code = 130
     try:
+        import threading
+        getattr(threading, "_shutdown", lambda: None)()  # join non-daemon threads, as interpreter exit would
         atexit._run_exitfuncs()
     finally:
         for stream in (sys.stdout, sys.stderr):
