@@ -28,12 +28,17 @@ runner = CliRunner()
 RESULTS: list[dict] = []
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _report():
-    yield
+def _save() -> None:
+    """Write the records so far (a run cut short still leaves what it measured)."""
     path = os.environ.get("DRIVEKIT_FAULTS_REPORT")
     if path:
         Path(path).write_text(json.dumps(RESULTS, indent=1))
+
+
+@pytest.fixture(autouse=True)
+def _report():
+    yield
+    _save()
 
 
 # ------------------------------------------------------------------------------------------------ helpers
