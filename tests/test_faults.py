@@ -397,7 +397,7 @@ def test_nan_in_training_data_is_named_per_batch(fresh):
     arr[row] = np.nan
     dd = DriveDataset(root, fields=["speed", "command"])
     for workers in (0, 2):
-        loader = torch.utils.data.DataLoader(dd, batch_size=4, num_workers=workers)
+        loader = dd.loader(batch_size=4, num_workers=workers, shuffle=False)
         with pytest.raises(FrameValueError) as ei:
             list(loader)
         msg = one_line(ei.value)
