@@ -21,6 +21,7 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from datatools.store import open_dataset
+from schemas.errors import RootLockedError
 from store_helpers import episodes, small_schema, write
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -341,7 +342,7 @@ def test_second_writer_is_refused_naming_the_holder(fresh):
         for cmd in (["repair", root], ["index", root, "--rebuild"]):
             r = invoke(*cmd)
             rec = record("concurrency", f"second writer: {cmd[0]}", r)
-            refused(rec, r, code=7)
+            refused(rec, r, code=RootLockedError.exit_code)
             assert f"pid {holder.pid} on {socket.gethostname()}" in r["output"] and "collect" in r["output"], r["output"]
     finally:
         holder.send_signal(signal.SIGKILL)

@@ -99,7 +99,13 @@ def test_resume_takes_the_same_next_step_as_an_uninterrupted_run(collection, tmp
     for key in ("loss/total", "loss/align", "loss/action", "loss/seg", "lr", "grad_norm"):
         assert a[3][key] == b[3][key], key  # bit-identical step 4
     assert resumed.rank_weight_sha256 == full.rank_weight_sha256
-    assert (tmp_path / "cut" / "best.pt").exists()
+    best, last = tmp_path / "cut" / "best.pt", tmp_path / "cut" / "last.pt"
+    # the optimizer state (Adam: two moments per weight) lives in last.pt only
+    best_ckpt = load_checkpoint(best)
+    assert "optimizer" not in best_ckpt and "scheduler" not in best_ckpt and "model" in best_ckpt
+    assert "optimizer" in load_checkpoint(last)
+    assert best.stat().st_size < last.stat().st_size
+    model_from_checkpoint(best_ckpt)  # best.pt alone still builds the agent
     val = [r for r in read_metrics(tmp_path / "cut" / "metrics.jsonl") if r["split"] == "val"]
     assert val and all(np.isfinite(r["loss/total"]) for r in val)
     assert [e.step for e in _tensorboard_scalars(tmp_path / "cut" / "tensorboard", "train/loss/total")] == [1, 2, 3, 4]
@@ -145,3 +151,70 @@ def test_cli_trains_and_prints_a_summary(collection, tmp_path):
     assert "trained 2 steps" in r.output
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["step"] == 2 and load_checkpoint(tmp_path / "run")["config"]["name"] == "tiny_cli"
+
+
+def test_training_never_reads_a_validation_episode_and_the_split_covers_every_episode(collection, tmp_path,
+                                                                                    monkeypatch):
+    """Record the episode of every frame each loader of train() reads (through the loaders' own batch samplers)."""
+    import distill.train as train_mod
+
+    read = {"train": [], "val": []}
+    real_loader = train_mod.DataLoader
+
+    class Recorded:
+        def __init__(self, sampler, dataset, into):
+            self.sampler, self.dataset, self.into = sampler, dataset, into
+
+        def __iter__(self):
+            ids = self.dataset.ds.index["episode_id"].to_numpy(zero_copy_only=False)
+            for b in self.sampler:
+                rows = self.dataset.global_rows(b)
+                self.into.extend(zip(ids[rows].tolist(), rows.tolist()))
+                yield b
+
+        def __len__(self):
+            return len(self.sampler)
+
+    def recording_loader(dataset, batch_sampler, **kw):
+        kind = "train" if isinstance(batch_sampler, train_mod.EpochBatches) else "val"
+        return real_loader(dataset, batch_sampler=Recorded(batch_sampler, dataset, read[kind]), **kw)
+
+    monkeypatch.setattr(train_mod, "DataLoader", recording_loader)
+    cfg = tiny_config(epochs=2, batch_size=8)
+    out = tmp_path / "run"
+    s = train(cfg, collection.root, collection.teacher, out, val_fraction=0.4, eval_every=1, workers=0, threads=1,
+              progress=False)
+    all_eps = sorted(set(open_dataset_episode_ids(collection.root)))
+    assert (s.train_episodes, s.val_episodes) == split_episodes(all_eps, 0.4)
+    assert s.val_episodes and s.train_episodes
+    assert not set(s.train_episodes) & set(s.val_episodes)
+    assert sorted(s.train_episodes + s.val_episodes) == all_eps
+    # two whole epochs: the training loader read every training frame once per epoch, only training episodes'
+    assert s.step == 2 * s.steps_per_epoch
+    assert len(read["train"]) == 2 * s.train_samples and len(set(read["train"])) == s.train_samples
+    assert sorted(read["train"][:s.train_samples]) == sorted(read["train"][s.train_samples:])
+    assert {e for e, _ in read["train"]} == set(s.train_episodes)
+    # validation read its episodes, and none of training's: no frame read by both
+    assert read["val"] and {e for e, _ in read["val"]} == set(s.val_episodes)
+    assert not {r for _, r in read["train"]} & {r for _, r in read["val"]}
+    ckpt = load_checkpoint(out / "last.pt")
+    assert ckpt["dataset"]["train_episodes"] == s.train_episodes and ckpt["dataset"]["val_episodes"] == s.val_episodes
+
+    # best.pt is the step of the lowest validation loss in metrics.jsonl (validated after every step)
+    val = [r for r in read_metrics(out / "metrics.jsonl") if r["split"] == "val"]
+    assert [r["step"] for r in val] == list(range(1, s.step + 1))
+    losses = [r["loss/total"] for r in val]
+    lowest = val[int(np.argmin(losses))]
+    assert int(np.argmin(losses)) != int(np.argmax(losses))  # the run tells lowest from highest apart
+    best = load_checkpoint(out / "best.pt")
+    assert best["step"] == lowest["step"] and best["best_val"] == pytest.approx(lowest["loss/total"], rel=1e-6)
+    assert s.best_val == pytest.approx(min(losses), rel=1e-6) and ckpt["step"] == s.step
+    assert load_checkpoint(out)["step"] == lowest["step"]  # a run folder resolves to best.pt
+    if lowest["step"] != s.step:  # best.pt kept that step's weights, not the last ones
+        assert weights_sha256(model_from_checkpoint(best)) != s.rank_weight_sha256[0]
+
+
+def open_dataset_episode_ids(root) -> list[str]:
+    from datatools.store import open_dataset
+
+    return open_dataset(root).episodes["episode_id"].to_pylist()

@@ -15,7 +15,7 @@ import numpy as np
 from schemas import FrameSchema, FrameSchemaConfig, native_to_triple
 from schemas.errors import DrivekitError
 from datatools.collect.plan import EpisodePlan
-from datatools.collect.policy import Observation, Policy, PolicyOutput, sensor_only
+from datatools.sim.policy import Observation, Policy, PolicyOutput, sensor_only
 from datatools.store.base import EpisodeMeta, EpisodeOutcome
 
 COLLECTOR_VERSION = 1
@@ -53,6 +53,21 @@ class NullSink(FrameSink):
 
     def write_frame(self, frame: dict) -> None:
         self.frames += 1
+
+
+def objects_table(actors, rows: int) -> np.ndarray:
+    """The privileged `objects` field: other road users (ego frame), nearest first, padded with zero rows."""
+    from schemas.frame import OBJECT_COLUMNS
+
+    out = np.zeros((rows, len(OBJECT_COLUMNS)), np.float32)
+    n = len(actors)
+    if n == 0 or rows == 0:
+        return out
+    keep = np.argsort(np.hypot(actors.x, actors.y), kind="stable")[:rows]
+    cols = [np.ones(n), actors.ids, actors.kind, actors.x, actors.y, actors.height / 2, actors.length, actors.width,
+            actors.height, actors.yaw, actors.vx, actors.vy]
+    out[:len(keep)] = np.stack([np.asarray(c, np.float64)[keep] for c in cols], axis=1)
+    return out
 
 
 def rule_changed_action(policy_native: np.ndarray, final_native: np.ndarray) -> bool:
@@ -112,7 +127,8 @@ class EpisodeRunner:
             self.policy.reset(plan.seed)
             if self.expert is not None:
                 self.expert.reset(plan.seed)
-            sink.begin_episode(EpisodeMeta(plan.episode_id, plan.scenario, plan.seed, self.policy.name, worker))
+            sink.begin_episode(EpisodeMeta(plan.episode_id, plan.scenario, plan.seed, self.policy.name, worker,
+                                           start_unix_ns=time.time_ns()))
             prev_triple = np.zeros(3, np.float32)
             max_steps = cfg.max_steps if cfg.max_steps is not None else sim.config.max_steps
             dt_ns = int(round(1e9 / sim.policy_hz))
@@ -204,6 +220,8 @@ class EpisodeRunner:
             "only_ap_brake": np.bool_(fired and teacher_triple[2] <= 0),
             "event.collision": np.bool_(scene.collision), "event.off_road": np.bool_(scene.off_road),
         }
+        if "objects" in self.schema:
+            frame["objects"] = objects_table(scene.actors, self.schema["objects"].shape[0])
         for name in self.tap_fields:
             tap = name.split(".", 1)[1]
             if tap not in out.taps:
