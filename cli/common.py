@@ -114,20 +114,20 @@ def handle_errors(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from schemas.errors import DrivekitError, NotFoundError, StorageFullError
+        from schemas.errors import DrivekitError, NotFoundError, StorageFullError, one_line
 
         try:
             return fn(*args, **kwargs)
         except typer.Exit:
             raise
         except DrivekitError as e:
-            fail(str(e), e.exit_code)
+            fail(one_line(e), e.exit_code)
         except FileNotFoundError as e:
             fail(f"no such file or directory: {e.filename or e}", NotFoundError.exit_code)
         except OSError as e:
             if e.errno == errno.ENOSPC:
-                fail(f"disk full while writing{(' ' + str(e.filename)) if e.filename else ''}; "
-                     "committed shards are intact, the partial shard was discarded", StorageFullError.exit_code)
+                fail(f"disk full while writing{(' ' + str(e.filename)) if e.filename else ''}; that write is "
+                     "incomplete: free some space and run the command again", StorageFullError.exit_code)
             fail(f"{e.strerror or e}{(': ' + str(e.filename)) if e.filename else ''}", 1)
         except KeyboardInterrupt:
             fail("interrupted", 130)

@@ -33,7 +33,7 @@ def register(app: typer.Typer) -> None:
     def episodes(root: str = typer.Argument(..., help="dataset root"),
                  where: Optional[str] = typer.Option(None, "--where", help="filter, e.g. \"outcome == 'collision' "
                                                                            "and route_completion > 0.5\""),
-                 limit: int = typer.Option(50, help="rows of the table to print (0: all; --json and csv print all)"),
+                 limit: int = typer.Option(50, min=0, help="rows of the table to print (0: all; --json and csv print all)"),
                  json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
                  fmt: str = typer.Option("table", "--format", help="table, csv or json")) -> None:
         """List episodes (episodes.parquet), optionally filtered."""
@@ -154,7 +154,7 @@ def register(app: typer.Typer) -> None:
     def show(root: str = typer.Argument(..., help="dataset root"),
              frame: int = typer.Option(0, "--frame", "-f", help="global frame row (negative counts from the end: "
                                                                 "-1 is the last frame)"),
-             out: Path = typer.Option(Path("frame.png"), "--out", "-o", help="PNG to write")) -> None:
+             out: Path = typer.Option(Path("frame.png"), "--out", "-o", dir_okay=False, help="PNG to write")) -> None:
         """Render one frame (cameras, every BEV channel, teacher maps) to a PNG."""
         from datatools.inspect import render_frame_grid, save_png
         from datatools.store import open_dataset
@@ -168,8 +168,8 @@ def register(app: typer.Typer) -> None:
     @handle_errors
     def video(root: str = typer.Argument(..., help="dataset root"),
               episode: str = typer.Option(..., "--episode", "-e", help="episode id"),
-              out: Path = typer.Option(Path("episode.mp4"), "--out", "-o", help="mp4 to write"),
-              fps: Optional[float] = typer.Option(None, help="frames per second (default: the dataset's)"),
+              out: Path = typer.Option(Path("episode.mp4"), "--out", "-o", dir_okay=False, help="mp4 to write"),
+              fps: Optional[float] = typer.Option(None, min=0.1, help="frames per second (default: the dataset's)"),
               quiet: bool = typer.Option(False, "--quiet", help="no progress bar")) -> None:
         """Export one episode as an mp4 of frame grids."""
         from datatools.inspect import export_episode_video

@@ -62,12 +62,29 @@ class DatasetManifest:
         if d["version"] != MANIFEST_VERSION:
             raise UnknownVersionError(f"{source}: manifest version {d['version']!r} is not known "
                                       f"(this drivekit reads version {MANIFEST_VERSION}); upgrade drivekit")
-        sv = d.get("schema", {}).get("version")
+        schema = d.get("schema")
+        sv = schema.get("version") if isinstance(schema, dict) else FRAME_SCHEMA_VERSION
         if sv != FRAME_SCHEMA_VERSION:
             raise UnknownVersionError(f"{source}: frame schema version {sv!r} is not known "
                                       f"(this drivekit reads version {FRAME_SCHEMA_VERSION}); upgrade drivekit")
+        from .manifest_model import check_manifest
+        check_manifest(d, source)  # every member's type, in one place
         known = set(DatasetManifest.__dataclass_fields__)
         return DatasetManifest(**{k: v for k, v in d.items() if k in known})
+
+
+def _umask() -> int:
+    """The process umask, read without changing it where the OS tells (os.umask would set it for a moment,
+    under every thread that creates a file meanwhile)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -75,6 +92,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=TMP_PREFIX + path.name + ".")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; the file gets the mode an open() would give
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -23,6 +23,7 @@ from schemas import SHARDS_DIR, TMP_PREFIX, CorruptShardError, DrivekitError, Sc
 from .dataset import finalize_dataset
 from .formats import FORMATS, format_of, new_shard_id, open_shard, parse_shard_id, shard_id_of_tmp
 from .location import QUARANTINE_DIR, DatasetLocation, remove_path
+from .lock import holds_root_lock
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +70,7 @@ def _holds_frames(path: Path, fmt: str) -> bool:
     return path.exists() and (path.is_dir() or path.stat().st_size > 4096)
 
 
+@holds_root_lock("repair")
 def repair_dataset(root, on_shard=None) -> RepairReport:
     """`on_shard("repair", done, total)`, if given, after each shard checked."""
     loc = DatasetLocation(root)
@@ -137,6 +139,9 @@ def repair_dataset(root, on_shard=None) -> RepairReport:
                 problems = r.verify()
         except (CorruptShardError, UnknownVersionError) as e:
             problems = [str(e)]
+        except SchemaError as e:  # another dataset's shard: quarantined whole, never adopted
+            move_aside(p, f"not this dataset's frame schema ({str(e).split(': ', 1)[-1]})")
+            continue
         if not problems:
             continue
         salvage(p, format_of(name))
