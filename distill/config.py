@@ -48,7 +48,8 @@ class LossConfig:
     tap_weights: dict = field(default_factory=lambda: {**dict(zip(CONV_TAPS, (50.0, 20.0, 10.0, 5.0, 2.0, 1.0))),
                                                        "latent": 2.5, "policy_head": 0.0})
     action_weight: float = 2.0
-    override_accel_beta: tuple = (0.8, 5.5)  # target accel Beta on rule-override frames (a firm brake)
+    # target accel Beta on rule-override frames (a firm brake); null: keep the teacher's own accel Beta there
+    override_accel_beta: tuple | None = (0.8, 5.5)
     seg_weight: float = 1.0
     seg_bce_weight: float = 1.0
     seg_dice_weight: float = 1.0
@@ -97,6 +98,10 @@ class DistillConfig:
     batch_size: int = 96
     epochs: int = 60
     seed: int = 0
+    # the Roach measurements' first three entries are the previous action (throttle, steer, brake). False: the
+    # model reads them as 0 in training and in closed loop (the copycat / inertia check: a policy that sees its
+    # own last brake can learn to keep braking)
+    previous_action_input: bool = True
     sampler: str = "chunk"  # training batches: "chunk" (ChunkBatchSampler, a few chunk blocks each) | "uniform"
     teacher_checkpoint: str | None = None
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -128,8 +133,15 @@ class DistillConfig:
             self.loss.tap_weights = {k: float(v) for k, v in self.loss.tap_weights.items()}
         except (TypeError, ValueError):
             raise ConfigError(f"config {self.name!r}: loss.tap_weights must map taps to numbers") from None
-        if len(self.loss.override_accel_beta) != 2:
-            raise ConfigError(f"config {self.name!r}: loss.override_accel_beta needs (alpha, beta)")
+        beta = self.loss.override_accel_beta
+        if beta is not None:
+            try:
+                beta = tuple(float(v) for v in beta)
+            except (TypeError, ValueError):
+                beta = ()
+            if len(beta) != 2 or min(beta) <= 0:
+                raise ConfigError(f"config {self.name!r}: loss.override_accel_beta needs (alpha, beta) > 0, or null")
+            self.loss.override_accel_beta = beta
         for k in ("batch_size", "epochs"):
             if getattr(self, k) < 1:
                 raise ConfigError(f"config {self.name!r}: {k} must be >= 1")

@@ -45,8 +45,13 @@ def masked_alignment_loss(adapted: dict, target: dict, override: torch.Tensor,
 
 
 def override_target_beta(alpha_t: torch.Tensor, beta_t: torch.Tensor, override: torch.Tensor,
-                         accel_beta: tuple = OVERRIDE_ACCEL_BETA) -> tuple[torch.Tensor, torch.Tensor]:
-    """Replace the acceleration Beta (dim 0) of override frames by the rule's brake distribution."""
+                         accel_beta: tuple | None = OVERRIDE_ACCEL_BETA) -> tuple[torch.Tensor, torch.Tensor]:
+    """Replace the acceleration Beta (dim 0) of override frames by the rule's brake distribution.
+
+    accel_beta None keeps the teacher's own acceleration Beta on every frame.
+    """
+    if accel_beta is None:
+        return alpha_t, beta_t
     o = override.bool()
     alpha_t, beta_t = alpha_t.clone(), beta_t.clone()
     alpha_t[o, 0] = accel_beta[0]
@@ -66,7 +71,7 @@ def beta_mode_torch(alpha: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
 
 def action_kl_loss(alpha_p: torch.Tensor, beta_p: torch.Tensor, alpha_t: torch.Tensor, beta_t: torch.Tensor,
                    override: torch.Tensor, steer: torch.Tensor | None = None, weight: float = ACTION_WEIGHT,
-                   accel_beta: tuple = OVERRIDE_ACCEL_BETA) -> torch.Tensor:
+                   accel_beta: tuple | None = OVERRIDE_ACCEL_BETA) -> torch.Tensor:
     """KL(target Beta || predicted Beta) per dim, turn-weighted per sample.
 
     alpha/beta: (B, 2) (dim 0 accel, dim 1 steer). `steer` (B,) in [-1, 1] is the steer that weights a sample;
@@ -113,7 +118,7 @@ def distill_loss(out: dict, batch: dict, config) -> dict[str, torch.Tensor]:
         terms["align"] = masked_alignment_loss(out["taps"], target, override, lc.tap_weights, mask=config.mask)
     if config.action_loss:
         terms["action"] = action_kl_loss(out["alpha"], out["beta"], batch["teacher.alpha"], batch["teacher.beta"],
-                                         override, None, lc.action_weight, tuple(lc.override_accel_beta))
+                                         override, None, lc.action_weight, lc.override_accel_beta)
     if config.seg_loss and "seg_target" in batch and out.get("seg_logits") is not None:
         terms["seg"] = lc.seg_weight * bev_seg_loss(out["seg_logits"], batch["seg_target"], lc.seg_bce_weight,
                                                     lc.seg_dice_weight)

@@ -34,6 +34,8 @@ ROW_NAMES = {
     "unfrozen_teacher": "unfrozen teacher",
     "driveadapter+rule": "DriveAdapter + Rule",
     "driveadapter_uniform": "DriveAdapter, uniform batches",
+    "driveadapter_teacher_target": "DriveAdapter, teacher's target on override frames",
+    "driveadapter_no_prev_action": "DriveAdapter, no previous-action input",
 }
 
 

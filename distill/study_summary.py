@@ -25,7 +25,7 @@ STUDENT_ROWS = ("bc_student", "student_frozen_teacher", "wo_feature_alignment", 
                 "wo_raw_bev_feature", "unfrozen_teacher")
 # rows compared with DriveAdapter that are not the paper's: the same recipe trained another way (a "holds"
 # verdict there reads "DriveAdapter's way is better"; inside noise reads "no difference found")
-OTHER_ROWS = ("driveadapter_uniform",)
+OTHER_ROWS = ("driveadapter_uniform", "driveadapter_teacher_target", "driveadapter_no_prev_action")
 METRICS = (("driving_score", "DS"), ("route_completion", "RC"), ("infraction_score", "IS"))
 
 

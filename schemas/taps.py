@@ -26,6 +26,7 @@ VECTOR_TAPS: dict[str, int] = {"latent": 256, "policy_head": 256}
 ALL_TAPS: tuple[str, ...] = CONV_TAPS + tuple(VECTOR_TAPS)
 HIDDEN = 256
 MEASUREMENT_DIM = 6
+PREVIOUS_ACTION_DIMS = 3  # measurements[:3]: the previous (throttle, steer, brake); then gear/5, vx, vy
 
 
 def conv_out(size: int, kernel: int, stride: int) -> int:

@@ -191,3 +191,21 @@ def test_raw_feature_required_when_used(batch):
     model = DriveAdapter(fresh_teacher(), RAW, config())
     with pytest.raises(ValueError, match="raw BEV feature"):
         model(batch["bev"], batch["meas"])
+
+
+@pytest.mark.parametrize("target", ["bev", "action"])
+def test_previous_action_input_off_makes_the_model_blind_to_the_last_action(batch, target):
+    meas2 = batch["meas"].clone()
+    meas2[:, :3] = torch.tensor([0.9, -0.7, 1.0])  # another previous throttle, steer, brake
+    faster = batch["meas"].clone()
+    faster[:, 4] += 5.0  # another ego speed
+    outputs = {}
+    for flag in (True, False):
+        model = DriveAdapter(fresh_teacher(), RAW, config(target=target, previous_action_input=flag)).eval()
+        with torch.no_grad():
+            outputs[flag] = [model(batch["bev"], m, batch["raw"], batch["route"])["alpha"] for m in
+                             (batch["meas"], meas2, faster)]
+    same, prev_changed, speed_changed = outputs[False]
+    torch.testing.assert_close(prev_changed, same, rtol=0, atol=0)
+    assert not torch.allclose(speed_changed, same)  # the rest of the measurements is still read
+    assert not torch.allclose(outputs[True][1], outputs[True][0])  # the default reads the previous action

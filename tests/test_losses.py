@@ -201,3 +201,28 @@ def test_distill_loss_all_override_batch_zero_alignment_brake_target():
     assert distill_loss(teacher, batch, cfg)["action"].item() > 0.05
     assert distill_loss(teacher, dict(batch, rule_override=torch.zeros(4, dtype=torch.bool)),
                         cfg)["action"].item() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_override_target_null_keeps_the_teacher_accel_target_on_override_frames():
+    from distill.losses import distill_loss
+
+    cfg = _recipe("driveadapter_teacher_target")
+    assert cfg.loss.override_accel_beta is None and cfg.mask is True
+    out, batch = _out_and_batch()
+    flagged = dict(batch, rule_override=torch.tensor([True, False, True, False]))
+    clear = distill_loss(out, batch, cfg)
+    terms = distill_loss(out, flagged, cfg)
+    # the action term ignores the flags: the teacher's Beta is the target on every frame ...
+    assert terms["action"].item() == pytest.approx(clear["action"].item(), rel=1e-6)
+    # ... while the full recipe brakes on the flagged frames, and the mask still drops them from the alignment
+    assert distill_loss(out, flagged, _recipe())["action"].item() != pytest.approx(clear["action"].item(), rel=1e-3)
+    assert terms["align"].item() == pytest.approx(_align_of(out, batch, [1, 3]).item(), rel=1e-6)
+
+
+@pytest.mark.parametrize("value", ["[0.8]", "[0.0, 5.5]", "brake"])
+def test_bad_override_target_is_refused(tmp_path, value):
+    from distill.config import ConfigError, DistillConfig
+
+    (tmp_path / "r.yaml").write_text(f"loss: {{override_accel_beta: {value}}}\n")
+    with pytest.raises(ConfigError, match="override_accel_beta needs"):
+        DistillConfig.from_yaml(tmp_path / "r.yaml")

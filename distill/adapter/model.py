@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from schemas.taps import CONV_TAPS, HIDDEN, tap_shapes
+from schemas.taps import CONV_TAPS, HIDDEN, PREVIOUS_ACTION_DIMS, tap_shapes
 
 from ..config import DistillConfig
 from ..teacher.model import RoachNet
@@ -124,6 +124,9 @@ class DriveAdapter(nn.Module):
                 raise ValueError("this DriveAdapter variant needs the student's raw BEV feature and the route mask")
             raw_maps, raw_flat = self.raw_pyramid(raw_feature, route_mask)
         measurements = measurements.float()
+        if not self.config.previous_action_input:
+            measurements = torch.cat([torch.zeros_like(measurements[:, :PREVIOUS_ACTION_DIMS]),
+                                      measurements[:, PREVIOUS_ACTION_DIMS:]], 1)
         if self.target == "action":
             return {**self.target_head(raw_flat, measurements), "taps": {}, "features": {}}
 
