@@ -111,7 +111,7 @@ def results_markdown(summary: dict) -> str:
         for other, d in deltas.items():
             ds = d["driving_score"]
             lines.append(f"| {summary['agents'][other]['name']} | {ds['episodes']} | {_pct(ds['mean'])} "
-                         f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] | {ds['verdict']} |")
+                         f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] | {_verdict_text(other, ds['verdict'])} |")
         lines.append("")
     r = summary.get("driveadapter_vs_teacher_rule_ds")
     if r is not None:
@@ -119,6 +119,15 @@ def results_markdown(summary: dict) -> str:
                      "the paper: 71%).")
         lines.append("")
     return "\n".join(lines)
+
+
+# what a verdict says for a row that is the same recipe trained another way (not one the paper ranks)
+OTHER_VERDICTS = {"holds": "holds: the variant drives worse", "reversed": "reversed: the variant drives better",
+                  "inside noise": "inside noise: no difference found"}
+
+
+def _verdict_text(row: str, verdict: str) -> str:
+    return OTHER_VERDICTS.get(verdict, verdict) if row in OTHER_ROWS else verdict
 
 
 def plot_ds(summary: dict, path: Path) -> None:
@@ -198,11 +207,11 @@ def findings(summary: dict) -> list[str]:
         ds = d["driving_score"]
         out.append(f"DriveAdapter above {ag[other]['name']}: delta DS {_pct(ds['mean'])} "
                    f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] over {ds['episodes']} paired episodes: "
-                   f"{ds['verdict']}.")
+                   f"{_verdict_text(other, ds['verdict'])}.")
     return out
 
 
-def readme_section(summary: dict, command: str) -> str:
+def readme_section(summary: dict, command: str, results_dir: str = "results/study") -> str:
     """The README's study section, generated from summary.json (scripts/update_readme_study.py puts it in)."""
     m = summary.get("machine", {})
     st = summary.get("stage_seconds", {})
@@ -215,8 +224,8 @@ def readme_section(summary: dict, command: str) -> str:
     lines += ["", f"Closed loop on `{summary.get('benchmark')}`/{summary.get('split')} (held-out seeds), "
               f"{summary.get('episodes_per_agent')} episodes per agent (5 seeds of each of the 9 scenarios), at "
               f"most {summary.get('max_steps')} steps. Each student trained {summary.get('train', {}).get('max_steps')}"
-              f" steps of batch {summary.get('train', {}).get('batch_size')}. `results/study/` holds summary.json, "
-              "results.md and ds.png.", "", "![driving score per agent](results/study/ds.png)", "",
+              f" steps of batch {summary.get('train', {}).get('batch_size')}. `{results_dir}/` holds summary.json, "
+              "results.md and ds.png.", "", f"![driving score per agent]({results_dir}/ds.png)", "",
               results_markdown(summary), "What does and does not reproduce (generated from summary.json):", ""]
     lines += [f"- {f}" for f in findings(summary)]
     return "\n".join(lines) + "\n"

@@ -57,6 +57,12 @@ def test_summary_rows_counts_and_table():
                         ("driveadapter_uniform", "DriveAdapter, uniform batches", False, uni)], {"experiment": "s"})
     assert set(s2["paired_deltas_vs_driveadapter"]) == {"driveadapter_uniform"}
     assert s2["driveadapter_vs_teacher_rule_ds"] is None and "uniform batches" in results_markdown(s2)
+    # a variant of the recipe is not one the paper ranks: its verdict says which way it drives
+    worse = [_ep(i, 0.8) for i in range(6)]
+    s3 = build_summary([("driveadapter", "DriveAdapter", False, da),
+                        ("driveadapter_no_prev_action", "DriveAdapter, no previous-action input", False, worse)], {})
+    assert s3["paired_deltas_vs_driveadapter"]["driveadapter_no_prev_action"]["driving_score"]["verdict"] == "holds"
+    assert "| holds: the variant drives worse |" in results_markdown(s3)
 
 
 def test_readme_section_states_goals_from_the_numbers():
@@ -73,3 +79,5 @@ def test_readme_section_states_goals_from_the_numbers():
     assert "Teacher + Rule: DS 95.0" in text and "goal >= 90.0: met." in text
     assert "reaches 95% of teacher + rule" in text and "(goal >= 90%): met." in text
     assert "`abc`" in text and "10 minutes" in text
+    assert "![driving score per agent](results/study/ds.png)" in text
+    assert "(results/study-levers/ds.png)" in readme_section(s, "drivekit study", "results/study-levers")
