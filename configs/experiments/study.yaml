@@ -27,12 +27,16 @@ distill_data:
   cameras: {width: 64, height: 48}
   lidar_max_points: 2048
 train:
-  max_steps: 240
+  # 480 steps of batch 8 (3840 samples, about 1.5 passes over the 36 episodes' frames). The second run trained
+  # 240 (less than one pass); the study-levers experiment then found the recipe's two suspects (the rule's brake
+  # target, the previous-action input) were not why DriveAdapter stops or leaves the road: both variants drove
+  # worse (results/study-levers). Undertraining is the lever this run tests.
+  max_steps: 480
   batch_size: 8
   threads: 1                  # torch intra-op threads per training process
   parallel: 2                 # agents trained at a time (one process each)
   loader_workers: 1
-  # the recipe's lr (1e-4) is for 60 epochs; a 240-step run learns about twice as fast per step at 1e-3 (probe on
+  # the recipe's lr (1e-4) is for 60 epochs; a short run learns about twice as fast per step at 1e-3 (probe on
   # the study's own data: validation loss 3.71 after 120 steps at 1e-3, 3.67 after 240 at 1e-4). The cosine spans
   # the run's own steps.
   optim: {lr: 1.0e-3, warmup_steps: 20}
