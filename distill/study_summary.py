@@ -107,7 +107,8 @@ def results_markdown(summary: dict) -> str:
     deltas = summary.get("paired_deltas_vs_driveadapter") or {}
     if deltas:
         lines += ["Paired deltas, DriveAdapter minus each row, per episode (same seeds), DS:", "",
-                  "| DriveAdapter vs | episodes | delta DS [95% CI] | the paper's ordering |", "|---|---|---|---|"]
+                  "| DriveAdapter vs | episodes | delta DS [95% CI] | "
+                  + ("the paper's ordering" if set(deltas) & set(STUDENT_ROWS) else "verdict") + " |", "|---|---|---|---|"]
         for other, d in deltas.items():
             ds = d["driving_score"]
             lines.append(f"| {summary['agents'][other]['name']} | {ds['episodes']} | {_pct(ds['mean'])} "
