@@ -41,6 +41,7 @@ import math
 import os
 import shutil
 import struct
+import threading
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -73,6 +74,7 @@ SMALL_OUTER_ROWS = 256  # the shard index costs 16 bytes per row of a file, used
 COMPRESS_FROM_BYTES = 256  # smaller frames are stored uncompressed (crc32c only)
 V2_BLOCK_ROWS = 16  # what ChunkBatchSampler groups by: consecutive frames share outer chunk files
 CACHE_BYTES_PER_FIELD = 4 << 20
+MAX_OPEN_FILES = 256  # outer chunk files the readers of a process keep open (see _OpenFiles)
 EMPTY = (1 << 64) - 1  # sharding index entry of an inner chunk that is not stored
 LENGTH_SUFFIX = ".length"
 
@@ -509,7 +511,9 @@ class ZarrShardReaderV2:
         if missing:
             raise CorruptShardError(f"{p}: no arrays for fields {', '.join(missing)}")
         self._index: dict[tuple[str, int], np.ndarray] = {}
+        self._entries: dict[tuple[str, int], list] = {}  # the index as Python ints, for one-row reads
         self._cache: dict[str, OrderedDict] = {}
+        self._cached_bytes: dict[str, int] = {}
         self._cache_bytes = cache_bytes_per_field
 
     @property
@@ -562,43 +566,67 @@ class ZarrShardReaderV2:
             self._index[key] = idx
         return idx
 
-    def _read_rows(self, name: str, rows: np.ndarray) -> list[np.ndarray]:
-        """Decoded values of one array at `rows` (sorted unique), each raising CorruptShardError on damage."""
+    def _close_files(self, name: str | None = None) -> None:
+        _OPEN_FILES.close(self.path, name)
+
+    def _read_rows(self, name: str, rows) -> list[np.ndarray]:
+        """Decoded values of one array at `rows` (sorted unique), each raising CorruptShardError on damage.
+
+        The per-row cost is what a uniform random read pays for every array of a sample, so this works on
+        Python ints and kept file descriptors (no Path objects, no numpy bookkeeping per row)."""
         plan = self.plans[name]
         R = plan.outer_rows
+        rows = [int(r) for r in rows]
         out = []
-        outers = rows // R
-        for o in np.unique(outers):
-            sel = rows[outers == o]
+        k = 0
+        while k < len(rows):
+            o = rows[k] // R
+            j = k
+            while j < len(rows) and rows[j] // R == o:
+                j += 1
+            sel = rows[k:j]
+            key = (self.path, name, o)
             try:
-                idx = self._outer_index(name, int(o))
+                ent = self._entries.get((name, o))
+                if ent is None:
+                    ent = self._entries[(name, o)] = self._outer_index(name, o).tolist()
+                ent = [ent[r - o * R] for r in sel]
+                for r, (off, _) in zip(sel, ent):
+                    if off == EMPTY:
+                        raise CorruptShardError(f"{self.path}: field {plan.field!r} frame {r} missing "
+                                                f"(array {name!r}: inner chunk not stored)")
+                fd = _OPEN_FILES.acquire(key, os.path.join(self.path, name, chunk_key(plan, o)))
+                try:
+                    blobs = [os.pread(fd, ent[0][1], ent[0][0])] if len(sel) == 1 else _read_ranges(fd, ent)
+                finally:
+                    _OPEN_FILES.release(key)
             except (OSError, ValueError) as e:
-                raise CorruptShardError(f"{self.path}: field {plan.field!r} frames {int(sel[0])}-{int(sel[-1])} "
-                                        f"unreadable (array {name!r}, outer chunk {int(o)}: {_why(e)})") from None
-            ent = idx[sel - o * R]
-            if np.any(ent[:, 0] == EMPTY):
-                r = int(sel[np.argmax(ent[:, 0] == EMPTY)])
-                raise CorruptShardError(f"{self.path}: field {plan.field!r} frame {r} missing "
-                                        f"(array {name!r}: inner chunk not stored)")
-            path = Path(self.path) / name / chunk_key(plan, int(o))
-            with open(path, "rb") as f:
-                for r, data in zip(sel, _read_ranges(f.fileno(), ent)):
-                    try:
-                        out.append(decode_inner(plan, data))
-                    except Exception as e:
-                        raise CorruptShardError(f"{self.path}: field {plan.field!r} frame {int(r)} unreadable "
-                                                f"(array {name!r}: {_why(e)})") from None
+                raise CorruptShardError(f"{self.path}: field {plan.field!r} frames {sel[0]}-{sel[-1]} "
+                                        f"unreadable (array {name!r}, outer chunk {o}: {_why(e)})") from None
+            for r, data in zip(sel, blobs):
+                try:
+                    out.append(decode_inner(plan, data))
+                except Exception as e:
+                    raise CorruptShardError(f"{self.path}: field {plan.field!r} frame {r} unreadable "
+                                            f"(array {name!r}: {_why(e)})") from None
+            k = j
         return out
 
-    def _load(self, names, rows: np.ndarray) -> None:
+    def _load(self, names, rows) -> None:
         """Decode the inner chunks of `rows` of every array of `names` not yet cached."""
+        rows = sorted({int(r) for r in rows})
         for field in names:
             for a in self._arrays_of[field]:
-                cache = self._cache.setdefault(a, OrderedDict())
-                need = np.array([r for r in np.unique(rows) if int(r) not in cache], dtype=np.int64)
-                if need.size:
+                cache = self._cache.get(a)
+                if cache is None:
+                    cache = self._cache[a] = OrderedDict()
+                need = [r for r in rows if r not in cache]
+                if need:
+                    added = 0
                     for r, v in zip(need, self._read_rows(a, need)):
-                        cache[int(r)] = v
+                        cache[r] = v
+                        added += v.nbytes
+                    self._cached_bytes[a] = self._cached_bytes.get(a, 0) + added
 
     def _rows(self, rows) -> np.ndarray:
         if rows is None:
@@ -614,7 +642,8 @@ class ZarrShardReaderV2:
         """One callable that decodes what `rows` need (Dataset.read_fields runs them across shards)."""
         rows = self._rows(rows)
         names = list(names)
-        if all(int(r) in self._cache.get(a, {}) for f in names for a in self._arrays_of[f] for r in rows):
+        rows = rows.tolist()
+        if all(r in self._cache.get(a, ()) for f in names for a in self._arrays_of[f] for r in rows):
             return []
         return [functools.partial(self._load, names, rows)]
 
@@ -622,10 +651,11 @@ class ZarrShardReaderV2:
         cache = self._cache.get(name)
         if not cache:
             return
-        total = sum(a.nbytes for a in cache.values())
+        total = self._cached_bytes.get(name, 0)  # kept up to date by _load: no walk over the cache per read
         while len(cache) > 1 and total > self._cache_bytes:
             _, old = cache.popitem(last=False)
             total -= old.nbytes
+        self._cached_bytes[name] = total
 
     def read_fields(self, names, rows=None, *, encoded: bool = False, out: dict | None = None,
                     out_pos: np.ndarray | None = None) -> dict:
@@ -666,6 +696,8 @@ class ZarrShardReaderV2:
                         raise CorruptShardError(f"{self.path}: field {name!r} frame {int(r)}: code {c} has no "
                                                 "category")
                     dst[p] = cats[c]
+            elif len(rows) == 1:  # one frame (a uniform random read): straight from the cache, no stacking
+                _copy_into(dst, slice(int(out_pos[0]), int(out_pos[0]) + 1), caches[0][int(rows[0])][None])
             else:
                 cache = caches[0]
                 vals = np.stack([cache[int(r)] for r in rows]) if len(rows) else np.zeros((0,) + spec.shape)
@@ -743,6 +775,8 @@ class ZarrShardReaderV2:
                             bad.setdefault(int(r), f"field {plan.field!r} frame {int(r)}: code without a category")
             for k in [k for k in self._index if k[0] == name]:
                 del self._index[k]
+                self._entries.pop(k, None)
+            self._close_files(name)
         return bad, other
 
     def holds_unfinished_frames(self) -> bool:
@@ -795,11 +829,15 @@ class ZarrShardReaderV2:
             except CorruptShardError as e:
                 problems.append(f"{name}: {str(e).split(': ', 1)[-1]}")
         self._cache.clear()
+        self._cached_bytes.clear()
         return problems
 
     def close(self) -> None:
         self._cache.clear()
+        self._cached_bytes.clear()
         self._index.clear()
+        self._entries.clear()
+        self._close_files()
 
     def __enter__(self):
         return self
@@ -808,20 +846,79 @@ class ZarrShardReaderV2:
         self.close()
 
 
-def _read_ranges(fd: int, ent: np.ndarray) -> list[bytes]:
+def _read_ranges(fd: int, ent) -> list[bytes]:
     """The bytes of each (offset, nbytes) entry, in order: one pread per run of back-to-back entries (rows
     read in order), never the bytes between entries that are not asked for."""
     out: list[bytes] = []
     k = 0
     while k < len(ent):
         j = k + 1
-        while j < len(ent) and int(ent[j, 0]) == int(ent[j - 1, 0]) + int(ent[j - 1, 1]):
+        while j < len(ent) and int(ent[j][0]) == int(ent[j - 1][0]) + int(ent[j - 1][1]):
             j += 1
-        lo, hi = int(ent[k, 0]), int(ent[j - 1, 0]) + int(ent[j - 1, 1])
+        lo, hi = int(ent[k][0]), int(ent[j - 1][0]) + int(ent[j - 1][1])
         blob = os.pread(fd, hi - lo, lo)
         out += [blob[int(off) - lo:int(off) - lo + int(nb)] for off, nb in ent[k:j]]
         k = j
     return out
+
+
+class _OpenFiles:
+    """Descriptors of recently read outer chunk files, shared by every reader of the process and capped, so
+    a uniform random read opens no file it read lately and a dataset of many shards cannot exhaust the
+    process's descriptors. The chunk loads of several shards run on threads (run_tasks): a descriptor in use
+    is never closed, so a pread never lands on a number the kernel has since given to another file."""
+
+    def __init__(self, limit: int):
+        self.limit = limit
+        self.fds: OrderedDict[tuple[str, str, int], list[int]] = OrderedDict()  # key -> [fd, users]
+        self.lock = threading.Lock()
+
+    def acquire(self, key: tuple[str, str, int], path: str) -> int:
+        with self.lock:
+            e = self.fds.get(key)
+            if e is not None:
+                self.fds.move_to_end(key)
+                e[1] += 1
+                return e[0]
+        fd = os.open(path, os.O_RDONLY)
+        with self.lock:
+            e = self.fds.get(key)
+            if e is not None:  # another thread opened it meanwhile
+                os.close(fd)
+                e[1] += 1
+                return e[0]
+            self.fds[key] = [fd, 1]
+            self._trim()
+        return fd
+
+    def release(self, key: tuple[str, str, int]) -> None:
+        with self.lock:
+            e = self.fds.get(key)
+            if e is not None:
+                e[1] -= 1
+            self._trim()
+
+    def _trim(self) -> None:
+        if len(self.fds) <= self.limit:
+            return
+        for k in [k for k, e in self.fds.items() if e[1] == 0][:len(self.fds) - self.limit]:  # oldest first
+            os.close(self.fds.pop(k)[0])
+
+    def close(self, shard: str, name: str | None = None) -> None:
+        """Close the idle descriptors of a shard (of one array): the reader is closing or done with them."""
+        with self.lock:
+            for k in [k for k, e in self.fds.items() if k[0] == shard and (name is None or k[1] == name) and not e[1]]:
+                os.close(self.fds.pop(k)[0])
+
+    def after_fork(self) -> None:
+        """In a forked child (a DataLoader worker): no thread of the parent holds the lock or a descriptor."""
+        self.lock = threading.Lock()
+        for e in self.fds.values():
+            e[1] = 0
+
+
+_OPEN_FILES = _OpenFiles(MAX_OPEN_FILES)
+os.register_at_fork(after_in_child=_OPEN_FILES.after_fork)
 
 
 def _why(e: BaseException) -> str:
