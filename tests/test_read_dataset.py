@@ -1,6 +1,8 @@
 """DriveDataset (history windows, pad masks, trimming) and ChunkBatchSampler, through a real DataLoader."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -9,7 +11,7 @@ from torch.utils.data import DataLoader
 from datatools.read import ChunkBatchSampler, DriveDataset, UniformBatchSampler
 from datatools.store import EpisodeOutcome, open_dataset
 from schemas import SchemaError
-from store_helpers import episodes, small_schema, write
+from store_helpers import assert_field_equal, episodes, small_schema, write
 
 FIELDS = ["episode_id", "step", "bev.masks", "teacher.cnn3", "lidar.points", "camera.front.image", "rule_override"]
 
@@ -152,3 +154,66 @@ def test_loader_with_drive_collate_gives_the_same_batches(root):
     # a batch asked out of storage order comes back in the order asked, either way it is collated
     b = dd.read_batch([30, 2, 17])
     assert [int(s[1]) for s in b["step"]] == [30 - 18, 2, 17]
+
+
+def _open_files_under(root) -> int:
+    n = 0
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            n += os.readlink(f"/proc/self/fd/{fd}").startswith(str(root))
+        except OSError:
+            pass
+    return n
+
+
+def test_uniform_random_reads_return_the_stored_frames_within_the_open_file_cap(tmp_path, monkeypatch):
+    """One-sample reads (RandomSampler's pattern) keep outer chunk files open between reads; they must
+    return what was written, read alike one at a time, batched across shards (chunk loads on threads) and
+    in DataLoader workers, and never hold more descriptors than the cap."""
+    import cv2
+
+    from datatools.store import zarr_shard
+    monkeypatch.setattr(zarr_shard._OPEN_FILES, "limit", 5)
+    schema = small_schema()
+    eps = episodes(schema, 3, 9)  # 9, 10, 11 frames, a shard each
+    root = tmp_path / "ds"
+    write(root, schema, eps, max_shard_frames=9)
+    ds = open_dataset(root)
+    assert len(ds.shard_names) == 3
+    frames = by_key(eps)
+    names = schema.names
+
+    def stored_image(row: int, field: str) -> np.ndarray:  # zarr-python reads the slot, cv2 decodes it
+        r = ds.reader(int(ds.shard_of[row]))
+        i = int(ds.row[row])
+        n = int(r.array(field + ".length")[i])
+        bgr = cv2.imdecode(np.asarray(r.array(field)[i][:n]), cv2.IMREAD_COLOR)
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+    def check(sample: dict, row: int) -> None:
+        want = frames[(sample["episode_id"], int(sample["step"]))]
+        for spec in schema:
+            got = sample[spec.name]
+            got = got if isinstance(got, str) else np.asarray(got)
+            if spec.codec == "jpeg":
+                assert np.array_equal(got, stored_image(row, spec.name)), spec.name
+            assert_field_equal(spec, got, want[spec.name])
+
+    dd = DriveDataset(root)
+    order = np.random.default_rng(0).permutation(len(dd))
+    for row in order:
+        check({k: v[0] for k, v in dd.read_batch([int(row)]).items()}, int(row))
+        assert _open_files_under(root) <= 5
+    batch = dd.read_batch(order[:16].tolist())  # rows of every shard in one read: loads run on threads
+    for k, row in enumerate(order[:16]):
+        check({n: batch[n][k] for n in names}, int(row))
+    assert _open_files_under(root) <= 5
+    loader = DataLoader(dd, batch_size=4, sampler=torch.utils.data.RandomSampler(dd), num_workers=2)
+    seen = 0
+    for b in loader:
+        for k in range(len(b["step"])):
+            s = {n: b[n][k] for n in names}
+            check(s, int(np.flatnonzero((ds.index["episode_id"].to_numpy(zero_copy_only=False) == s["episode_id"])
+                                        & (ds.frame == int(s["step"])))[0]))
+            seen += 1
+    assert seen == len(dd)
