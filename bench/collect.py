@@ -1,20 +1,28 @@
 """Collector benchmark: logging overhead, worker scaling, memory over run length. Ratios from one run.
 
-    python bench/collect.py [--episodes 6] [--steps 200]
+    python bench/collect.py [--episodes 6] [--steps 200] [--json results.json]
+    python bench/collect.py --quick          (toy sizes: a smoke run)
 
+Two collections, each measured against its own baseline in the same run:
+  expert   the rule-based expert, no feature taps (what `drivekit collect --policy expert` stores)
+  distill  the distillation collection: a teacher policy (RoachNet, random weights: the cost does not depend
+           on them) with every feature tap stored and all sensors (4 cameras, LiDAR), what `drivekit collect
+           --policy teacher.pt --features` stores for distillation
 1. Logging overhead: the same episodes through EpisodeRunner into a DatasetWriter vs a NullSink, in this
    process; the writer encodes in a child process (what `collect` uses), and for comparison on a thread.
    Goal: at most 10% slower.
 2. Scaling: the same plan with 2 workers vs 1 worker encoding on a thread (one core each), goal >= 1.7x; and
    vs 1 worker whose writer runs in a child process (the default with a core to spare, so it uses the
    second core already and the ratio is smaller).
-3. Memory: peak RSS of a 50-episode run vs a 10-episode run (each in a fresh process). Goal: within 10%.
+3. Memory (expert): peak RSS of a 50-episode run vs a 10-episode run (each in a fresh process). Goal: within 10%.
+--json writes every figure; scripts/bench_tables.py renders them into README.md between markers.
 """
 from __future__ import annotations
 
 import argparse
 import functools
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -24,10 +32,35 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def _cfg(steps: int):
+def _cfg(steps: int, taps=()):
     from datatools.collect import CollectConfig
     from schemas import FrameSchemaConfig
-    return CollectConfig(max_steps=steps, schema=FrameSchemaConfig(taps=()))  # the expert has no taps
+    return CollectConfig(max_steps=steps, schema=FrameSchemaConfig(taps=tuple(taps)))  # the expert has no taps
+
+
+class Collection:
+    """What is collected: the policy factory and the config (taps) of one row of the table."""
+
+    def __init__(self, kind: str, work: Path):
+
+        from datatools.sim.expert import RuleBasedExpert
+        self.kind = kind
+        if kind == "expert":
+            self.factory, self.taps = functools.partial(RuleBasedExpert), ()
+            return
+        from distill.teacher.checkpoint import save_teacher
+        from distill.teacher.model import RoachNet
+        from distill.teacher.policy import TeacherPolicy
+        from schemas import ALL_TAPS, FrameSchema, FrameSchemaConfig
+        import torch
+        layout = FrameSchema(FrameSchemaConfig()).layout
+        torch.manual_seed(0)
+        ckpt = work / "teacher.pt"
+        save_teacher(ckpt, RoachNet(layout), layout, {"data": "random init (bench/collect.py)"})
+        self.factory, self.taps = functools.partial(TeacherPolicy, str(ckpt), num_threads=1), ALL_TAPS
+
+    def cfg(self, steps: int):
+        return _cfg(steps, self.taps)
 
 
 def _plans(n: int, families=("highway", "merge")):
@@ -36,14 +69,13 @@ def _plans(n: int, families=("highway", "merge")):
     return plan_episodes(pairs)
 
 
-def logging_overhead(episodes: int, steps: int) -> dict:
+def logging_overhead(col: Collection, episodes: int, steps: int) -> dict:
     from datatools.collect import EpisodeRunner, NullSink
-    from datatools.sim.expert import RuleBasedExpert
     from datatools.store.dataset import DatasetWriter
 
-    cfg = _cfg(steps)
+    cfg = col.cfg(steps)
     plans = [p for p in _plans(episodes, ("highway",))]
-    runner = EpisodeRunner(cfg, RuleBasedExpert())
+    runner = EpisodeRunner(cfg, col.factory())
     runner.run(plans[0], NullSink())  # warm caches (maps, imports)
     times = {}
     for mode in ("null", "process", "thread") * 2:  # interleaved to spread machine noise
@@ -63,15 +95,16 @@ def logging_overhead(episodes: int, steps: int) -> dict:
             "thread_overhead": thread / null - 1}
 
 
-def scaling(episodes: int, steps: int) -> dict:
+def scaling(col: Collection, episodes: int, steps: int) -> dict:
     from datatools.collect import collect
-    from datatools.sim.expert import RuleBasedExpert
 
     out = {}
     for key, workers, encoder in (("one_thread", 1, "thread"), ("one", 1, None), ("two", 2, None)):
         with tempfile.TemporaryDirectory() as d:
-            s = collect(d, _plans(episodes), _cfg(steps), functools.partial(RuleBasedExpert), workers=workers,
+            s = collect(d, _plans(episodes), col.cfg(steps), col.factory, workers=workers,
                         progress=False, encoder=encoder)
+            if s.failed:
+                raise RuntimeError(f"{col.kind} collection failed: {s.failures[:1]}")
             out[key] = s.seconds
     return {"one_worker_thread_s": out["one_thread"], "one_worker_s": out["one"], "two_workers_s": out["two"],
             "speedup": out["one_thread"] / out["two"], "speedup_vs_process": out["one"] / out["two"]}
@@ -109,31 +142,51 @@ def memory(steps: int) -> dict:
             "writer_growth": res[50]["writer_peak_rss_mib"] / res[10]["writer_peak_rss_mib"] - 1}
 
 
-def main() -> None:
+QUICK = dict(episodes=1, steps=20, memory_steps=5)
+
+
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=6)
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--memory-steps", type=int, default=20)
-    ap.add_argument("--skip", nargs="*", default=[])
-    a = ap.parse_args()
+    ap.add_argument("--skip", nargs="*", default=[], help="any of: overhead scaling memory expert distill")
+    ap.add_argument("--json", default=None, help="write every figure to this JSON file (for scripts/bench_tables.py)")
+    ap.add_argument("--quick", action="store_true", help="toy sizes for a smoke run: " +
+                    ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items()))
+    a = ap.parse_args(argv)
+    if a.quick:
+        for k, v in QUICK.items():
+            setattr(a, k, v)
+    t_start = time.perf_counter()
+    res: dict = {"command": " ".join(["python bench/collect.py"] + list(sys.argv[1:] if argv is None else argv)),
+                 "load_before": os.getloadavg()[0], "episodes": a.episodes, "steps": a.steps}
     rows = []
-    if "overhead" not in a.skip:
-        o = logging_overhead(a.episodes, a.steps)
-        rows.append(("logging overhead (writer process vs null sink)",
-                     f"{o['writer_s']:.2f} s vs {o['null_s']:.2f} s", f"{100 * o['overhead']:+.1f}%", "<= +10%"))
-        rows.append(("  the same, writer thread (GIL shared)", f"{o['thread_s']:.2f} s vs {o['null_s']:.2f} s",
-                     f"{100 * o['thread_overhead']:+.1f}%", ""))
-    if "scaling" not in a.skip:
-        s = scaling(a.episodes * 2, a.steps)
-        rows.append(("2 workers vs 1 worker (one core each)",
-                     f"{s['two_workers_s']:.2f} s vs {s['one_worker_thread_s']:.2f} s", f"{s['speedup']:.2f}x",
-                     ">= 1.7x"))
-        rows.append(("  vs 1 worker + writer process (2nd core)",
-                     f"{s['two_workers_s']:.2f} s vs {s['one_worker_s']:.2f} s", f"{s['speedup_vs_process']:.2f}x",
-                     ""))
+    with tempfile.TemporaryDirectory() as work:
+        for kind in ("expert", "distill"):
+            if kind in a.skip:
+                continue
+            col = Collection(kind, Path(work))
+            what = ("expert, no taps" if kind == "expert"
+                    else "distillation: teacher, every tap, all sensors")
+            r = res[kind] = {}
+            if "overhead" not in a.skip:
+                o = r["overhead"] = logging_overhead(col, a.episodes, a.steps)
+                rows.append((f"{what}: logging overhead (writer process vs null sink)",
+                             f"{o['writer_s']:.2f} s vs {o['null_s']:.2f} s", f"{100 * o['overhead']:+.1f}%", "<= +10%"))
+                rows.append(("  the same, writer thread (GIL shared)", f"{o['thread_s']:.2f} s vs {o['null_s']:.2f} s",
+                             f"{100 * o['thread_overhead']:+.1f}%", ""))
+            if "scaling" not in a.skip:
+                sc = r["scaling"] = scaling(col, a.episodes * 2, a.steps)
+                rows.append((f"{what}: 2 workers vs 1 worker (one core each)",
+                             f"{sc['two_workers_s']:.2f} s vs {sc['one_worker_thread_s']:.2f} s", f"{sc['speedup']:.2f}x",
+                             ">= 1.7x"))
+                rows.append(("  vs 1 worker + writer process (2nd core)",
+                             f"{sc['two_workers_s']:.2f} s vs {sc['one_worker_s']:.2f} s",
+                             f"{sc['speedup_vs_process']:.2f}x", ""))
     if "memory" not in a.skip:
-        m = memory(a.memory_steps)
-        rows.append(("peak RSS 50 vs 10 episodes", f"{m['rss_50_mib']:.0f} MiB vs {m['rss_10_mib']:.0f} MiB",
+        m = res["memory"] = memory(a.memory_steps)
+        rows.append(("peak RSS 50 vs 10 episodes (expert)", f"{m['rss_50_mib']:.0f} MiB vs {m['rss_10_mib']:.0f} MiB",
                      f"{100 * m['growth']:+.1f}%", "within 10%"))
         rows.append(("  its writer process, 50 vs 10 episodes",
                      f"{m['writer_50_mib']:.0f} MiB vs {m['writer_10_mib']:.0f} MiB",
@@ -142,6 +195,11 @@ def main() -> None:
     print(f"{'measure':<{w}}  {'figures':<28}  {'ratio':>8}  goal")
     for r in rows:
         print(f"{r[0]:<{w}}  {r[1]:<28}  {r[2]:>8}  {r[3]}")
+    res["wall_s"] = time.perf_counter() - t_start
+    res["load_after"] = os.getloadavg()[0]
+    print(f"\n{res['wall_s']:.0f} s; load average {res['load_before']:.1f} before, {res['load_after']:.1f} after")
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1))
 
 
 if __name__ == "__main__":

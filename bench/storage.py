@@ -1,6 +1,8 @@
 """Storage benchmark: drivekit shards vs a DriveAdapter-style per-frame folder, measured in one run.
 
     python bench/storage.py [--episodes 4 --frames 64 --workers 2 --batch 32 --out DIR] [--scale 10,100,1000]
+                            [--json results.json]   (then: python scripts/bench_tables.py --storage results.json)
+    python bench/storage.py --quick                 (every table at toy size, a minute or two: a smoke run)
 
 Prints (every ratio is against a baseline measured in the same run):
   1. bytes per frame per field: zarr format v2 (and v1, and mcap when available) vs the folder (PNG per
@@ -9,15 +11,23 @@ Prints (every ratio is against a baseline measured in the same run):
   2. random reads of full training samples with 2 DataLoader workers: uniform random batches (torch
      RandomSampler, what a user does) first, then DriveDataset.loader (ChunkBatchSampler), for format v2 and
      v1, vs the folder read the same way and vs naive per-item zarr indexing; goals: uniform >= 3x the folder
-     and >= 20x naive, ChunkBatchSampler >= 5x the folder
-  2c. the decode floor: decoding one full sample alone (zstd + crc32c of its inner chunks, JPEG of its
-     cameras), no I/O, no DataLoader: the most a core can read
-  2d. recipe reads: the fields (and [-1, 0] history) the DriveAdapter recipe trains on, from drivekit and
-     from the folder
+     and >= 20x naive, ChunkBatchSampler >= 5x the folder. Hot page cache, then cold: this benchmark's own
+     files evicted with posix_fadvise(POSIX_FADV_DONTNEED) before each cold measurement (not
+     /proc/sys/vm/drop_caches, which would empty the cache of everything else running on the machine),
+     each cold measurement reading at most one epoch so that no sample is read twice. Beside the read rows:
+     the decode floor, `workers` cores doing nothing but decode (zstd + crc32c, JPEG) of full samples.
+  2c. the decode floor per step: decoding one full sample alone (zstd + crc32c of its inner chunks, JPEG of
+     its cameras), no I/O, no DataLoader: the most a core can read
+  2d. recipe reads: the fields (and [-1, 0] history) the DriveAdapter recipe trains on (what
+     distill.inputs.input_fields and target_fields name for configs/distill/driveadapter.yaml), from drivekit
+     (uniform, and the recipe's own ChunkBatchSampler) and from the folder
   3. writer throughput on one core vs a collector's stored frame rate (20 frames/s); goal >= 3x
   4. (--scale) open_dataset, info, episodes --where and one random sample on synthetic datasets of 10, 100
-     and 1000 shards: time per call and how it grows
+     and 1000 shards: time per call and how it grows. The N shards are hard-linked copies of one tiny
+     shard (one episode of 8 frames, one 64x48 camera, 64 LiDAR points), each with its own zarr.json (episode
+     ids made unique), indexed by finalize_dataset: only metadata is written, so 1000 shards cost seconds.
 Frames are synthetic (schemas.synthetic): post-ReLU float32 taps, BEV masks with lanes, route and boxes.
+--json writes every figure; scripts/bench_tables.py renders them into README.md between markers.
 """
 from __future__ import annotations
 
@@ -215,20 +225,27 @@ def drop_from_page_cache(root: Path) -> None:
                 os.close(fd)
 
 
-def loader_rate(make_loader, batches: int, cold_root: Path | None = None, warm: int = 2) -> float:
+def loader_rate(make_loader, batches: int, cold_root: Path | None = None, warm: int = 2,
+                epoch: int | None = None) -> float:
     """Samples per second over `batches` batches after `warm` warm-up batches (worker start-up excluded);
-    epochs repeat as needed. cold_root: evict those files from the page cache after the warm-up."""
+    epochs repeat as needed (hot cache). cold_root: evict those files from the page cache before the loader
+    starts, warm up one batch, and time at most the rest of that first epoch (`epoch` samples), so every
+    timed sample comes from disk (the workers' prefetched batches were read after the eviction too)."""
+    if cold_root is not None:
+        drop_from_page_cache(cold_root)
+        warm = 1
     loader = make_loader()
+    if cold_root is not None and epoch is not None:
+        batch = loader.batch_size or len(next(iter(loader.batch_sampler)))
+        batches = max(1, min(batches, epoch // batch - warm))
     n, seen, t0 = 0, 0, None
     while t0 is None or seen < warm + batches:
-        for batch in loader:
+        for b in loader:
             seen += 1
             if seen == warm:
-                if cold_root is not None:
-                    drop_from_page_cache(cold_root)
                 t0 = time.perf_counter()
             elif seen > warm:
-                n += len(next(v for v in batch.values() if not isinstance(v, str)))
+                n += len(next(v for v in b.values() if not isinstance(v, str)))
             if seen >= warm + batches:
                 break
     return n / (time.perf_counter() - t0)
@@ -295,9 +312,9 @@ def decode_floor(root: Path, rows: np.ndarray) -> tuple[float, float, float]:
     return (t1 - t0) / n * 1e3, (t3 - t2) / n * 1e3, (t1 - t0 + t3 - t2) / n * 1e3
 
 
-def scale_table(work: Path, counts: list[int]) -> None:
+def scale_table(work: Path, counts: list[int]) -> list[dict]:
     """Time per call of open / info / episodes --where / one random sample on datasets of N shards, built
-    from copies of one small shard (each copy's episode ids made unique in its attributes)."""
+    from hard-linked copies of one tiny shard (each copy's zarr.json its own file, with unique episode ids)."""
     from datatools.inspect import dataset_info
     from datatools.store import filter_table, finalize_dataset
     from schemas import FrameSchemaConfig
@@ -308,27 +325,29 @@ def scale_table(work: Path, counts: list[int]) -> None:
     shutil.rmtree(base, ignore_errors=True)
     write_dataset(str(base), schema, [synthetic_episode(schema, "tpl", 8, seed=1)], "zarr")
     (template,) = (base / "shards").iterdir()
-    print(f"\n4. scale: per call, on synthetic datasets of N shards (1 episode of 8 frames each; "
-          f"median of 5 calls)")
-    print(f"{'shards':>7s} {'open_dataset ms':>16s} {'info ms':>9s} {'episodes --where ms':>20s} "
+    print("\n4. scale: per call, on synthetic datasets of N shards (hard-linked copies of one shard of 1 episode "
+          "x 8 frames; median of 5 calls)")
+    print(f"{'shards':>7s} {'build s':>8s} {'open_dataset ms':>16s} {'info ms':>9s} {'episodes --where ms':>20s} "
           f"{'one random sample ms':>21s}")
-    first = None
+    rows: list[dict] = []
     for n in counts:
         root = work / f"scale-{n}"
         shutil.rmtree(root, ignore_errors=True)
+        t_build = time.perf_counter()
         (root / "shards").mkdir(parents=True)
         shutil.copy(base / "dataset.json", root / "dataset.json")
+        doc = json.loads((template / "zarr.json").read_text())
         for k in range(n):
-            name = f"w00-{k:06d}-{k:08x}.zarr"
-            dst = root / "shards" / name
-            shutil.copytree(template, dst)
-            doc = json.loads((dst / "zarr.json").read_text())
+            dst = root / "shards" / f"w00-{k:06d}-{k:08x}.zarr"
+            shutil.copytree(template, dst, copy_function=os.link)  # chunk files shared, no bytes copied
             meta = doc["attributes"]["drivekit"]
             for e in meta["episodes"]:
                 e["meta"]["episode_id"] = f"ep{k:06d}"
             meta["categories"]["episode_id"] = [f"ep{k:06d}"]
+            (dst / "zarr.json").unlink()  # a link to the template's: replace it, never write through it
             (dst / "zarr.json").write_text(json.dumps(doc))
         finalize_dataset(str(root))
+        t_build = time.perf_counter() - t_build
         rng = np.random.default_rng(0)
 
         def med(fn):
@@ -342,13 +361,22 @@ def scale_table(work: Path, counts: list[int]) -> None:
         t_info = med(lambda: dataset_info(str(root)))
         t_where = med(lambda: filter_table(open_dataset(str(root)).episodes, "seed >= 0 and outcome == 'success'"))
         ds = open_dataset(str(root))
+        assert ds.tables_checked == "stamp" and len(ds) == 8 * n, (ds.tables_checked, len(ds))
         t_sample = med(lambda: ds.read_fields(schema.names, [int(rng.integers(len(ds)))]))
-        first = first or (n, t_open, t_info, t_where, t_sample)
-        grow = "" if n == first[0] else (f"   x{t_open / first[1]:.1f} / x{t_info / first[2]:.1f} / "
-                                         f"x{t_where / first[3]:.1f} / x{t_sample / first[4]:.1f} for x{n // first[0]} shards")
-        print(f"{n:7d} {t_open:16.1f} {t_info:9.1f} {t_where:20.1f} {t_sample:21.2f}{grow}")
+        row = {"shards": n, "build_s": t_build, "open_ms": t_open, "info_ms": t_info, "where_ms": t_where,
+               "sample_ms": t_sample}
+        rows.append(row)
+        first = rows[0]
+        grow = "" if n == first["shards"] else "   " + " / ".join(
+            f"x{row[k] / first[k]:.1f}" for k in ("open_ms", "info_ms", "where_ms", "sample_ms")) + \
+            f" for x{n // first['shards']} shards"
+        print(f"{n:7d} {t_build:8.1f} {t_open:16.1f} {t_info:9.1f} {t_where:20.1f} {t_sample:21.2f}{grow}", flush=True)
         shutil.rmtree(root, ignore_errors=True)
     shutil.rmtree(base, ignore_errors=True)
+    return rows
+
+
+QUICK = dict(episodes=2, frames=12, batch=4, read_batches=2, rounds=1, scale="10")
 
 
 def main(argv=None):
@@ -363,17 +391,28 @@ def main(argv=None):
     ap.add_argument("--scale", default="", help="shard counts for the scale table, e.g. 10,100,1000 (default: skip)")
     ap.add_argument("--out", default=None, help="work folder (default: a temp folder, removed afterwards)")
     ap.add_argument("--only-scale", action="store_true", help="print the scale table only")
+    ap.add_argument("--json", default=None, help="write every figure to this JSON file (for scripts/bench_tables.py)")
+    ap.add_argument("--quick", action="store_true",
+                    help="toy sizes for a smoke run: " + ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items()))
     a = ap.parse_args(argv)
+    if a.quick:
+        for k, v in QUICK.items():
+            setattr(a, k, v)
 
+    t_start = time.perf_counter()
     work = Path(a.out or tempfile.mkdtemp(prefix="drivekit-bench-"))
     work.mkdir(parents=True, exist_ok=True)
+    res: dict = {"command": " ".join(["python bench/storage.py"] + list(sys.argv[1:] if argv is None else argv)),
+                 "cpus": len(os.sched_getaffinity(0)), "load_before": os.getloadavg()[0]}
     if a.only_scale:
-        scale_table(work, [int(x) for x in (a.scale or "10,100,1000").split(",")])
+        res["scale"] = scale_table(work, [int(x) for x in (a.scale or "10,100,1000").split(",")])
+        finish(res, a, work, t_start)
         return
     schema = FrameSchema()
     print(f"generating {a.episodes} x {a.frames} synthetic frames ...", flush=True)
     episodes = [synthetic_episode(schema, f"ep{i:03d}", a.frames, seed=i) for i in range(a.episodes)]
     n = a.episodes * a.frames
+    res["frames"] = n
     for d in ("zarr", "zarr-v1", "mcap", "folder"):
         shutil.rmtree(work / d, ignore_errors=True)
 
@@ -403,20 +442,35 @@ def main(argv=None):
         g[2] += zb1.get(spec.name, 0)
     groups["measurements, actions, meta"][1] += fb.get("measurements.json", 0)
     z_total, f_total, z1_total = dir_bytes(work / "zarr"), dir_bytes(work / "folder"), dir_bytes(work / "zarr-v1")
+    groups["total (all files)"] = [z_total, f_total, z1_total]
+    res["bytes_per_frame"] = {g: {"zarr": zv / n, "folder": fv / n, "zarr_v1": z1 / n} for g, (zv, fv, z1) in groups.items()}
+    if mb_total is not None:
+        res["bytes_per_frame"]["total (all files)"]["mcap"] = mb_total / n
     print(f"\n1. bytes per frame ({n} frames; zarr v2: one frame per inner chunk, v1: chunks ~{CHUNK_BYTES >> 20} MiB)")
     print(f"{'field':32s} {'folder':>12s} {'zarr v2':>12s} {'ratio':>9s} {'zarr v1':>12s} {'ratio':>9s}")
     for g, (zv, fv, z1) in groups.items():
         print(f"{g:32s} {fv / n:12,.0f} {zv / n:12,.0f} {fv / max(zv, 1):8.1f}x {z1 / n:12,.0f} {fv / max(z1, 1):8.1f}x")
-    print(f"{'total (all files)':32s} {f_total / n:12,.0f} {z_total / n:12,.0f} {f_total / z_total:8.1f}x "
-          f"{z1_total / n:12,.0f} {f_total / z1_total:8.1f}x")
     if mb_total is not None:
         print(f"{'total mcap':32s} {f_total / n:12,.0f} {mb_total / n:12,.0f} {f_total / mb_total:8.1f}x")
     codec_table(episodes)
 
-    # --- 2. random reads
+    # --- 2c first: the decode floor, printed beside the read rows
     torch.set_num_threads(1)
+    rows = np.random.default_rng(1).choice(n, size=min(n, 64), replace=False)
+    inner, jpeg, total = decode_floor(work / "zarr", rows)
+    one = DriveDataset(str(work / "zarr"))
+    for r in rows[:4]:
+        one.read_batch([int(r)])  # readers opened, indexes parsed: what a worker has done after its first batch
+    t = time.perf_counter()
+    for r in rows:
+        one.read_batch([int(r)])
+    full = (time.perf_counter() - t) / len(rows) * 1e3
+    floor_rate = a.workers * 1e3 / total
+    res["floor_ms"] = {"inner": inner, "jpeg": jpeg, "total": total, "read_batch_one": full}
+
+    # --- 2. random reads
     kw = dict(num_workers=a.workers, persistent_workers=a.workers > 0)
-    batches = max(4, int(a.read_batches))
+    batches = max(2, int(a.read_batches))
     dd = DriveDataset(str(work / "zarr"))
     dd1 = DriveDataset(str(work / "zarr-v1"))
     dd16 = DriveDataset(str(work / "zarr"), keep_float16=True)
@@ -440,29 +494,27 @@ def main(argv=None):
               "chunk16": "v2 DriveDataset.loader, float16 features",
               "folder": "per-frame folder (PNG + .npy + JSON), RandomSampler",
               "naive": "naive zarr v2, array[row] per field, RandomSampler"}
+    res["reads"] = {}
     for cache in a.caches.split(","):
         # rounds interleave the readers so that load from other processes hits them alike; median per reader
         runs: dict[str, list[float]] = {k: [] for k in readers}
         for _ in range(a.rounds):
             for k, f in readers.items():
                 runs[k].append(loader_rate(f, batches if k != "naive" else max(2, batches // 4),
-                                           cold_root=roots[k] if cache == "cold" else None))
+                                           cold_root=roots[k] if cache == "cold" else None, epoch=n))
         rate = {k: float(np.median(v)) for k, v in runs.items()}
-        print(f"\n2{'ab'[cache == 'cold']}. random reads of full training samples, {cache} page cache "
-              f"({len(schema.names)} fields, batch {a.batch}, {a.workers} DataLoader workers, "
-              f"median of {a.rounds} interleaved rounds)")
+        res["reads"][cache] = rate
+        how = ("hot page cache" if cache == "hot" else
+               "cold page cache: the reader's files evicted (posix_fadvise DONTNEED) before it starts, "
+               "at most one epoch timed")
+        print(f"\n2{'ab'[cache == 'cold']}. random reads of full training samples, {how} ({len(schema.names)} "
+              f"fields, batch {a.batch}, {a.workers} DataLoader workers, median of {a.rounds} interleaved rounds)")
         print(f"{'reader':60s} {'samples/s':>10s} {'vs folder':>10s} {'vs naive':>9s}")
         for k, v in rate.items():
             print(f"{labels[k]:60s} {v:10.1f} {v / rate['folder']:9.1f}x {v / rate['naive']:8.1f}x")
+        print(f"{'decode floor: ' + str(a.workers) + ' cores only decoding (zstd + JPEG, no I/O)':60s} {floor_rate:10.1f} "
+              f"{floor_rate / rate['folder']:9.1f}x {floor_rate / rate['naive']:8.1f}x")
 
-    # --- 2c. decode floor
-    rows = np.random.default_rng(1).choice(n, size=min(n, 64), replace=False)
-    inner, jpeg, total = decode_floor(work / "zarr", rows)
-    one = DriveDataset(str(work / "zarr"))
-    t = time.perf_counter()
-    for r in rows:
-        one.read_batch([int(r)])
-    full = (time.perf_counter() - t) / len(rows) * 1e3
     print(f"\n2c. decode floor, one process, one sample at a time ({len(rows)} random samples)")
     print(f"{'step':60s} {'ms/sample':>10s} {'samples/s/core':>15s}")
     for label, ms in (("inner chunks: crc32c + zstd (every field)", inner), ("JPEG decode (4 cameras)", jpeg),
@@ -473,25 +525,44 @@ def main(argv=None):
     fields, history = recipe_fields(schema)
     rd = DriveDataset(str(work / "zarr"), fields=fields, history=history)
     rf = FolderDataset(work / "folder", schema, fields=fields, history=history)
-    rr = {"drivekit": lambda: DataLoader(rd, batch_size=a.batch, sampler=RandomSampler(rd), **kw),
-          "folder": lambda: DataLoader(rf, batch_size=a.batch, sampler=RandomSampler(rf), **kw)}
-    rates = {k: float(np.median([loader_rate(f, batches) for _ in range(a.rounds)])) for k, f in rr.items()}
+    rr = {"drivekit, RandomSampler (uniform)":
+          lambda: DataLoader(rd, batch_size=a.batch, sampler=RandomSampler(rd), **kw),
+          "drivekit, the recipe's sampler (ChunkBatchSampler)": lambda: rd.loader(a.batch, num_workers=a.workers, seed=0),
+          "folder, RandomSampler": lambda: DataLoader(rf, batch_size=a.batch, sampler=RandomSampler(rf), **kw)}
+    runs = {k: [] for k in rr}
+    for _ in range(a.rounds):
+        for k, f in rr.items():
+            runs[k].append(loader_rate(f, batches))
+    rates = {k: float(np.median(v)) for k, v in runs.items()}
+    base = rates["folder, RandomSampler"]
+    res["recipe"] = {"fields": len(fields), "history": len(history), "rates": rates}
     print(f"\n2d. recipe reads, hot cache: the {len(fields)} fields the DriveAdapter recipe trains on, "
-          f"{len(history)} with [-1, 0] history (RandomSampler, {a.workers} workers)")
+          f"{len(history)} with [-1, 0] history ({a.workers} workers, median of {a.rounds} interleaved rounds)")
     print(f"{'reader':60s} {'samples/s':>10s} {'vs folder':>10s}")
     for k, v in rates.items():
-        print(f"{k:60s} {v:10.1f} {v / rates['folder']:9.1f}x")
+        print(f"{k:60s} {v:10.1f} {v / base:9.1f}x")
 
     # --- 3.
+    res["writer_fps"] = {label: n / t for label, t in (("per-frame folder", t_folder), ("DatasetWriter zarr v2", t_zarr),
+                                                       ("DatasetWriter zarr v1", t_zarr1), ("DatasetWriter mcap", t_mcap))
+                         if t is not None}
     print(f"\n3. writer throughput, one core ({n} frames, with validation, encoding, statistics, commit and index)")
     print(f"{'writer':32s} {'frames/s':>10s} {'vs collector ' + str(int(COLLECTOR_FPS)) + ' fps':>20s}")
-    for label, t in (("per-frame folder", t_folder), ("DatasetWriter zarr v2", t_zarr),
-                     ("DatasetWriter zarr v1", t_zarr1), ("DatasetWriter mcap", t_mcap)):
-        if t is not None:
-            print(f"{label:32s} {n / t:10.1f} {n / t / COLLECTOR_FPS:19.1f}x")
+    for label, fps in res["writer_fps"].items():
+        print(f"{label:32s} {fps:10.1f} {fps / COLLECTOR_FPS:19.1f}x")
 
     if a.scale:
-        scale_table(work, [int(x) for x in a.scale.split(",")])
+        res["scale"] = scale_table(work, [int(x) for x in a.scale.split(",")])
+    finish(res, a, work, t_start)
+
+
+def finish(res: dict, a, work: Path, t_start: float) -> None:
+    res["wall_s"] = time.perf_counter() - t_start
+    res["load_after"] = os.getloadavg()[0]
+    print(f"\n{res['wall_s']:.0f} s; load average {res['load_before']:.1f} before, {res['load_after']:.1f} after "
+          f"({res['cpus']} CPUs)")
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1))
     if a.out is None:
         shutil.rmtree(work, ignore_errors=True)
 
