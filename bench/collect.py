@@ -42,7 +42,6 @@ class Collection:
     """What is collected: the policy factory and the config (taps) of one row of the table."""
 
     def __init__(self, kind: str, work: Path):
-
         from datatools.sim.expert import RuleBasedExpert
         self.kind = kind
         if kind == "expert":
