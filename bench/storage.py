@@ -412,7 +412,7 @@ def main(argv=None):
     print(f"generating {a.episodes} x {a.frames} synthetic frames ...", flush=True)
     episodes = [synthetic_episode(schema, f"ep{i:03d}", a.frames, seed=i) for i in range(a.episodes)]
     n = a.episodes * a.frames
-    res["frames"] = n
+    res.update(frames=n, batch=a.batch, workers=a.workers)
     for d in ("zarr", "zarr-v1", "mcap", "folder"):
         shutil.rmtree(work / d, ignore_errors=True)
 

@@ -36,7 +36,8 @@ def storage_table(res: dict) -> str:
         for cache, rate in res["reads"].items():
             f, nv = rate["folder"], rate["naive"]
             u, c = rate["uniform"] / f, rate["chunk"] / f
-            out.append(f"| uniform random full-sample reads (`RandomSampler`, batch 32, 2 workers), {cache} cache, vs the "
+            out.append(f"| uniform random full-sample reads (`RandomSampler`, batch {res['batch']}, {res['workers']} workers), "
+                       f"{cache} cache, vs the "
                        f"per-frame folder; vs naive per-item zarr | {u:.1f}x; {rate['uniform'] / nv:.1f}x "
                        f"(v1: {rate['uniform1'] / f:.1f}x; {rate['uniform1'] / nv:.1f}x) | "
                        f"{goal(u, 3)}; {goal(rate['uniform'] / nv, 20)} |")
@@ -46,8 +47,8 @@ def storage_table(res: dict) -> str:
                        f"{rate['uniform']:.0f} / {rate['chunk']:.0f} / {f:.0f} / {nv:.1f} | |")
         fl = res["floor_ms"]
         hot = res["reads"].get("hot") or next(iter(res["reads"].values()))
-        floor_rate = 2 * 1e3 / fl["total"]
-        out.append(f"| decode floor per sample: zstd + crc32c {fl['inner']:.2f} ms + JPEG {fl['jpeg']:.2f} ms; two cores "
+        floor_rate = res["workers"] * 1e3 / fl["total"]
+        out.append(f"| decode floor per sample: zstd + crc32c {fl['inner']:.2f} ms + JPEG {fl['jpeg']:.2f} ms; {res['workers']} cores "
                    f"doing only that vs the folder | {fl['total']:.2f} ms; {floor_rate / hot['folder']:.1f}x | |")
         out.append(f"| one uniform sample read alone, `read_batch([i])` (read + decode + copy) | "
                    f"{fl['read_batch_one']:.2f} ms ({fl['read_batch_one'] / fl['total']:.1f}x the floor) | |")
@@ -70,7 +71,7 @@ def storage_table(res: dict) -> str:
             out.append(f"| total per frame, MCAP | {t['folder'] / t['mcap']:.1f}x smaller | |")
         out.append(f"| measurements, actions, meta | {ratio['measurements, actions, meta']:.1f}x smaller | |")
         w = res["writer_fps"]
-        out.append(f"| writer throughput on one core, zarr v2 | {w['DatasetWriter zarr v2']:.0f} frames/s "
+        out.append(f"| writer throughput on one core, zarr v2 | {w['DatasetWriter zarr v2']:.1f} frames/s "
                    f"({w['DatasetWriter zarr v2'] / 20:.1f}x a 20 frames/s collector) | {goal(w['DatasetWriter zarr v2'] / 20, 3)} |")
     if res.get("scale"):
         first = res["scale"][0]

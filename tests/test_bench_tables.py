@@ -1,5 +1,8 @@
 """The storage and collector benchmarks run end to end at toy size (`--quick`), and scripts/bench_tables.py
-renders their real --json output into a README between the markers, goals judged from the figures."""
+renders their real --json output into a README between the markers, goals judged from the figures.
+
+The collector's smoke run is marked slow (two collections with worker processes); the storage one runs by
+default, since the README's storage table comes from it."""
 from __future__ import annotations
 
 import json
@@ -89,6 +92,7 @@ def test_the_real_readme_holds_each_marker_pair_once():
         assert text.count(start) == 1 and text.count(end) == 1 and text.index(start) < text.index(end)
 
 
+@pytest.mark.slow  # a minute or more: two collections, each with worker processes (run with -m slow)
 def test_collect_quick_prints_the_distillation_row_beside_the_experts(tmp_path):
     out = _run([str(ROOT / "bench" / "collect.py"), "--quick", "--skip", "memory", "--json", str(tmp_path / "c.json")],
                tmp_path)
