@@ -154,9 +154,10 @@ def main(argv=None) -> None:
     ap.add_argument("--quick", action="store_true", help="toy sizes for a smoke run: " +
                     ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items()))
     a = ap.parse_args(argv)
-    if a.quick:
+    if a.quick:  # toy sizes for what the command line leaves at its default
         for k, v in QUICK.items():
-            setattr(a, k, v)
+            if getattr(a, k) == ap.get_default(k):
+                setattr(a, k, v)
     t_start = time.perf_counter()
     res: dict = {"command": " ".join(["python bench/collect.py"] + list(sys.argv[1:] if argv is None else argv)),
                  "load_before": os.getloadavg()[0], "episodes": a.episodes, "steps": a.steps}
