@@ -696,8 +696,12 @@ class ZarrShardReaderV2:
                         raise CorruptShardError(f"{self.path}: field {name!r} frame {int(r)}: code {c} has no "
                                                 "category")
                     dst[p] = cats[c]
-            elif len(rows) == 1:  # one frame (a uniform random read): straight from the cache, no stacking
-                _copy_into(dst, slice(int(out_pos[0]), int(out_pos[0]) + 1), caches[0][int(rows[0])][None])
+            elif len(rows) == 1 or math.prod(spec.shape) * dst.itemsize >= BIG_FRAME_BYTES:
+                # one frame, or big frames: each straight from the cache into its place (stacking first
+                # would copy every big frame twice)
+                cache = caches[0]
+                for p, r in zip(out_pos, rows):
+                    _copy_into(dst, slice(int(p), int(p) + 1), cache[int(r)][None])
             else:
                 cache = caches[0]
                 vals = np.stack([cache[int(r)] for r in rows]) if len(rows) else np.zeros((0,) + spec.shape)
