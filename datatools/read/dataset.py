@@ -121,7 +121,7 @@ class DriveDataset(TorchDataset):
         shared: dict = {}  # id of a numpy view -> its shared-memory tensor
         empty = np.empty
         if get_worker_info() is not None:
-            arena = _Arena()
+            arena = _Arena(self._batch_nbytes(g))
 
             def empty(shape, dtype):
                 if np.dtype(dtype) not in _TORCH_DTYPES:  # no torch twin (uint16, ...): an ordinary array
@@ -152,6 +152,20 @@ class DriveDataset(TorchDataset):
                     vals[n + PAD_SUFFIX] = torch.from_numpy(rows != want)
                     where[n + PAD_SUFFIX] = None
         return vals, where, len(g)
+
+    def _batch_nbytes(self, g: np.ndarray) -> int:
+        """Bytes of the arrays one batched read of global rows `g` returns (history windows included): the
+        shared-memory arena is made that size once instead of a fixed segment."""
+        total = 0
+        for deltas, names in self._groups.items():
+            rows = np.clip(g[:, None] + np.asarray(deltas)[None, :], self._first[g][:, None], self._last[g][:, None])
+            k = len(np.unique(rows))
+            for n in names:
+                spec = self.ds.schema[n]
+                if spec.dtype != "str":
+                    item = 2 if self.keep_float16 and spec.codec == "f16" else np.dtype(spec.np_dtype).itemsize
+                    total += k * (int(np.prod(spec.shape, dtype=np.int64)) * item + 64)
+        return total
 
     @staticmethod
     def _sample(vals: dict, where: dict, i: int) -> dict:
@@ -219,18 +233,26 @@ class DriveDataset(TorchDataset):
 
 class _Arena:
     """Shared-memory tensors for one batch carved out of a few big segments: one shared-memory file and
-    mapping per 64 MiB instead of one per field (torch's per-tensor cost on the way to the main process)."""
+    mapping per batch (its size hinted by the caller) instead of one per field (torch's per-tensor cost on
+    the way to the main process). A segment is created in shared memory directly, as torch's own collate
+    does: `tensor.share_memory_()` would allocate it privately first and copy it over (about 3x the CPU)."""
 
     SEGMENT = 64 << 20
 
-    def __init__(self):
+    def __init__(self, hint: int = 0):
         self.buf: torch.Tensor | None = None
         self.off = 0
+        self.hint = int(hint)
+
+    @staticmethod
+    def _segment(nbytes: int) -> torch.Tensor:
+        empty = torch.empty(0, dtype=torch.uint8)
+        return empty.new(empty._typed_storage()._new_shared(nbytes))
 
     def take(self, shape, dtype: torch.dtype) -> torch.Tensor:
         n = int(np.prod(shape, dtype=np.int64)) * torch.empty((), dtype=dtype).element_size()
         if self.buf is None or self.off + n > len(self.buf):
-            self.buf = torch.empty(max(self.SEGMENT, n), dtype=torch.uint8).share_memory_()
+            self.buf = self._segment(max(self.hint if self.buf is None else self.SEGMENT, n, 64))
             self.off = 0
         t = self.buf[self.off:self.off + n].view(dtype).view(shape)
         self.off += (n + 63) // 64 * 64
