@@ -1,75 +1,76 @@
 #!/usr/bin/env bash
-# Mutation testing (cosmic-ray) of the modules the study rests on, each against only the tests that cover it.
-# Not part of the default suite: a full run takes hours on 2 cores (every mutant re-runs its test files).
+# Mutation testing (mutmut) of the modules the study rests on, each against only the test files that import it.
+# Not part of the default suite. mutmut imports the tests once, then forks one child per mutant that runs
+# only the tests that reached the mutated function; that is what makes it feasible on 2 cores (a tool that
+# starts a fresh interpreter per mutant pays torch's import for every mutant).
 #
 #   scripts/mutation.sh                 every module below
 #   scripts/mutation.sh losses rule     only these (names: losses rule samplers train taps)
 #
-# Env: PYTHON     the interpreter that runs the tests (default .venv/bin/python; it needs drivekit's stack)
-#      COSMIC_RAY folder holding cosmic-ray's executables (default: the folder of PYTHON; install it with
-#                 `pip install -c constraints.txt -e ".[mutation]"`, or into a venv of its own)
-#      OUT        where the sessions and reports go (default mutation-out/)
-#      TIMEOUT    seconds one mutant's test run may take before it counts as killed (default 600)
-# cosmic-ray edits the module in place, so each module runs in a scratch copy of the tracked files; the
-# work tree is never touched. Per module: OUT/<name>.sqlite (the session), OUT/<name>.txt (cr-report: every
-# mutant and whether it survived) and a line "<name>: killed K of N (S survived)" in OUT/summary.txt.
+# Env: PYTHON   the interpreter with drivekit's stack and mutmut (default .venv/bin/python;
+#               pip install -c constraints.txt -e ".[mutation]")
+#      OUT      where mutmut's own files go (default mutation-out/<name>/: mutants/*.meta, the run's log)
+#      JOBS     mutants tested at once (default 2)
+#      SUMMARY  where the per-module summaries go (default results/mutation/<name>.json); the README
+#               section is rendered from them: $PYTHON scripts/mutation_report.py readme
+# mutmut writes a mutated copy under mutants/, so each module runs in a scratch copy of the tracked files;
+# the work tree is never touched.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
-# an absolute path, but not through the venv's symlink (its folder holds the venv's cosmic-ray)
 PY_IN=${PYTHON:-.venv/bin/python}
 PY=$(cd "$(dirname "$PY_IN")" && pwd)/$(basename "$PY_IN")
-CR=${COSMIC_RAY:-$(dirname "$PY")}
-[ -x "$CR/cosmic-ray" ] || { echo "error: no cosmic-ray in $CR (pip install -c constraints.txt -e \".[mutation]\", or set COSMIC_RAY)" >&2; exit 2; }
+MUTMUT=$(dirname "$PY")/mutmut
+[ -x "$MUTMUT" ] || { echo "error: no mutmut beside $PY (pip install -c constraints.txt -e \".[mutation]\")" >&2; exit 2; }
 OUT=$(realpath -m "${OUT:-mutation-out}")
-TIMEOUT=${TIMEOUT:-600}
-mkdir -p "$OUT"
+SUMMARY=$(realpath -m "${SUMMARY:-results/mutation}")
+JOBS=${JOBS:-2}
+mkdir -p "$OUT" "$SUMMARY"
 
+# the module, and the test files that import it (fast ones; slow-marked tests never run)
 declare -A MODULE TESTS
 MODULE[losses]=distill/losses.py;             TESTS[losses]="tests/test_losses.py"
 MODULE[rule]=datatools/sim/safety_rule.py;    TESTS[rule]="tests/test_rule.py"
 MODULE[samplers]=datatools/read/samplers.py;  TESTS[samplers]="tests/test_read_dataset.py"
-MODULE[train]=distill/train.py;               TESTS[train]="tests/test_train.py tests/test_ddp.py"
+MODULE[train]=distill/train.py;               TESTS[train]="tests/test_train.py"
 MODULE[taps]=distill/teacher/policy.py;       TESTS[taps]="tests/test_featurize.py tests/test_teacher_model.py"
 names=("$@")
 [ ${#names[@]} -eq 0 ] && names=(losses rule samplers train taps)
-
 for name in "${names[@]}"; do
   [ -n "${MODULE[$name]:-}" ] || { echo "error: unknown module '$name' (known: ${!MODULE[*]})" >&2; exit 2; }
+done
+
+for name in "${names[@]}"; do
   work=$(mktemp -d)
   git ls-files -z | xargs -0 cp --parents -t "$work"
-  cat > "$work/cosmic-ray.toml" <<TOML
-[cosmic-ray]
-module-path = "${MODULE[$name]}"
-timeout = $TIMEOUT
-test-command = "env PYTHONPATH=$work MPLBACKEND=Agg $PY -m pytest -x -p no:cacheprovider ${TESTS[$name]}"
-
-[cosmic-ray.distributor]
-name = "local"
-TOML
-  rm -f "$OUT/$name.sqlite"
-  echo "== $name: ${MODULE[$name]} against ${TESTS[$name]}"
-  (cd "$work" && "$CR/cosmic-ray" baseline cosmic-ray.toml >/dev/null) || {
-    echo "error: $name: the tests fail on the unmutated code" >&2; exit 1; }
-  (cd "$work" && "$CR/cosmic-ray" init cosmic-ray.toml "$OUT/$name.sqlite" \
-                && "$CR/cosmic-ray" exec cosmic-ray.toml "$OUT/$name.sqlite")
-  "$CR/cr-report" --show-diff "$OUT/$name.sqlite" > "$OUT/$name.txt" || true
-  "$CR/python" - "$OUT/$name.sqlite" "$name" "$OUT/$name.survivors.txt" >> "$OUT/summary.txt" <<'PYSUM'
-import sys
-from cosmic_ray.work_db import WorkDB, use_db
-from cosmic_ray.work_item import TestOutcome
-
-db, name, survivors = sys.argv[1:]
-with use_db(db, WorkDB.Mode.open) as d:
-    done = list(d.completed_work_items)
-    pending = sum(1 for _ in d.pending_work_items)
-alive = [(w, r) for w, r in done if r.test_outcome == TestOutcome.SURVIVED]
-with open(survivors, "w") as f:
-    for w, r in alive:
-        m = w.mutations[0]
-        f.write(f"{m.module_path}:{m.start_pos[0]} {m.operator_name} #{m.occurrence}\n{r.diff}\n")
-print(f"{name}: killed {len(done) - len(alive)} of {len(done)} run ({len(alive)} survived, {pending} not run)")
-PYSUM
-  tail -1 "$OUT/summary.txt"
+  # mutmut reads [mutmut] from setup.cfg when pyproject.toml has no [tool.mutmut]; list values one a line
+  {
+    echo "[mutmut]"
+    echo "source_paths ="; for p in schemas datatools distill cli configs; do echo "    $p"; done
+    echo "only_mutate = ${MODULE[$name]}"
+    echo "also_copy ="; for p in bench docs results scripts README.md; do echo "    $p"; done
+    echo "pytest_add_cli_args ="; for a in -p no:cacheprovider -m "not slow"; do echo "    $a"; done
+    echo "pytest_add_cli_args_test_selection ="; for t in ${TESTS[$name]}; do echo "    $t"; done
+    # torch is not fork-safe behind a fork server here (every child hit its CPU limit); a plain fork of
+    # the process that ran the tests is
+    echo "process_isolation = fork"
+    # a mutant's CPU-time limit: 2 * multiplier * (its tests' measured seconds + constant)
+    echo "timeout_multiplier = 3.0"
+    echo "timeout_constant = 20.0"
+    echo "use_git_change_detection = false"
+  } > "$work/setup.cfg"
+  mkdir -p "$OUT/$name"
+  echo "== $name: ${MODULE[$name]} against ${TESTS[$name]} ($JOBS at once)"
+  start=$(date +%s)
+  rc=0
+  (cd "$work" && env PYTHONPATH="$work" MPLBACKEND=Agg OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 \
+      "$MUTMUT" run --max-children "$JOBS") > "$OUT/$name/run.log" 2>&1 || rc=$?
+  elapsed=$(( $(date +%s) - start ))
+  [ -d "$work/mutants" ] || { echo "error: $name: mutmut made no mutants (see $OUT/$name/run.log)" >&2; exit 1; }
+  rm -rf "$OUT/$name/mutants"; mkdir -p "$OUT/$name/mutants"
+  (cd "$work/mutants" && find . \( -name '*.meta' -o -name mutmut-stats.json \) -print0 | xargs -0 cp --parents -t "$OUT/$name/mutants")
+  (cd "$work" && "$PY" "$ROOT/scripts/mutation_report.py" summarize --name "$name" --module "${MODULE[$name]}" \
+      --tests "${TESTS[$name]}" --elapsed "$elapsed" --jobs "$JOBS" --exit-code "$rc" \
+      --out "$SUMMARY/$name.json")
   rm -rf "$work"
 done
