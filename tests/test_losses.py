@@ -226,3 +226,109 @@ def test_bad_override_target_is_refused(tmp_path, value):
     (tmp_path / "r.yaml").write_text(f"loss: {{override_accel_beta: {value}}}\n")
     with pytest.raises(ConfigError, match="override_accel_beta needs"):
         DistillConfig.from_yaml(tmp_path / "r.yaml")
+
+
+# ---------------------------------------------------------------- gaps the mutation run (scripts/mutation.sh) found
+def test_beta_mode_torch_matches_schemas_beta_mode_on_every_branch_and_boundary():
+    import numpy as np
+
+    from distill.losses import beta_mode_torch
+    from schemas.actions import beta_mode
+
+    # both > 1 (the mode; 1.2/1.2 has alpha + beta - 2 < 1), alpha exactly 1, beta exactly 1, one side in (1, 2],
+    # both <= 1 (the mean)
+    pairs = [(3.0, 2.0), (1.5, 3.0), (1.2, 1.2), (2.5, 1.5), (1.0, 3.0), (0.5, 1.5), (3.0, 1.0), (1.5, 0.5),
+             (0.5, 0.8), (1.0, 1.0)]
+    a = torch.tensor([p[0] for p in pairs])
+    b = torch.tensor([p[1] for p in pairs])
+    expected = beta_mode(a.numpy(), b.numpy())
+    assert np.allclose(beta_mode_torch(a, b).numpy(), expected, atol=1e-6)
+    # and by hand where the branches meet
+    assert expected[:5].tolist() == pytest.approx([2 / 3, 0.5 / 2.5, 0.5, 1.5 / 2, 0.0])
+    assert expected[6] == 1.0 and expected[8] == pytest.approx(0.5 / 1.3)
+
+
+def test_alignment_divides_by_the_unmasked_count():
+    # two samples, one masked, identical errors: the mean over the one kept sample, not the sum times the count
+    a = {"latent": torch.tensor([[1.0], [1.0], [1.0]])}
+    t = {"latent": torch.zeros(3, 1)}
+    loss = masked_alignment_loss(a, t, torch.tensor([False, True, False]), {"latent": 1.0})
+    assert loss.item() == pytest.approx(0.5)  # (0.5 + 0.5) / 2
+    assert masked_alignment_loss(a, t, torch.zeros(3, dtype=torch.bool), {"latent": 1.0}).item() == pytest.approx(0.5)
+
+
+def test_alignment_with_no_common_tap_is_a_float32_zero():
+    a = {"cnn0": torch.ones(2, 1, 2, 2, dtype=torch.float16)}
+    loss = masked_alignment_loss(a, {"latent": torch.zeros(2, 4)}, torch.zeros(2, dtype=torch.bool))
+    assert loss.shape == () and loss.dtype == torch.float32 and loss.item() == 0.0
+    assert masked_alignment_loss({}, {}, torch.zeros(2, dtype=torch.bool)).item() == 0.0
+
+
+def test_bev_seg_dice_is_per_sample_and_class():
+    # sample 0 predicts its class perfectly, sample 1 has an empty target and an empty prediction: both 0 dice;
+    # pooled over the batch the intersection would not be per sample
+    target = torch.zeros(2, 2, 4, 4, dtype=torch.bool)
+    target[0, 0, :2, :2] = True
+    logits = torch.where(target, 20.0, -20.0)
+    assert bev_seg_loss(logits, target, bce_weight=0).item() == pytest.approx(0.0, abs=1e-4)
+    half = torch.zeros(1, 1, 2, 2)
+    one = torch.ones(1, 1, 2, 2)
+    # p = 0.5 everywhere, target all ones: 1 - (2 * 2 + 1) / (2 + 4 + 1)
+    assert bev_seg_loss(half, one, bce_weight=0).item() == pytest.approx(1 - 5 / 7)
+
+
+def test_distill_loss_switches_and_tap_weights_of_the_recipe():
+    import dataclasses
+
+    from distill.losses import distill_loss
+
+    cfg = _recipe()
+    out, batch = _out_and_batch()
+    full = distill_loss(out, batch, cfg)
+    # feature_alignment off: no alignment term, even though the student has taps
+    no_align = distill_loss(out, batch, _recipe("wo_feature_alignment"))
+    assert "align" not in no_align and no_align["total"].item() == pytest.approx(no_align["action"].item())
+    # the recipe's tap weights are the ones used
+    only_cnn5 = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, tap_weights={"cnn5": 3.0}))
+    a = {"cnn5": out["taps"]["cnn5"]}
+    t = {"cnn5": batch["teacher.cnn5"]}
+    assert distill_loss(out, batch, only_cnn5)["align"].item() == pytest.approx(
+        masked_alignment_loss(a, t, torch.zeros(4, dtype=torch.bool), {"cnn5": 3.0}).item(), rel=1e-6)
+    assert distill_loss(out, batch, only_cnn5)["align"].item() != pytest.approx(full["align"].item(), rel=1e-3)
+
+
+def test_distill_loss_seg_term_needs_the_switch_the_target_and_the_logits():
+    import dataclasses
+
+    from distill.losses import distill_loss
+
+    cfg = _recipe()
+    cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, seg_weight=2.0, seg_bce_weight=0.5,
+                                                            seg_dice_weight=3.0))
+    g = torch.Generator().manual_seed(1)
+    out, batch = _out_and_batch()
+    logits = torch.randn(4, 2, 3, 3, generator=g)
+    target = torch.rand(4, 2, 3, 3, generator=g) > 0.5
+    with_seg = dict(out, seg_logits=logits)
+    terms = distill_loss(with_seg, dict(batch, seg_target=target), cfg)
+    assert terms["seg"].item() == pytest.approx(2.0 * bev_seg_loss(logits, target, 0.5, 3.0).item(), rel=1e-6)
+    assert terms["total"].item() == pytest.approx((terms["align"] + terms["action"] + terms["seg"]).item(), rel=1e-6)
+    assert "seg" not in distill_loss(with_seg, batch, cfg)  # no target
+    assert "seg" not in distill_loss(out, dict(batch, seg_target=target), cfg)  # no logits
+    off = dataclasses.replace(cfg, seg_loss=False)
+    assert "seg" not in distill_loss(with_seg, dict(batch, seg_target=target), off)
+
+
+def test_distill_loss_with_every_term_off_is_a_zero_that_keeps_the_graph():
+    import dataclasses
+
+    from distill.losses import distill_loss
+
+    cfg = dataclasses.replace(_recipe(), feature_alignment=False, action_loss=False, seg_loss=False)
+    out, _ = _out_and_batch()
+    out = dict(out, alpha=out["alpha"].clone().requires_grad_(True))
+    _, batch = _out_and_batch()
+    terms = distill_loss(out, batch, cfg)
+    assert list(terms) == ["total"] and terms["total"].item() == 0.0
+    terms["total"].backward()
+    assert (out["alpha"].grad == 0).all()
