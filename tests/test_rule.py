@@ -151,3 +151,85 @@ def test_heading_difference_is_60_deg_outside_the_dead_ahead_band():
 def test_lateral_limit_is_2_5_m():
     assert rule.check(scene_with([(8.0, 2.4, 0.0, 0.0, 2)], speed=5.0))[0] == RULE_VEHICLE
     assert rule.check(scene_with([(8.0, 2.6, 0.0, 0.0, 2)], speed=5.0))[0] == RULE_NONE
+
+
+# ---------------------------------------------------------------- gaps the mutation run (scripts/mutation.sh) found
+def test_nothing_found_is_rule_none_and_actor_minus_one():
+    assert rule.check(scene_with([])) == (RULE_NONE, -1)
+    assert rule.check(scene_with([(-9.0, 0.5, 0.0, 3.0, 0)])) == (RULE_NONE, -1)
+
+
+def test_a_nearer_actor_that_is_no_hazard_does_not_hide_a_farther_one():
+    # the hazard (id 2) is a static obstacle 9 m dead ahead; in front of it, each filter in turn drops a nearer actor
+    hazard = (9.0, 0.0, 0.0, 0.0, 2)
+    nearer = {
+        "pedestrian off our ray": (3.0, 5.0, 0.0, 1.0, 1),
+        "outside the cone": (4.0, 3.0, 0.0, 0.0, 2),
+        "oncoming, off the dead-ahead band": (5.0, 2.0, np.pi, 0.0, 0),
+        "beyond the lateral limit": (6.0, 2.8, 0.0, 0.0, 2),
+    }
+    for why, actor in nearer.items():
+        assert rule.check(scene_with([actor, hazard], speed=0.0)) == (RULE_VEHICLE, 2), why
+        assert rule.check(scene_with([hazard, actor], speed=0.0)) == (RULE_VEHICLE, 1), why
+
+
+def test_lookahead_and_lateral_limit_include_their_boundary():
+    # "within" 10 m and 2.5 m: exactly on the boundary fires
+    assert rule.check(scene_with([(10.0, 0.0, 0.0, 0.0, 2)], speed=0.0))[0] == RULE_VEHICLE
+    assert rule.check(scene_with([(8.0, 2.5, 0.0, 0.0, 2)], speed=0.0))[0] == RULE_VEHICLE
+
+
+def test_apply_returns_float32_for_any_input_shape_and_type():
+    for native in ([0.6, 0.4], np.array([[0.6, 0.4]]), (1, 0)):
+        for scene in (scene_with([]), scene_with([(9.0, 0.0, 0.0, 0.0, 2)], speed=0.0)):
+            final, fired, _ = rule.apply(scene, native)
+            assert final.dtype == np.float32 and final.shape == (2,)
+    assert only_ap_brake(np.array([[0.3, -0.5]]), True) and not only_ap_brake(np.array([[-0.3, 0.5]]), True)
+
+
+def test_imminent_strip_is_our_width_from_the_bumper_to_half_a_second_ahead():
+    # ego 5 m x 2 m: bumper at 2.5 m; at 10 m/s the strip reaches 5 m further, to 7.5 m, 1 m either side
+    fast = 10.0
+    in_far_end = (8.5, 0.0, 0.0, 0.0, 2)  # box x 6..11: its rear is inside the strip's far end
+    assert rule.check(scene_with([in_far_end], speed=fast))[0] == RULE_IMMINENT
+    offset = (5.0, 1.8, 0.0, 0.0, 2)  # box y 0.8..2.8 overlaps the strip's 1 m half-width
+    assert rule.check(scene_with([offset], speed=fast))[0] == RULE_IMMINENT
+    wide = (5.0, 3.2, 0.0, 0.0, 2)  # box y 2.2..4.2: clear of the strip (and beyond the lateral limit)
+    assert rule.check(scene_with([wide], speed=fast))[0] == RULE_NONE
+    # a margin widens the strip
+    margin = SafetyRule(SafetyRuleParams(imminent_margin_m=1.5))
+    assert margin.check(scene_with([wide], speed=fast))[0] == RULE_IMMINENT
+    # at 2 m/s the strip is 1 m long and still checked: a box 0.5 m ahead of our bumper is imminent
+    assert rule.check(scene_with([(5.5, 0.0, 0.0, 0.0, 2)], speed=2.0))[0] == RULE_IMMINENT
+
+
+def test_walker_segment_runs_from_3_m_behind_to_8_m_ahead_of_a_moving_walker():
+    # 2 m past our ray, walking away from it: the part behind the walker still crosses
+    assert rule.check(scene_with([(5.0, -2.0, -np.pi / 2, 1.4, 1)], speed=0.0))[0] == RULE_PEDESTRIAN
+    # slow (0.5 m/s) but moving: the full 8 m ahead counts, 5 m to our ray
+    assert rule.check(scene_with([(5.0, 5.0, -np.pi / 2, 0.5, 1)], speed=0.0))[0] == RULE_PEDESTRIAN
+    # standing (0.01 m/s) 1 m beside our ray, facing it: its segment shrinks with its speed and stays clear
+    assert rule.check(scene_with([(5.0, 1.0, -np.pi / 2, 0.01, 1)], speed=0.0))[0] == RULE_NONE
+
+
+def _crosses(p1, d1, p2, d2) -> bool:
+    """Reference: orientation test of two closed segments in general position."""
+    def orient(a, b, c):
+        return np.sign((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+    a, b, c, d = p1, p1 + d1, p2, p2 + d2
+    return orient(a, b, c) != orient(a, b, d) and orient(c, d, a) != orient(c, d, b)
+
+
+def test_segment_crossing_against_an_orientation_test_and_at_its_ends():
+    from datatools.sim.safety_rule import _segments_intersect
+
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        p1, d1, p2, d2 = (rng.uniform(-5, 5, 2) for _ in range(4))
+        assert _segments_intersect(p1, d1, p2, d2) == _crosses(p1, d1, p2, d2)
+    ray, o = np.array([10.0, 0.0]), np.zeros(2)
+    for p2, d2 in (((10.0, -1.0), (0.0, 2.0)), ((0.0, -1.0), (0.0, 2.0)),  # touching the ray's end, its start
+                   ((5.0, 0.0), (0.0, 2.0)), ((5.0, -2.0), (0.0, 2.0))):  # starting, ending on the ray
+        assert _segments_intersect(o, ray, np.array(p2), np.array(d2))
+    assert not _segments_intersect(o, ray, np.array([10.5, -1.0]), np.array([0.0, 2.0]))
+    assert not _segments_intersect(o, ray, np.array([0.0, 1.0]), np.array([5.0, 0.0]))  # parallel
