@@ -80,12 +80,12 @@ def summarize(args) -> None:
 
 
 def readme_section(summaries: list[dict], why: dict) -> str:
-    lines = ["| name | module | tests | mutants | killed | survived | timeouts | no tests | score | tests' time | run's wall time |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| name | module | tests | mutants | killed | survived | timeouts | no tests | score | tests' time | run's wall time | finished (UTC) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summaries:
         lines.append(f"| {s['name']} | `{s['module']}` | {', '.join(f'`{t}`' for t in s['tests'])} | {s['mutants']} |"
                      f" {s['killed']} | {s['survived']} | {s['timeout']} | {s['no_tests']} | {s['score_pct']}% |"
-                     f" {s['tests_seconds']} s ({s['tests_run']} tests) | {s['wall_seconds']} s |")
+                     f" {s['tests_seconds']} s ({s['tests_run']} tests) | {s['wall_seconds']} s | {s['finished_utc']} |")
     runs = sorted({(s["tool"], s["jobs"], s["cpus"]) for s in summaries})
     lines.append("")
     for tool, jobs, cpus in runs:
