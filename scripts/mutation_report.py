@@ -87,6 +87,9 @@ def readme_section(summaries: list[dict], why: dict) -> str:
                      f" {s['killed']} | {s['survived']} | {s['timeout']} | {s['no_tests']} | {s['score_pct']}% |"
                      f" {s['tests_seconds']} s ({s['tests_run']} tests) | {s['wall_seconds']} s | {s['finished_utc']} |")
     runs = sorted({(s["tool"], s["jobs"], s["cpus"]) for s in summaries})
+    missing = [n for n in ORDER if n not in {s["name"] for s in summaries}]
+    if missing:
+        lines += ["", f"Not measured yet: {', '.join(missing)} (`scripts/mutation.sh {' '.join(missing)}`)."]
     lines.append("")
     for tool, jobs, cpus in runs:
         loads = [f"{s['name']} {s['load_average_at_end'][2]}" for s in summaries if (s["tool"], s["jobs"]) == (tool, jobs)]
