@@ -80,11 +80,11 @@ def summarize(args) -> None:
 
 
 def readme_section(summaries: list[dict], why: dict) -> str:
-    lines = ["| name | module | tests | mutants | killed | survived | timeouts | no tests | score | tests' time | run's wall time | finished (UTC) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| name | module | tests | mutants | killed | survived | timeouts | no tests | not run | score | tests' time | run's wall time | finished (UTC) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summaries:
         lines.append(f"| {s['name']} | `{s['module']}` | {', '.join(f'`{t}`' for t in s['tests'])} | {s['mutants']} |"
-                     f" {s['killed']} | {s['survived']} | {s['timeout']} | {s['no_tests']} | {s['score_pct']}% |"
+                     f" {s['killed']} | {s['survived']} | {s['timeout']} | {s['no_tests']} | {s['not_checked']} | {s['score_pct']}% |"
                      f" {s['tests_seconds']} s ({s['tests_run']} tests) | {s['wall_seconds']} s | {s['finished_utc']} |")
     runs = sorted({(s["tool"], s["jobs"], s["cpus"]) for s in summaries})
     missing = [n for n in ORDER if n not in {s["name"] for s in summaries}]
