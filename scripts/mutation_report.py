@@ -64,7 +64,7 @@ def summarize(args) -> None:
         "suspicious": counts.get("suspicious", 0), "not_checked": counts.get("not checked", 0),
         "other": {k: v for k, v in counts.items()
                   if k not in ("killed", "survived", "timeout", "no tests", "suspicious", "not checked")},
-        # mutmut's own score (its `badge` command): killed or timed out, of the mutants it tested
+        # as mutmut's `badge` command scores: killed or timed out, of the mutants run (a stopped run leaves some unrun)
         "score_pct": round(100.0 * caught / tested, 1) if tested else None,
         "tests_seconds": round(sum(stats.get("duration_by_test", {}).values()), 1),
         "tests_run": len(stats.get("duration_by_test", {})),
