@@ -27,7 +27,9 @@ SUMMARY=$(realpath -m "${SUMMARY:-results/mutation}")
 JOBS=${JOBS:-2}
 mkdir -p "$OUT" "$SUMMARY"
 
-# the module, and the test files that import it (fast ones; slow-marked tests never run)
+# the module, and the test files that import it (fast ones; slow-marked tests never run). Tests that reach
+# the module only in a subprocess (tests/test_ddp.py's torchrun ranks) are left out: mutmut switches mutants
+# and records coverage inside its own process, so there they would test the unmutated code
 declare -A MODULE TESTS
 MODULE[losses]=distill/losses.py;             TESTS[losses]="tests/test_losses.py"
 MODULE[rule]=datatools/sim/safety_rule.py;    TESTS[rule]="tests/test_rule.py"
