@@ -87,6 +87,11 @@ def readme_section(summaries: list[dict], why: dict) -> str:
                      f" {s['killed']} | {s['survived']} | {s['timeout']} | {s['no_tests']} | {s['not_checked']} | {s['score_pct']}% |"
                      f" {s['tests_seconds']} s ({s['tests_run']} tests) | {s['wall_seconds']} s | {s['finished_utc']} |")
     runs = sorted({(s["tool"], s["jobs"], s["cpus"]) for s in summaries})
+    for s in summaries:
+        if s["not_checked"]:
+            lines += ["", f"{s['name']}: the run was stopped with {s['not_checked']} of {s['mutants']} mutants not run;"
+                          " mutmut runs the mutants with the fastest tests first, so the score covers those, not a"
+                          " random sample."]
     missing = [n for n in ORDER if n not in {s["name"] for s in summaries}]
     if missing:
         lines += ["", f"Not measured yet: {', '.join(missing)} (`scripts/mutation.sh {' '.join(missing)}`)."]
