@@ -196,7 +196,7 @@ def train(config: DistillConfig, data: str | os.PathLike, teacher: str | os.Path
     if threads is not None:
         torch.set_num_threads(threads)
     try:
-        return _train(config, Path(data), Path(teacher), out, epochs=config.epochs, max_steps=max_steps,
+        return _train(config, os.fspath(data), Path(teacher), out, epochs=config.epochs, max_steps=max_steps,
                       resume=resume, workers=workers, val_fraction=val_fraction, eval_every=eval_every,
                       checkpoint_every=checkpoint_every, trimmed=trimmed, dev=dev, progress=progress and main,
                       world=world, rank=rank, nonfinite=nonfinite)
@@ -206,7 +206,7 @@ def train(config: DistillConfig, data: str | os.PathLike, teacher: str | os.Path
             dist.destroy_process_group()
 
 
-def _train(config, data: Path, teacher_path: Path, out: Path, *, epochs, max_steps, resume, workers, val_fraction,
+def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_steps, resume, workers, val_fraction,
            eval_every, checkpoint_every, trimmed, dev, progress, world, rank, nonfinite="stop") -> TrainSummary:
     main = rank == 0
 

@@ -10,6 +10,6 @@ fi
 .venv/bin/python -m pip install -q --upgrade pip
 # the CPU build of torch first, so nothing pulls a multi-GB CUDA build
 .venv/bin/python -m pip install -q "torch==2.13.0"
-.venv/bin/python -m pip install -q -c constraints.txt -e ".[test,rerun,ray]"
+.venv/bin/python -m pip install -q -c constraints.txt -e ".[test,rerun,ray,s3]"
 # the interop extra: the outside Zarr v3 reader (tensorstore) the format tests compare against
 .venv/bin/python -m pip install -q -c constraints.txt -e ".[interop]"

@@ -1,9 +1,15 @@
 """Where a dataset lives: a local folder or any fsspec URL (memory://, s3://, ...).
 
-Shards are always written on local disk and committed there; for a remote root they are then uploaded
-to `shards/.tmp-...` and moved to their final name, so a reader listing the remote folder never sees a
-half-uploaded shard under a real name. Reading a remote shard downloads it once into a local cache
-(shard names carry a uuid and committed shards never change, so the name is the cache key).
+Shards are always written on local disk and committed there, then uploaded to a remote root so that a
+reader listing it never takes a half-uploaded shard for a committed one. A file shard (MCAP) is uploaded
+to `shards/.tmp-...` and moved to its final name (on an object store a server-side copy: the object
+appears whole or not at all). A directory shard (Zarr) cannot be moved at once on an object store (no
+directory rename: a move copies object by object), so it is uploaded under its final name with its
+group's `zarr.json` last; on a remote root a Zarr shard counts as committed only once that object is
+there, and one without it is an interrupted upload, listed with the temp shards (`collect --resume`
+removes it). Listings of a remote root are never served from fsspec's listing cache: other processes
+(collect workers) write there. Reading a remote shard downloads it once into a local cache (shard names
+carry a uuid and committed shards never change, so the name is the cache key).
 """
 from __future__ import annotations
 
@@ -31,6 +37,8 @@ from schemas.manifest import read_manifest
 from .formats import format_of
 
 QUARANTINE_DIR = ".quarantine"
+# the object a directory shard on a remote root is uploaded last: committed once it is there
+DIR_SHARD_MARKER = "zarr.json"
 
 
 def default_cache_dir() -> Path:
@@ -64,7 +72,13 @@ class DatasetLocation:
         return posixpath.join(self.path, *parts)
 
     # ---------------------------------------------------------------- small files
+    def _uncached(self) -> None:
+        """Forget fsspec's cached listings of a remote root: other processes write there."""
+        if not self.is_local:
+            self.fs.invalidate_cache()
+
     def exists(self, rel: str) -> bool:
+        self._uncached()
         return self.fs.exists(self.join(rel))
 
     def read_bytes(self, rel: str) -> bytes:
@@ -79,6 +93,7 @@ class DatasetLocation:
     def read_manifest(self) -> DatasetManifest:
         if self.is_local:
             return read_manifest(self.local_root)
+        self._uncached()
         if not self.fs.exists(self.path):
             raise DatasetNotFoundError(f"no dataset at {self.url}: path does not exist")
         if not self.exists(MANIFEST_NAME):
@@ -116,16 +131,35 @@ class DatasetLocation:
 
     # ---------------------------------------------------------------- shards
     def _shard_entries(self) -> list[str]:
+        return sorted(self._listing())
+
+    def _listing(self) -> dict[str, bool]:
+        """The entries of shards/, each with whether it is complete (False: a remote directory shard whose
+        commit marker has not been uploaded yet; every local entry and every file counts as complete)."""
         d = self.join(SHARDS_DIR)
+        self._uncached()
         if not self.fs.exists(d):
-            return []
-        return sorted(posixpath.basename(p.rstrip("/")) for p in self.fs.ls(d, detail=False))
+            return {}
+        if self.is_local:
+            return {posixpath.basename(p.rstrip("/")): True for p in self.fs.ls(d, detail=False)}
+        out: dict[str, bool] = {}
+        base = d.rstrip("/") + "/"
+        for p in self.fs.find(d, withdirs=False, detail=False):  # one listing of every object below shards/
+            rel = p[len(base):] if p.startswith(base) else posixpath.relpath(p, d)
+            if not rel or rel == ".":
+                continue
+            top, _, rest = rel.partition("/")
+            marked = not rest or rest == DIR_SHARD_MARKER
+            out[top] = out.get(top, False) or marked or format_of(top) != "zarr"
+        return out
 
     def committed_shards(self) -> list[str]:
-        return [n for n in self._shard_entries() if not n.startswith(".") and format_of(n)]
+        return [n for n, whole in sorted(self._listing().items()) if whole and not n.startswith(".") and format_of(n)]
 
     def temp_shards(self) -> list[str]:
-        return [n for n in self._shard_entries() if n.startswith(TMP_PREFIX)]
+        """Temp shards of interrupted writes, and on a remote root directory shards whose upload was cut short."""
+        return [n for n, whole in sorted(self._listing().items())
+                if n.startswith(TMP_PREFIX) or (not whole and not n.startswith(".") and format_of(n))]
 
     def discard_temp_shards(self, worker: int) -> list[str]:
         """Remove the temp shards of writer `worker`: a task retried after its process died (Ray reruns a task
@@ -135,7 +169,7 @@ class DatasetLocation:
 
         gone = []
         for n in self.temp_shards():
-            sid = shard_id_of_tmp(n)
+            sid = shard_id_of_tmp(n) or n  # (an interrupted upload already carries its final name)
             if sid and (p := parse_shard_id(sid)) and p[0] == worker:
                 self.fs.rm(self.join(SHARDS_DIR, n), recursive=True)
                 gone.append(n)
@@ -143,6 +177,7 @@ class DatasetLocation:
 
     def quarantined(self) -> list[str]:
         d = self.join(SHARDS_DIR, QUARANTINE_DIR)
+        self._uncached()
         if not self.fs.exists(d):
             return []
         return sorted(posixpath.basename(p.rstrip("/")) for p in self.fs.ls(d, detail=False))
@@ -159,6 +194,7 @@ class DatasetLocation:
         local = self.cache_dir / SHARDS_DIR / name
         if not local.exists():
             remote = self.join(SHARDS_DIR, name)
+            self._uncached()
             if not self.fs.exists(remote):
                 raise DatasetNotFoundError(f"{self.url}: shard {name} not found")
             part = local.parent / f"{TMP_PREFIX}{uuid.uuid4().hex}-{name}"
@@ -168,11 +204,25 @@ class DatasetLocation:
         return local
 
     def upload_shard(self, local: Path, name: str) -> None:
-        """Upload a committed local shard under a temp name, then move it to its final name."""
+        """Upload a committed local shard so that it is never seen half-uploaded (see the module docstring):
+        a file under a temp name, then moved to its final name; a directory under its final name, its
+        commit marker last."""
         self.makedirs(SHARDS_DIR)
-        tmp = self.join(SHARDS_DIR, f"{TMP_PREFIX}{uuid.uuid4().hex}-{name}")
-        self.fs.put(str(local), tmp, recursive=local.is_dir())
-        self.fs.mv(tmp, self.join(SHARDS_DIR, name), recursive=local.is_dir())
+        final = self.join(SHARDS_DIR, name)
+        if not local.is_dir():
+            tmp = self.join(SHARDS_DIR, f"{TMP_PREFIX}{uuid.uuid4().hex}-{name}")
+            self.fs.put_file(str(local), tmp)
+            self.fs.mv(tmp, final)
+            return
+        marker = local / DIR_SHARD_MARKER
+        if not marker.is_file():
+            raise DrivekitError(f"{local}: a directory shard without {DIR_SHARD_MARKER}; not uploaded")
+        files = sorted(p for p in local.rglob("*") if p.is_file() and p != marker)
+        self.fs.put([str(p) for p in files], [posixpath.join(final, p.relative_to(local).as_posix()) for p in files])
+        # the marker last, itself moved into place (whole on any filesystem, not only object stores)
+        tmp = posixpath.join(final, f"{TMP_PREFIX}{uuid.uuid4().hex}-{DIR_SHARD_MARKER}")
+        self.fs.put_file(str(marker), tmp)
+        self.fs.mv(tmp, posixpath.join(final, DIR_SHARD_MARKER))
 
 
 def remove_path(p: Path) -> None:

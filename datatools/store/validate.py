@@ -99,7 +99,9 @@ def validate_dataset(root, check_values: bool = True, cache_dir=None, on_shard=N
                     f"an interrupted convert of {marker.get('src')}: not every shard was converted; continue it with "
                     f"`drivekit convert {marker.get('src')} {root} --to {marker.get('to')} --resume`")
     for name in loc.temp_shards():
-        rep.problem("temp_shard", f"shards/{name}", "interrupted write (temp shard); run `drivekit repair`")
+        rep.problem("temp_shard", f"shards/{name}", "interrupted write (temp shard); run `drivekit repair`"
+                    if loc.is_local else "interrupted write or upload (temp shard); `drivekit collect --resume` "
+                    "removes it (repair works on local roots)")
     for name in loc.stray_entries():
         rep.warning("not_a_shard", f"shards/{name}", "not a shard; ignored")
     for name in loc.quarantined():

@@ -20,7 +20,7 @@ import torch
 
 from schemas.bev import BevLayout
 from schemas.errors import DrivekitError, SchemaError, TeacherMismatchError, short_reason
-from schemas.manifest import DatasetManifest, atomic_write_bytes, read_manifest
+from schemas.manifest import DatasetManifest, atomic_write_bytes
 
 from .model import RoachConfig, RoachNet
 
@@ -130,7 +130,9 @@ def check_teacher_matches(path: str | os.PathLike, dataset: DatasetManifest | st
     if isinstance(dataset, DatasetManifest):
         manifest, where, root = dataset, "the dataset", "ROOT"
     else:
-        manifest, where, root = read_manifest(dataset), f"the dataset at {dataset}", str(dataset)
+        from datatools.store.location import DatasetLocation  # a local folder or an fsspec URL (s3://...)
+
+        manifest, where, root = DatasetLocation(dataset).read_manifest(), f"the dataset at {dataset}", str(dataset)
     sha = checkpoint_sha256(path)
     if not manifest.teacher_sha256:
         raise TeacherMismatchError(f"{where} records no teacher sha256 (no teacher features yet); compute them: "
