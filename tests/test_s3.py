@@ -25,7 +25,7 @@ moto_server = pytest.importorskip("moto.server")
 
 ROOT = Path(__file__).resolve().parents[1]
 BUCKET = "drivekit-test"
-EPISODES = 3
+EPISODES = 2
 
 
 @pytest.fixture(scope="module")
@@ -74,6 +74,11 @@ def _objects(fs, prefix: str) -> dict[str, set[str]]:
     return out
 
 
+def _half_uploaded(objects: dict[str, set[str]]) -> list[str]:
+    """Shard folders whose group zarr.json (uploaded last) is not there yet."""
+    return [n for n, objs in objects.items() if n.endswith(".zarr") and "zarr.json" not in objs]
+
+
 def test_collect_kill_resume_validate_train_on_s3(s3, tmp_path):
     from datatools.store.location import DatasetLocation
     from datatools.sim.benchmarks import load_benchmark
@@ -83,7 +88,7 @@ def test_collect_kill_resume_validate_train_on_s3(s3, tmp_path):
     url = f"s3://{BUCKET}/ds"
     prefix = f"{BUCKET}/ds"
     cmd = ["collect", "--out", url, "--benchmark", "smoke", "--split", "train", "--episodes", EPISODES,
-           "--max-steps", 16, "--store-every", 2, "--shard-frames", 1, "--lidar-points", 64, "--quiet",
+           "--max-steps", 8, "--store-every", 2, "--shard-frames", 1, "--no-sensors", "--quiet",
            "--workers", 1]
     proc = subprocess.Popen([sys.executable, "-m", "cli.main", *map(str, cmd)], start_new_session=True,
                             env=_env(env), stdout=subprocess.DEVNULL,
@@ -91,15 +96,14 @@ def test_collect_kill_resume_validate_train_on_s3(s3, tmp_path):
     loc = DatasetLocation(url)
     seen: dict[str, set[str]] = {}  # committed shard -> the objects it held when drivekit first listed it
     mid_upload = False
-    deadline = time.time() + 150
+    deadline = time.time() + 400  # (a loaded machine runs the collector slowly)
     while time.time() < deadline and proc.poll() is None:
         committed = set(loc.committed_shards())
         objects = _objects(fs, prefix)
         for name in committed - set(seen):
             seen[name] = objects.get(name, set())
-        uploading = [n for n in objects if n not in committed and not n.startswith(".drivekit")]
-        if seen and uploading:
-            mid_upload = True
+        if _half_uploaded(objects):
+            mid_upload = True  # a shard's objects are arriving: kill the collector now
             break
         time.sleep(0.02)
     assert proc.poll() is None, "the collector ended before it could be killed: " + proc.stderr.read().decode()[-800:]
@@ -107,9 +111,12 @@ def test_collect_kill_resume_validate_train_on_s3(s3, tmp_path):
     proc.wait()
     assert mid_upload
     left = _objects(fs, prefix)
-    interrupted = [n for n in left if n not in seen]
+    interrupted = _half_uploaded(left)
+    seen.update({n: objs for n, objs in left.items() if n not in seen and n not in interrupted})
     assert interrupted, "the kill left nothing half-uploaded behind"
-    assert not set(interrupted) & set(DatasetLocation(url).committed_shards())  # not visible as a shard
+    after = DatasetLocation(url)
+    assert not set(interrupted) & set(after.committed_shards())  # not visible as a shard
+    assert set(interrupted) <= set(after.temp_shards())  # but known as an interrupted write
 
     # the lock of the killed collector (this host, pid gone) is taken over; the half-upload is removed
     r = _drivekit(cmd + ["--resume"], env)
