@@ -52,6 +52,7 @@ class DatasetManifest:
     fps: float = 2.0  # stored frame rate
     version: int = MANIFEST_VERSION
     description: str = ""
+    dataset_id: str | None = None  # given when the manifest is created; every shard carries it (None: older)
 
     @property
     def frame_schema(self) -> FrameSchema:

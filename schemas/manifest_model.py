@@ -73,6 +73,7 @@ class ManifestModel(_Model):
     fps: Number = Field(default=2.0, gt=0)
     version: StrictInt
     description: StrictStr = ""
+    dataset_id: Optional[StrictStr] = None
 
 
 _TYPE_NAMES = {dict: "an object", list: "a list", str: "a string", int: "an integer", float: "a number",

@@ -842,3 +842,82 @@ def test_damaged_checkpoint_is_one_line(pristine, tmp_path, how, cmd):
     refused(rec, r)
     assert str(p) in r["error_lines"][0].replace("\n", ""), r["output"]
     assert not (tmp_path / "t.pt").exists()
+
+
+# ------------------------------------------------------------------- a foreign shard under a shard's name (12)
+@pytest.fixture(scope="module", params=["zarr", "mcap"])
+def train_and_eval(request, tmp_path_factory):
+    """Two real collections with the same config (so the same frame schema): a "train" and an "eval" one."""
+    import functools
+    from datatools.collect import CollectConfig, collect, plan_episodes
+    from datatools.sim.expert import RuleBasedExpert
+    from schemas import CameraConfig, FrameSchemaConfig
+    small = FrameSchemaConfig(cameras=(CameraConfig("front", width=32, height=24, x=1.5),), lidar_max_points=16,
+                              taps=())
+    base = tmp_path_factory.mktemp(f"foreign-{request.param}")
+    for name, seeds in (("train", [("highway", 3), ("merge", 4)]), ("eval", [("highway", 11)])):
+        collect(base / name, plan_episodes(seeds, prefix=f"{name}-"), CollectConfig(max_steps=8, schema=small),
+                functools.partial(RuleBasedExpert), fmt=request.param, max_shard_frames=1, progress=False)
+    return base, request.param
+
+
+def test_a_foreign_shard_under_an_existing_name_is_reported_and_quarantined(train_and_eval, tmp_path):
+    from schemas.errors import CorruptShardError
+    base, fmt = train_and_eval
+    root = tmp_path / "train"
+    shutil.copytree(base / "train", root)
+    train_ids = set(open_dataset(root).episodes["episode_id"].to_pylist())
+    ds = open_dataset(root)
+    victim = ds.shard_names[0]  # the shard of global frame 0
+    victim_eps = set(ds.episodes.filter(pc_equal(ds.episodes["shard"], victim))["episode_id"].to_pylist())
+    foreign = next(p for p in (base / "eval" / "shards").iterdir() if not p.name.startswith("."))
+    target = root / "shards" / victim
+    shutil.rmtree(target) if target.is_dir() else target.unlink()
+    shutil.copytree(foreign, target) if foreign.is_dir() else shutil.copy(foreign, target)
+
+    r = invoke("validate", root)
+    rec = record("tables", f"foreign {fmt} shard under an existing name: validate", r)
+    assert r["rc"] != 0 and not rec["traceback"], r["output"]
+    lines = [ln for ln in r["output"].splitlines() if victim in ln]
+    assert len(lines) == 1 and "another dataset" in lines[0], r["output"]
+
+    for args, what in (((("show", root, "--frame", 0, "-o", tmp_path / "f.png")), "show"), (("info", root), "info")):
+        r = invoke(*args)
+        rec = record("tables", f"foreign {fmt} shard under an existing name: {what}", r)
+        assert not rec["traceback"], r["output"]
+        if what == "show":  # frame 0 is in the foreign shard: refused, never drawn under the old episode id
+            refused(rec, r, code=CorruptShardError.exit_code)
+            assert victim in r["error_lines"][0] and "repair" in r["error_lines"][0], r["output"]
+            assert not (tmp_path / "f.png").exists()
+
+    r = invoke("repair", root)
+    assert r["rc"] == 0 and not r["traceback"], r["output"]
+    assert victim in r["output"] and "another dataset" in r["output"], r["output"]
+    ds = open_dataset(root)
+    have = set(ds.episodes["episode_id"].to_pylist())
+    rec = record("tables", f"foreign {fmt} shard under an existing name: repair", r,
+                 made_up=len(have - train_ids))
+    assert have == train_ids - victim_eps, "repair adopted or dropped episodes"  # never the eval episodes
+    assert (root / "shards" / ".quarantine" / victim).exists()
+    assert invoke("validate", root)["rc"] == 0
+
+
+def pc_equal(col, value):
+    import pyarrow.compute as pc
+    return pc.equal(col, value)
+
+
+def test_shards_carry_the_dataset_id_and_schema_hash(train_and_eval):
+    """Both writers record the manifest's dataset_id and frame-schema hash; the two datasets' ids differ."""
+    from datatools.store.formats import open_shard
+    from datatools.store.identity import schema_sha256, shard_identity
+    base, fmt = train_and_eval
+    ids = []
+    for name in ("train", "eval"):
+        m = open_dataset(base / name).manifest
+        assert m.dataset_id and len(m.dataset_id) == 32
+        ids.append(m.dataset_id)
+        for p in sorted((base / name / "shards").iterdir()):
+            with open_shard(p, m.frame_schema) as r:
+                assert shard_identity(r) == {"dataset_id": m.dataset_id, "schema_sha256": schema_sha256(m.schema)}
+    assert ids[0] != ids[1]

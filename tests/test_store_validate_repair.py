@@ -109,3 +109,27 @@ def test_repair_removes_empty_temp_shards(ds_root, tmp_path):
     rep = repair_dataset(root)
     assert len(rep.removed) == 1 and not rep.quarantined and rep.salvaged_episodes == 0
     assert validate_dataset(root).ok
+
+
+def test_datasets_from_before_shard_identities_keep_working(tmp_path):
+    """A manifest without `dataset_id` and shards without the `dataset` attributes (written before shards
+    carried their dataset's identity) validate, open and read as before; a writer extending such a dataset
+    stamps its new shards with the schema hash only, which matches."""
+    schema = small_schema()
+    eps = episodes(schema, 2, 3)
+    root = tmp_path / "ds"
+    write(root, schema, eps)
+    m = json.loads((root / "dataset.json").read_text())
+    assert m.pop("dataset_id")
+    (root / "dataset.json").write_text(json.dumps(m))
+    for zj in (root / "shards").glob("*/zarr.json"):
+        doc = json.loads(zj.read_text())
+        assert doc["attributes"]["drivekit"].pop("dataset")["dataset_id"]
+        zj.write_text(json.dumps(doc))
+    rep = validate_dataset(root)
+    assert rep.ok, rep.problems
+    assert open_dataset(root).read_frame(0)["episode_id"] == eps[0][0]["episode_id"]
+    write(root, schema, episodes(schema, 1, 2, seed=3, prefix="later"))
+    ds = open_dataset(root)
+    assert ds.manifest.dataset_id is None and ds.episodes.num_rows == 3
+    assert validate_dataset(root).ok

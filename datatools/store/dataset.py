@@ -27,6 +27,7 @@ from schemas import (EPISODES_NAME, INDEX_NAME, MANIFEST_VERSION, OUTCOMES, SHAR
 
 from .base import EpisodeMeta, EpisodeOutcome, ShardInfo
 from .formats import FORMATS, format_available, new_shard_id, open_shard, parse_shard_id
+from .identity import dataset_identity, identity_mismatch, new_dataset_id
 from .index import build_tables, shards_stamp, storage_summary
 from .location import DatasetLocation, remove_path
 from .lock import holds_root_lock
@@ -220,6 +221,8 @@ class DatasetWriter:
             version=new_version))
         if format == "zarr":  # a dataset written as format v1 is extended as v1 (`drivekit migrate` upgrades it)
             shard_options.setdefault("format_version", self.format_version)
+        if not (format == "zarr" and shard_options.get("format_version") == 1):  # (v1 shards carry no identity)
+            shard_options.setdefault("identity", self.identity)
         if self.loc.is_local:
             self._staging = None
             shards_dir = self.loc.local_root / SHARDS_DIR
@@ -249,8 +252,11 @@ class DatasetWriter:
             have = self.loc.read_manifest()
         except DatasetNotFoundError:
             self.loc.makedirs(SHARDS_DIR)
-            self.loc.write_manifest(m)
-            return m.version
+            m.dataset_id = new_dataset_id()
+            if self.loc.create_manifest(m):
+                self.identity = dataset_identity(m)
+                return m.version
+            have = self.loc.read_manifest()  # another writer of this new dataset created it first
         if have.format != m.format:
             raise SchemaError(f"{self.loc}: dataset holds {have.format} shards; cannot add {m.format} shards")
         if _canonical(have.schema) != m.schema and not _same_schema(have.schema, m.schema):
@@ -262,6 +268,7 @@ class DatasetWriter:
         if have.teacher_sha256 and m.teacher_sha256 and have.teacher_sha256 != m.teacher_sha256:
             raise TeacherMismatchError(f"{self.loc}: dataset features come from teacher {have.teacher_sha256[:12]}, "
                                        f"this writer has teacher {m.teacher_sha256[:12]}; write to a new root")
+        self.identity = dataset_identity(have)
         return have.version
 
     def _next_seq(self) -> int:
@@ -387,9 +394,15 @@ def finalize_dataset(root, cache_dir=None, on_shard=None, left_out: list | None 
         if on_shard is not None:
             on_shard("index", i, len(names))
         try:
-            readers.append((name, open_shard(loc.shard_path(name), schema)))
+            reader = open_shard(loc.shard_path(name), schema)
         except (CorruptShardError, UnknownVersionError) as e:
             skipped.append(f"{name} ({e})")
+            continue
+        if (why := identity_mismatch(m, reader)) is not None:  # another dataset's shard: never indexed
+            reader.close()
+            skipped.append(f"{name} ({why}; `drivekit repair` quarantines it)")
+            continue
+        readers.append((name, reader))
     episodes, index = build_tables(readers, schema)
     if on_shard is not None:
         on_shard("index", len(names), len(names))

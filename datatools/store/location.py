@@ -108,6 +108,37 @@ class DatasetLocation:
         self.makedirs("")
         self.write_bytes(MANIFEST_NAME, m.to_json().encode())
 
+    def create_manifest(self, m: DatasetManifest) -> bool:
+        """Write the manifest of a new dataset unless one is there already: the writers of a new dataset
+        (collect workers) start together, and only the first one's manifest (and dataset id) may stand.
+        True when this one was written."""
+        self.makedirs("")
+        data = m.to_json().encode()
+        if self.is_local:
+            path = self.local_root / MANIFEST_NAME
+            tmp = path.with_name(f"{TMP_PREFIX}{uuid.uuid4().hex}-{MANIFEST_NAME}")
+            atomic_write_bytes(tmp, data)
+            try:
+                os.link(tmp, path)  # fails if the name exists: a create-if-absent of a whole file
+                return True
+            except FileExistsError:
+                return False
+            except OSError:  # a filesystem without hard links
+                if path.exists():
+                    return False
+                os.replace(tmp, path)
+                return True
+            finally:
+                tmp.unlink(missing_ok=True)
+        try:
+            self.fs.pipe_file(self.join(MANIFEST_NAME), data, mode="create")
+            return True
+        except FileExistsError:
+            return False
+        except (NotImplementedError, TypeError, ValueError):  # no exclusive create on this filesystem
+            self.write_bytes(MANIFEST_NAME, data)
+            return True
+
     def read_table(self, rel: str) -> pa.Table | None:
         if not self.exists(rel):
             return None

@@ -101,7 +101,8 @@ class McapShardWriter:
     format = "mcap"
 
     def __init__(self, shards_dir: Path, shard_id: str, schema: FrameSchema, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
-                 compression: str = "zstd", jpeg_quality: int | None = None, validate: bool = True, **unknown):
+                 compression: str = "zstd", jpeg_quality: int | None = None, validate: bool = True,
+                 identity: dict | None = None, **unknown):
         if unknown:
             raise SchemaError(f"unknown MCAP writer option(s): {', '.join(sorted(unknown))}")
         if not shard_id.endswith(".mcap") or "/" in shard_id or os.sep in shard_id or shard_id.startswith("."):
@@ -134,7 +135,8 @@ class McapShardWriter:
             self._channel_ids = self._register_channels()
             self._mcap.add_metadata(SHARD_META, {
                 "shard_version": str(SHARD_VERSION), "format": self.format,
-                "frame_schema": json.dumps(schema.to_dict()), "channels": json.dumps(self._channel_ids)})
+                "frame_schema": json.dumps(schema.to_dict()), "channels": json.dumps(self._channel_ids),
+                **{k: str(v) for k, v in (identity or {}).items()}})  # datatools.store.identity
         except BaseException:
             self.abort()
             raise
@@ -390,6 +392,7 @@ class McapShardReader:
         if SHARD_META not in metas or EPISODES_META not in metas:
             raise CorruptShardError(f"{self.name}: no {SHARD_META}/{EPISODES_META} metadata (not a drivekit shard)")
         shard = metas[SHARD_META][0]
+        self.shard_meta = shard  # (the dataset identity: datatools.store.identity)
         if shard.get("shard_version") != str(SHARD_VERSION):
             raise UnknownVersionError(f"{self.name}: shard version {shard.get('shard_version')!r} is not known "
                                       f"(this drivekit reads {SHARD_VERSION})")

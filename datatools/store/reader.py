@@ -14,9 +14,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from schemas import FrameSchema, SchemaError
+from schemas import CorruptShardError, FrameSchema, SchemaError
 
 from .formats import open_shard
+from .identity import identity_mismatch
 from .index import build_tables, read_tables, shards_stamp, trim_mask
 from .location import DatasetLocation
 from .transfer import read_fields_any
@@ -70,7 +71,7 @@ class Dataset:
                 if index is not None or shards:
                     warnings.warn(f"{self.root}: index is missing or out of date; rebuilt in memory "
                                   "(run `drivekit index ROOT --rebuild` to store it)", stacklevel=3)
-                readers = [(n, open_shard(self.loc.shard_path(n), self.schema)) for n in shards]
+                readers = [(n, self._open_own(n)) for n in shards]
                 episodes, index = build_tables(readers, self.schema)
                 self._readers = dict(readers)
                 self.tables_checked = "rebuilt"
@@ -99,8 +100,17 @@ class Dataset:
             self._readers, self._pid = {}, os.getpid()
         name = self.shard_names[shard] if isinstance(shard, (int, np.integer)) else shard
         if name not in self._readers:
-            self._readers[name] = open_shard(self.loc.shard_path(name), self.schema)
+            self._readers[name] = self._open_own(name)
         return self._readers[name]
+
+    def _open_own(self, name: str):
+        """Open a shard, refusing one that carries another dataset's identity (datatools.store.identity)."""
+        r = open_shard(self.loc.shard_path(name), self.schema)
+        if (why := identity_mismatch(self.manifest, r)) is not None:
+            r.close()
+            raise CorruptShardError(f"{self.root}: shards/{name} {why}; `drivekit repair {self.root}` "
+                                    "quarantines it")
+        return r
 
     def block_rows(self, shard: str | int) -> int:
         return int(getattr(self.reader(shard), "block_rows", BLOCK_ROWS))

@@ -24,6 +24,7 @@ from schemas.errors import disk_full, is_disk_full
 
 from .dataset import finalize_dataset
 from .formats import FORMATS, format_of, new_shard_id, open_shard, parse_shard_id, shard_id_of_tmp
+from .identity import identity_mismatch
 from .location import QUARANTINE_DIR, DatasetLocation, remove_path
 from .lock import holds_root_lock
 
@@ -150,13 +151,18 @@ def _repair(root, on_shard, rep: RepairReport) -> RepairReport:
         if on_shard is not None:
             on_shard("repair", i, len(names))
         p = shards_dir / name
+        why = None
         try:
             with open_shard(p, schema) as r:
-                problems = r.verify()
+                why = identity_mismatch(m, r)  # (checked first: a damaged foreign shard is not salvaged either)
+                problems = [] if why else r.verify()
         except (CorruptShardError, UnknownVersionError) as e:
             problems = [str(e)]
         except SchemaError as e:  # another dataset's shard: quarantined whole, never adopted
             move_aside(p, f"not this dataset's frame schema ({str(e).split(': ', 1)[-1]})")
+            continue
+        if why is not None:  # another dataset's shard (its id or schema hash): quarantined whole, never adopted
+            move_aside(p, f"not this dataset's shard: it {why}")
             continue
         if not problems:
             continue

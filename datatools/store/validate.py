@@ -10,6 +10,7 @@ import numpy as np
 from schemas import MANIFEST_NAME, TMP_PREFIX, CorruptShardError, DrivekitError, SchemaError, UnknownVersionError
 
 from .formats import format_of, open_shard
+from .identity import identity_mismatch
 from .index import read_tables
 from .location import DatasetLocation
 from .transfer import read_fields_any
@@ -126,6 +127,10 @@ def validate_dataset(root, check_values: bool = True, cache_dir=None, on_shard=N
             continue
         except DrivekitError as e:  # e.g. the format's module is not available
             rep.problem("shard_unreadable", f"shards/{name}", str(e))
+            continue
+        if (why := identity_mismatch(m, reader)) is not None:  # never counted as this dataset's
+            reader.close()
+            rep.problem("foreign_shard", f"shards/{name}", f"{why}; `drivekit repair` quarantines it")
             continue
         try:
             for p in reader.verify():

@@ -275,7 +275,8 @@ class ZarrShardWriterV2:
     format = FORMAT
 
     def __init__(self, shards_dir, shard_id: str, schema: FrameSchema, *, jpeg_quality: int | None = None,
-                 png_compression: int = 3, stats: bool = True):
+                 png_compression: int = 3, stats: bool = True, identity: dict | None = None):
+        self.identity = dict(identity or {})  # the dataset's id and schema hash (datatools.store.identity)
         self.shards_dir = Path(shards_dir)
         self.shard_id = shard_id
         self.schema = schema
@@ -335,6 +336,8 @@ class ZarrShardWriterV2:
                 "arrays": {name: p.to_dict() for name, p in self.plans.items()}, "block_rows": V2_BLOCK_ROWS}
         if self._stats is not None:
             meta["stats"] = self._stats.to_dict()
+        if self.identity:
+            meta["dataset"] = self.identity
         p = self.path / "zarr.json"
         doc = _read_json(p)
         doc.setdefault("attributes", {})[ATTR_KEY] = meta
