@@ -16,6 +16,7 @@ from schemas import MANIFEST_VERSION, SHARDS_DIR, DatasetNotFoundError, SchemaEr
 
 from .base import EncodedImage
 from .dataset import finalize_dataset
+from .identity import new_dataset_id
 from .formats import FORMATS, SUFFIXES, format_available, format_of, open_shard
 from .location import DatasetLocation, remove_path
 from .transfer import COPY_BLOCK_ROWS, copy_episode, read_block, rewrite_shards
@@ -92,7 +93,7 @@ def convert_dataset(src, dst, to: str, check: bool = False, on_shard=None, resum
         d_loc.makedirs(SHARDS_DIR)
         d_loc.write_bytes(INCOMPLETE_NAME, json.dumps({"src": s_loc.url, "to": to}).encode())
         d_loc.write_manifest(replace(m, format=to, counts={"episodes": 0, "frames": 0, "shards": 0},
-                                     version=MANIFEST_VERSION, stats={}))
+                                     version=MANIFEST_VERSION, stats={}, dataset_id=new_dataset_id()))
     rep = ConvertReport(s_loc.url, d_loc.url, to)
     rewrite_shards(s_loc, d_loc, schema, schema, to,
                    lambda reader, rec, writer: copy_episode(reader, rec, writer, schema, finite=True),

@@ -21,6 +21,7 @@ from schemas.errors import disk_full, is_disk_full
 from schemas.taps import ALL_TAPS
 
 from .dataset import finalize_dataset
+from .identity import new_dataset_id
 from .location import DatasetLocation, remove_path
 from .transfer import COPY_BLOCK_ROWS, copy_episode, rewrite_shards
 from .lock import LOCK_NAME, holds_root_lock
@@ -104,7 +105,7 @@ def featurize_dataset(src, dst, features: FeatureFn, teacher_sha256: str, teache
     teacher = {**(teacher_info or {}), "sha256": teacher_sha256, "featurized_from": s_loc.url}
     d_loc.write_manifest(replace(m, schema=schema.to_dict(), teacher_sha256=teacher_sha256, teacher=teacher,
                                  counts={"episodes": 0, "frames": 0, "shards": 0}, version=MANIFEST_VERSION,
-                                 stats={}))
+                                 stats={}, dataset_id=new_dataset_id()))  # a new dataset: its own id
     rep = FeaturizeReport(s_loc.url, d_loc.url, teacher_sha256, tuple(taps))
     copied = [n for n in src_schema.names if not n.startswith("teacher.")]
 

@@ -83,7 +83,12 @@ def rewrite_shards(s_loc, d_loc, src_schema: FrameSchema, dst_schema: FrameSchem
 
     from .formats import FORMATS, open_shard
 
-    options = {"format_version": d_loc.read_manifest().version} if fmt == "zarr" else {}
+    from .identity import dataset_identity
+
+    d_manifest = d_loc.read_manifest()
+    options = {"format_version": d_manifest.version} if fmt == "zarr" else {}
+    if options.get("format_version") != 1:  # the destination's id and schema hash (v1 shards carry none)
+        options["identity"] = dataset_identity(d_manifest)
     staging = None if d_loc.is_local else Path(tempfile.mkdtemp(prefix="drivekit-rewrite-"))
     shards_dir = d_loc.local_root / SHARDS_DIR if d_loc.is_local else staging
     infos = []
