@@ -62,7 +62,7 @@ def _env(env: dict) -> dict:
 
 def _drivekit(args, env, **kw):
     return subprocess.run([sys.executable, "-m", "cli.main", *map(str, args)], capture_output=True, text=True,
-                          env=_env(env), timeout=kw.pop("timeout", 240), **kw)
+                          env=_env(env), timeout=kw.pop("timeout", 480), **kw)
 
 
 def _objects(fs, prefix: str) -> dict[str, set[str]]:

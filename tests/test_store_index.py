@@ -123,11 +123,9 @@ def test_open_info_where_and_a_sample_neither_list_nor_open_other_shards(tmp_pat
     got = ds.read_fields(["speed"], [row])["speed"]
     assert opened == [ds.shard_names[-1]] and got[0] == eps[-1][-1]["speed"]
     monkeypatch.undo()
-    # a shard moved in after finalize changes shards/ and is found by the listing (rebuilt in memory)
-    extra = tmp_path / "extra"
-    write(extra, schema, episodes(schema, 1, 4, seed=5))
-    (new,) = (extra / "shards").iterdir()
-    new.rename(root / "shards" / new.name.replace("w00-", "w01-"))
+    # a shard committed after finalize (by a writer of this dataset that left the tables alone) changes
+    # shards/ and is found by the listing (rebuilt in memory); a shard of another dataset would be refused
+    write(root, schema, episodes(schema, 1, 4, seed=5), worker=1, finalize_on_close=False)
     with pytest.warns(UserWarning, match="out of date"):
         ds = open_dataset(root)
     assert ds.tables_checked == "rebuilt" and ds.episodes.num_rows == 4
