@@ -10,6 +10,7 @@ import numpy as np
 from schemas import MANIFEST_NAME, TMP_PREFIX, CorruptShardError, DrivekitError, SchemaError, UnknownVersionError
 
 from .formats import format_of, open_shard
+from .identity import identity_mismatch
 from .index import read_tables
 from .location import DatasetLocation
 from .transfer import read_fields_any
@@ -99,7 +100,9 @@ def validate_dataset(root, check_values: bool = True, cache_dir=None, on_shard=N
                     f"an interrupted convert of {marker.get('src')}: not every shard was converted; continue it with "
                     f"`drivekit convert {marker.get('src')} {root} --to {marker.get('to')} --resume`")
     for name in loc.temp_shards():
-        rep.problem("temp_shard", f"shards/{name}", "interrupted write (temp shard); run `drivekit repair`")
+        rep.problem("temp_shard", f"shards/{name}", "interrupted write (temp shard); run `drivekit repair`"
+                    if loc.is_local else "interrupted write or upload (temp shard); `drivekit collect --resume` "
+                    "removes it (repair works on local roots)")
     for name in loc.stray_entries():
         rep.warning("not_a_shard", f"shards/{name}", "not a shard; ignored")
     for name in loc.quarantined():
@@ -124,6 +127,10 @@ def validate_dataset(root, check_values: bool = True, cache_dir=None, on_shard=N
             continue
         except DrivekitError as e:  # e.g. the format's module is not available
             rep.problem("shard_unreadable", f"shards/{name}", str(e))
+            continue
+        if (why := identity_mismatch(m, reader)) is not None:  # never counted as this dataset's
+            reader.close()
+            rep.problem("foreign_shard", f"shards/{name}", f"{why}; `drivekit repair` quarantines it")
             continue
         try:
             for p in reader.verify():
