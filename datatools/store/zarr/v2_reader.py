@@ -143,7 +143,7 @@ class ZarrShardReaderV2(ReaderCommon):
                         cache[int(r)] = v
 
     def chunk_tasks(self, names, rows) -> list:
-        """One callable that decodes what `rows` need (Dataset.read_fields runs them across shards)."""
+        """One callable that decodes what `rows` need (DatasetReader.read_fields runs them across shards)."""
         rows = self._rows(rows)
         names = list(names)
         if all(int(r) in self._cache.get(a, {}) for f in names for a in self._arrays_of[f] for r in rows):
