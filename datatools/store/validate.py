@@ -9,6 +9,7 @@ import numpy as np
 
 from schemas import MANIFEST_NAME, TMP_PREFIX, CorruptShardError, DrivekitError, SchemaError, UnknownVersionError
 
+from .convert import INCOMPLETE_NAME, read_incomplete
 from .formats import format_of, open_shard
 from .index import read_tables
 from .location import DatasetLocation
@@ -91,7 +92,6 @@ def validate_dataset(root, check_values: bool = True, cache_dir=None, on_shard=N
     m = loc.read_manifest()  # missing dataset / unknown manifest version: raised, one line in the CLI
     schema = m.frame_schema
     rep = ValidationReport(loc.url)
-    from .convert import INCOMPLETE_NAME, read_incomplete
     marker = read_incomplete(loc)
     if marker is not None:
         rep.problem("incomplete", INCOMPLETE_NAME,
