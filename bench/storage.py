@@ -49,7 +49,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from datatools.read import DriveDataset  # noqa: E402
 from datatools.store import DatasetWriter, EpisodeMeta, EpisodeOutcome, format_available, open_dataset  # noqa: E402
-from datatools.store.zarr_shard import CHUNK_BYTES, IMAGE_CODECS  # noqa: E402
+from datatools.store.base import IMAGE_CODECS  # noqa: E402
+from datatools.store.zarr_shard_v1 import CHUNK_BYTES  # noqa: E402
 from schemas import FrameSchema  # noqa: E402
 from schemas.synthetic import synthetic_episode  # noqa: E402
 
@@ -126,7 +127,7 @@ class NaiveZarrDataset(TorchDataset):
 
     def __getitem__(self, i):
         import zarr
-        from datatools.store.zarr_shard import decode_image
+        from datatools.store.zarr_shard_v1 import decode_image
         if self._arrays is None:
             self._arrays = {}
         shard, row = self.ds.shard_names[self.ds.shard_of[i]], int(self.ds.row[i])

@@ -222,7 +222,7 @@ KILLED_WRITER = textwrap.dedent("""
         if i < 3:
             w.end_episode(EpisodeOutcome("success", 1.0, len(ep)))
     w.flush()
-    print("READY", w._thread.proc.pid if mode else 0, flush=True)
+    print("READY", w._encoder.proc.pid if mode else 0, flush=True)
     time.sleep(60)
 """)
 

@@ -2,7 +2,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, asdict, field
-from typing import Protocol
+from typing import Callable, Protocol
+
+import numpy as np
+
+from schemas import FrameSchema
 
 
 @dataclass
@@ -53,17 +57,26 @@ class ShardInfo:
 
 
 class ShardWriter(Protocol):
-    """Writes whole episodes into one shard. Nothing is visible to readers before commit()."""
+    """Writes whole episodes into one shard. Nothing is visible to readers before commit().
+
+    Every format's writer is created as `Writer(shards_dir, shard_id, schema, **options)` (formats.FORMATS)
+    and writes a temp shard `shards_dir/.tmp-<uuid>-<shard_id>` that commit() renames into place."""
 
     format: str
+    shard_id: str
 
     def begin_episode(self, meta: EpisodeMeta) -> None: ...
 
-    def write_frame(self, frame: dict) -> None: ...
+    def write_frame(self, frame: dict) -> None:
+        """One frame of the open episode; image fields also take an EncodedImage (stored as it is when its
+        codec is the field's)."""
+        ...
 
-    def end_episode(self, outcome: EpisodeOutcome) -> None: ...
+    def end_episode(self, outcome: EpisodeOutcome) -> EpisodeRecord: ...
 
-    def abort_episode(self) -> None: ...
+    def abort_episode(self) -> None:
+        """Drop the open episode's frames; the shard is as it was after the last end_episode."""
+        ...
 
     @property
     def num_frames(self) -> int: ...
@@ -71,35 +84,80 @@ class ShardWriter(Protocol):
     @property
     def nbytes(self) -> int: ...
 
+    @property
+    def episodes(self) -> list[EpisodeRecord]:
+        """The complete episodes written so far."""
+        ...
+
     def commit(self) -> ShardInfo: ...
 
-    def abort(self) -> None: ...
+    def abort(self) -> None:
+        """Discard the whole temp shard (safe to call twice)."""
+        ...
 
 
 class ShardReader(Protocol):
-    """Reads one committed shard. Every format's reader returns the same values for the same frames."""
+    """Reads one committed shard. Every format's reader returns the same values for the same frames.
+
+    Opened by `formats.open_shard(path, schema)` (CorruptShardError for a bad shard); everything the dataset
+    layer (reader, index, stats, transfer, validate) calls is declared here, so no caller asks a reader
+    what it can do."""
 
     format: str
     path: str
+    schema: FrameSchema
     episodes: list[EpisodeRecord]  # complete episodes in row order
 
     @property
     def num_frames(self) -> int: ...
 
-    def read_field(self, name: str, rows=None):
-        """Values of one field for `rows` (None: all; a slice or an int array), stacked on a leading axis.
-        Strings come back as a list[str]."""
+    @property
+    def block_rows(self) -> int:
+        """Consecutive rows a batch should read together (ChunkBatchSampler groups by it)."""
         ...
 
-    def read_frame(self, row: int) -> dict: ...
+    @property
+    def stats(self) -> dict | None:
+        """Per-field statistics stored with the shard (stats.ShardStats.to_dict()); None: not stored."""
+        ...
 
-    def iter_frames(self): ...
+    def field_nbytes(self) -> dict[str, int] | None:
+        """Stored bytes per field; None when the format cannot tell them apart."""
+        ...
+
+    def chunk_tasks(self, names, rows) -> list[Callable[[], object]]:
+        """Callables that fetch and decode what reading `rows` of `names` needs, for values.run_tasks to run
+        concurrently across shards before read_fields; empty when there is nothing to fetch ahead."""
+        ...
+
+    def read_fields(self, names, rows=None, *, encoded: bool = False, out: dict | None = None,
+                    out_pos: np.ndarray | None = None) -> dict:
+        """{name: values for `rows`} (None: all; a slice or an int array), stacked on a leading axis; strings
+        as list[str]; with `encoded`, image fields as list[EncodedImage] (the stored bytes).
+        out/out_pos: fill preallocated outputs (values.alloc_output) at positions out_pos instead of new ones,
+        so a read across shards copies each value once."""
+        ...
+
+    def read_field(self, name: str, rows=None, *, encoded: bool = False): ...
+
+    def read_encoded(self, name: str, rows=None) -> list["EncodedImage"]: ...
+
+    def read_frame(self, row: int, *, encoded: bool = False) -> dict: ...
+
+    def iter_frames(self, *, encoded: bool = False, block: int | None = None): ...
 
     def verify(self) -> list[str]:
         """Checksum and structure problems, one line each; empty when the shard is whole."""
         ...
 
     def close(self) -> None: ...
+
+    def __enter__(self) -> "ShardReader": ...
+
+    def __exit__(self, *exc) -> None: ...
+
+
+IMAGE_CODECS = ("jpeg", "png")  # the field codecs stored as encoded image bytes
 
 
 @dataclass(frozen=True)

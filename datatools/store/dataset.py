@@ -7,41 +7,32 @@ committed shards and updates the manifest counts.
 """
 from __future__ import annotations
 
-import logging
-
-import errno
 import json
-import queue
+import logging
 import shutil
 import tempfile
-import threading
 import warnings
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from schemas import (EPISODES_NAME, INDEX_NAME, MANIFEST_VERSION, OUTCOMES, SHARDS_DIR, TMP_PREFIX, CorruptShardError, DatasetManifest,
-                     DatasetNotFoundError, FrameSchema, FrameValueError, SchemaError, StorageFullError,
+from schemas import (EPISODES_NAME, INDEX_NAME, MANIFEST_VERSION, OUTCOMES, SHARDS_DIR, CorruptShardError,
+                     DatasetManifest, DatasetNotFoundError, FrameSchema, FrameValueError, SchemaError,
                      TeacherMismatchError, UnknownVersionError)
 
 from .base import EpisodeMeta, EpisodeOutcome, ShardInfo
-from .formats import FORMATS, format_available, new_shard_id, open_shard, parse_shard_id
+from .formats import FORMATS, format_available, open_shard, parse_shard_id
 from .identity import dataset_identity, identity_mismatch, new_dataset_id
 from .index import build_tables, shards_stamp, storage_summary
-from .location import DatasetLocation, remove_path
+from .location import DatasetLocation
 from .lock import holds_root_lock
+from .sink import EncoderThread, InlineEncoder, ShardSink
+from .stats import ShardStats, shard_stats
+from .writer_process import EncoderProcess
 
 DEFAULT_MAX_SHARD_FRAMES = 2048
 DEFAULT_MAX_SHARD_BYTES = 1 << 30
-
-
-def _is_enospc(e: BaseException) -> bool:
-    while e is not None:
-        if isinstance(e, OSError) and e.errno == errno.ENOSPC:
-            return True
-        e = e.__cause__ or e.__context__
-    return False
 
 
 def _canonical(d: dict) -> dict:
@@ -55,130 +46,6 @@ def _same_schema(stored: dict, ours: dict) -> bool:
         return _canonical(FrameSchema.from_dict(stored).to_dict()) == ours
     except Exception:
         return False
-
-
-class _ShardSink:
-    """The shard-level work of a DatasetWriter: open, write, roll and commit shards (one thread runs it)."""
-
-    def __init__(self, shards_dir: Path, schema: FrameSchema, fmt: str, worker: int, seq: int,
-                 max_frames: int, max_bytes: int | None, options: dict, on_commit):
-        self.shards_dir, self.schema, self.fmt, self.worker, self.seq = shards_dir, schema, fmt, worker, seq
-        self.max_frames, self.max_bytes, self.options, self.on_commit = max_frames, max_bytes, options, on_commit
-        self.shard = None
-        self._opening: str | None = None  # the id of the shard being created (named in a disk-full error)
-        self.committed: list[ShardInfo] = []
-
-    def _guard(self, fn, *args):
-        try:
-            return fn(*args)
-        except BaseException as e:
-            if not _is_enospc(e):
-                raise
-            lost = self.shard
-            self.shard = None
-            if lost is not None:
-                lost.abort()  # frees the space the partial shard took
-            name = getattr(lost, "shard_id", None) or self._opening
-            try:
-                kept = sum(1 for p in self.shards_dir.iterdir() if not p.name.startswith("."))
-            except OSError:
-                kept = len(self.committed)
-            raise StorageFullError(f"disk full while writing shard {name or '(not yet named)'} in {self.shards_dir}; "
-                                   f"that partial shard was discarded, the {kept} committed shard(s) there "
-                                   "are intact") from None
-
-    def begin(self, meta: EpisodeMeta) -> None:
-        def run():
-            if self.shard is None:
-                shard_id = new_shard_id(self.worker, self.seq, self.fmt)
-                self._opening = shard_id
-                self.seq += 1
-                try:
-                    self.shard = FORMATS[self.fmt].writer(self.shards_dir, shard_id, self.schema, **self.options)
-                except BaseException:  # a writer that failed half-way through creating its temp shard
-                    for p in self.shards_dir.glob(f"{TMP_PREFIX}*-{shard_id}"):
-                        remove_path(p)
-                    raise
-            self.shard.begin_episode(meta)
-        self._guard(run)
-
-    def frame(self, frame: dict) -> None:
-        self._guard(self.shard.write_frame, frame)
-
-    def end(self, outcome: EpisodeOutcome) -> None:
-        def run():
-            self.shard.end_episode(outcome)
-            if self.shard.num_frames >= self.max_frames or (self.max_bytes and self.shard.nbytes >= self.max_bytes):
-                self._commit()
-        self._guard(run)
-
-    def abort_episode(self) -> None:
-        if self.shard is not None:
-            self._guard(self.shard.abort_episode)
-
-    def _commit(self) -> None:
-        info = self.shard.commit()
-        self.shard = None
-        self.on_commit(info)
-        self.committed.append(info)
-
-    def close(self) -> None:
-        """Commit the current shard if it holds a complete episode, else discard it."""
-        if self.shard is None:
-            return
-        if self.shard.num_frames or getattr(self.shard, "episodes", None):
-            self._guard(self._commit)
-        else:
-            self.shard.abort()
-            self.shard = None
-
-    def discard(self) -> None:
-        if self.shard is not None:
-            self.shard.abort()
-            self.shard = None
-
-
-class _EncoderThread:
-    """Runs a _ShardSink on a background thread so compression and I/O leave the collector's hot path.
-
-    Calls are queued in order; an error on the thread is raised by the next call from the caller."""
-
-    def __init__(self, sink: _ShardSink, max_queued: int):
-        self.sink = sink
-        self.q: queue.Queue = queue.Queue(maxsize=max_queued)
-        self.error: BaseException | None = None
-        self.thread = threading.Thread(target=self._run, name="drivekit-shard-writer", daemon=True)
-        self.thread.start()
-
-    def _run(self):
-        while True:
-            op, args = self.q.get()
-            try:
-                if op is None:
-                    return
-                if self.error is None:
-                    getattr(self.sink, op)(*args)
-            except BaseException as e:  # kept for the caller
-                self.error = e
-            finally:
-                self.q.task_done()
-
-    def raise_error(self):
-        if self.error is not None:
-            e, self.error = self.error, None
-            raise e
-
-    def call(self, op: str, *args):
-        self.raise_error()
-        self.q.put((op, args))
-
-    def wait(self):
-        self.q.join()
-        self.raise_error()
-
-    def stop(self):
-        self.q.put((None, ()))
-        self.thread.join()
 
 
 class DatasetWriter:
@@ -232,15 +99,16 @@ class DatasetWriter:
             shards_dir = self._staging / SHARDS_DIR
             on_commit = self._upload
         shards_dir.mkdir(parents=True, exist_ok=True)
-        self._sink = _ShardSink(shards_dir, schema, format, self.worker, self._next_seq(), max_shard_frames,
+        self._sink = ShardSink(shards_dir, schema, format, self.worker, self._next_seq(), max_shard_frames,
                                 max_shard_bytes, shard_options, on_commit)
         if threaded not in (False, True, "thread", "process"):
             raise SchemaError(f"threaded must be False, True, 'thread' or 'process', not {threaded!r}")
         if threaded == "process" and self.loc.is_local:
-            from .writer_process import EncoderProcess
-            self._thread = EncoderProcess(self._sink, max_queued_frames)
+            self._encoder = EncoderProcess(self._sink, max_queued_frames)
+        elif threaded:
+            self._encoder = EncoderThread(self._sink, max_queued_frames)
         else:
-            self._thread = _EncoderThread(self._sink, max_queued_frames) if threaded else None
+            self._encoder = InlineEncoder(self._sink)
         self._episode: EpisodeMeta | None = None
         self._closed = False
         self.frames_written = 0
@@ -280,12 +148,6 @@ class DatasetWriter:
         self.loc.upload_shard(local, info.shard_id)
         shutil.rmtree(local) if local.is_dir() else local.unlink()
 
-    def _call(self, op: str, *args):
-        if self._thread is not None:
-            self._thread.call(op, *args)
-        else:
-            getattr(self._sink, op)(*args)
-
     # ---------------------------------------------------------------- episodes
     def begin_episode(self, meta: EpisodeMeta) -> None:
         if self._closed:
@@ -295,7 +157,7 @@ class DatasetWriter:
         if not meta.episode_id:
             raise SchemaError("episode_id must be a non-empty string")
         meta = replace(meta, worker=self.worker)
-        self._call("begin", meta)
+        self._encoder.begin(meta)
         self._episode = meta
 
     def write_frame(self, frame: dict) -> None:
@@ -306,9 +168,9 @@ class DatasetWriter:
             raise FrameValueError(f"field 'episode_id' is {frame['episode_id']!r} but the open episode is "
                                   f"{self._episode.episode_id!r}")
         frame = self.schema.coerce(frame)
-        if isinstance(self._thread, _EncoderThread):  # the caller may reuse its buffers once we return
+        if self._encoder.copies_frames:  # the caller may reuse its buffers once we return
             frame = {k: (np.array(v, copy=True) if isinstance(v, np.ndarray) else v) for k, v in frame.items()}
-        self._call("frame", frame)
+        self._encoder.frame(frame)
         self.frames_written += 1
 
     def end_episode(self, outcome: EpisodeOutcome) -> None:
@@ -316,20 +178,19 @@ class DatasetWriter:
             raise SchemaError("end_episode called with no open episode")
         if outcome.outcome not in OUTCOMES:
             raise SchemaError(f"unknown episode outcome {outcome.outcome!r}; known: {', '.join(OUTCOMES)}")
-        self._call("end", outcome)
+        self._encoder.end(outcome)
         self._episode = None
 
     def abort_episode(self) -> None:
         if self._episode is None:
             return
-        self._call("abort_episode")
+        self._encoder.abort_episode()
         self._episode = None
 
     # ---------------------------------------------------------------- lifecycle
     def flush(self) -> None:
         """Wait until the background thread has written everything queued (no-op when not threaded)."""
-        if self._thread is not None:
-            self._thread.wait()
+        self._encoder.wait()
 
     @property
     def committed(self) -> list[ShardInfo]:
@@ -344,13 +205,12 @@ class DatasetWriter:
         try:
             if self._episode is not None:
                 warnings.warn(f"episode {self._episode.episode_id!r} was not ended; it is not stored", stacklevel=2)
-                self._call("abort_episode")
+                self._encoder.abort_episode()
                 self._episode = None
-            self._call("close")
+            self._encoder.close()
             self.flush()
         finally:
-            if self._thread is not None:
-                self._thread.stop()
+            self._encoder.stop()
             if self._staging is not None:
                 shutil.rmtree(self._staging, ignore_errors=True)
         if self.finalize_on_close if finalize is None else finalize:
@@ -382,8 +242,6 @@ def finalize_dataset(root, cache_dir=None, on_shard=None, left_out: list | None 
     A shard that cannot be opened is left out (named in a warning, and appended as "NAME (reason)" to
     `left_out` when given); `drivekit validate` reports it and `drivekit repair` salvages it.
     `on_shard("index", done, total)`, if given, after each shard opened."""
-    from .stats import ShardStats, shard_stats
-
     loc = DatasetLocation(root, cache_dir)
     m = loc.read_manifest()
     schema = m.frame_schema

@@ -28,11 +28,10 @@ class ShardFormat(NamedTuple):
 
 SUFFIXES = {"zarr": ".zarr", "mcap": ".mcap"}
 
-# module, writer class, then the reader entry point and the salvage function, first name found wins
+# module, then its writer class, reader entry point and salvage function
 _MODULES = {
-    "zarr": ("datatools.store.zarr_shard", "ZarrShardWriter", ("open_zarr_shard",), ("salvage_zarr_shard",)),
-    "mcap": ("datatools.store.mcap_shard", "McapShardWriter", ("open_mcap_shard", "open_shard", "McapShardReader"),
-             ("salvage_mcap_shard",)),
+    "zarr": ("datatools.store.zarr_shard", "ZarrShardWriter", "open_zarr_shard", "salvage_zarr_shard"),
+    "mcap": ("datatools.store.mcap_shard", "McapShardWriter", "open_mcap_shard", "salvage_mcap_shard"),
 }
 
 
@@ -44,12 +43,11 @@ class _Formats(Mapping):
         if name not in _MODULES:
             raise SchemaError(f"unknown shard format {name!r}; known: {', '.join(_MODULES)}")
         if name not in self._loaded:
-            mod_name, writer, readers, salvagers = _MODULES[name]
+            mod_name, writer, reader, salvage = _MODULES[name]
             if importlib.util.find_spec(mod_name) is None:
                 raise SchemaError(f"shard format {name!r} is not available in this drivekit build")
             mod = importlib.import_module(mod_name)
-            pick = lambda names: next(getattr(mod, n) for n in names if hasattr(mod, n))  # noqa: E731
-            self._loaded[name] = ShardFormat(getattr(mod, writer), pick(readers), pick(salvagers))
+            self._loaded[name] = ShardFormat(getattr(mod, writer), getattr(mod, reader), getattr(mod, salvage))
         return self._loaded[name]
 
     def __contains__(self, name) -> bool:

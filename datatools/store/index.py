@@ -165,7 +165,7 @@ def storage_summary(loc, readers: list[tuple[str, ShardReader]]) -> dict:
         path = loc.shard_path(name)
         files = path.rglob("*") if path.is_dir() else [path]
         stored += sum(p.stat().st_size for p in files if p.is_file())
-        sizes = r.field_nbytes() if hasattr(r, "field_nbytes") else None
+        sizes = r.field_nbytes()
         if sizes is None:
             known = False
             continue

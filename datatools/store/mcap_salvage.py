@@ -2,7 +2,8 @@
 
 Two passes over the file with the tolerant record scan: the first finds the episodes whose end record is on
 disk and whose chunks all pass their CRC, the second copies their messages as they are (no re-encoding)
-into a fresh McapShardWriter, renumbering rows from 0.
+into a fresh shard writer, renumbering rows from 0. The writer comes from the caller (`make_writer`), so
+this module sits below the MCAP writer, which uses it to drop aborted episodes at commit.
 """
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import json
 import os
 import struct
 from pathlib import Path
+from typing import Callable, Protocol
 
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
@@ -20,6 +22,23 @@ from .base import EpisodeRecord, ShardInfo
 from .mcap_channels import ChannelPlan
 from .mcap_scan import (EPISODE_ABORTED_META, EPISODE_BEGIN_META, EPISODE_META, SHARD_META, RecordScan, chunk_bytes,
                         iter_chunk_messages, parse_chunk, parse_metadata)
+
+
+class CopyingWriter(Protocol):
+    """What salvage needs of the writer it copies into (McapShardWriter)."""
+
+    @property
+    def num_frames(self) -> int: ...
+
+    def begin_episode(self, meta) -> None: ...
+
+    def copy_message(self, topic: str, log_time: int, row: int, payload: bytes) -> None: ...
+
+    def end_episode(self, outcome): ...
+
+    def commit(self) -> ShardInfo: ...
+
+    def abort(self) -> None: ...
 
 
 class _FoundEpisode:
@@ -91,15 +110,15 @@ def _choose_schema(name: str, stored: dict | None, given: FrameSchema | None) ->
     return schema
 
 
-def salvage_mcap_shard(path, shards_dir: Path, new_shard_id: str, schema: FrameSchema | None) -> ShardInfo | None:
-    """Copy every complete episode of a truncated, temp or damaged MCAP file into a new committed shard.
+def salvage_into(path, make_writer: Callable[[FrameSchema], CopyingWriter],
+                 schema: FrameSchema | None) -> ShardInfo | None:
+    """Copy every complete episode of a truncated, temp or damaged MCAP file into `make_writer(schema)` and
+    commit it.
 
     An episode is complete when its end record was written and every chunk it owns passes its CRC and holds
     all its frames' messages. Messages are copied as they are (images are not re-encoded); rows are
     renumbered from 0. The source file is only read. Returns None, writing nothing, when no episode is
     complete."""
-    from .mcap_shard import McapShardWriter  # mcap_shard imports this module
-
     path = Path(path)
     if not path.is_file():
         raise DatasetNotFoundError(f"no MCAP file at {path}")
@@ -114,7 +133,7 @@ def salvage_mcap_shard(path, shards_dir: Path, new_shard_id: str, schema: FrameS
     if not complete:
         return None
     topic_of = {cid: topic for topic, cid in ids.items()}
-    writer = McapShardWriter(Path(shards_dir), new_shard_id, schema)
+    writer = make_writer(schema)
     try:
         with open(path, "rb") as f:
             for ep in complete:
@@ -125,7 +144,7 @@ def salvage_mcap_shard(path, shards_dir: Path, new_shard_id: str, schema: FrameS
                     data = chunk_bytes(parse_chunk(_read_exact(f, offset + 9, length)))
                     for cid, seq, log_time, payload in iter_chunk_messages(data):
                         if cid in topic_of:
-                            writer._copy_message(topic_of[cid], log_time, seq + shift, payload)
+                            writer.copy_message(topic_of[cid], log_time, seq + shift, payload)
                 writer.end_episode(ep.record.outcome)
         return writer.commit()
     except BaseException:

@@ -47,8 +47,10 @@ from schemas.errors import (CorruptShardError, DatasetNotFoundError, DrivekitErr
                             StorageFullError, UnknownVersionError)
 from schemas.frame import FrameSchema
 from schemas.manifest import SHARD_VERSION, TMP_PREFIX
-from .base import EncodedImage, EpisodeMeta, EpisodeOutcome, EpisodeRecord, ShardInfo
+from .base import IMAGE_CODECS, EncodedImage, EpisodeMeta, EpisodeOutcome, EpisodeRecord, ShardInfo
 from .mcap_channels import FRAME_TOPIC, ChannelPlan, FrameRecordTopic, ImageTopic
+from .mcap_salvage import salvage_into
+from .values import BLOCK_ROWS, place_values
 from .mcap_scan import (EPISODE_ABORTED_META, EPISODE_BEGIN_META, EPISODE_META, EPISODES_META, SHARD_META,
                         chunk_bytes, iter_chunk_messages, message_at, parse_chunk)
 
@@ -56,7 +58,6 @@ EPISODE_GAP_NS = 1_000_000_000
 RECORDS_ATTACHMENT = "drivekit.frames/"  # + episode id
 RECORDS_MEDIA_TYPE = "application/x-ndjson+zstd"
 DEFAULT_CHUNK_SIZE = 4 << 20
-IMAGE_CODECS = ("jpeg", "png")
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 FOOTER_TAIL = 8 + 4  # magic + summary CRC: the bytes after what the summary CRC covers
 
@@ -259,7 +260,7 @@ class McapShardWriter:
         self._base = self._last_log_time + EPISODE_GAP_NS
 
     # ------------------------------------------------------------------ copying (salvage)
-    def _copy_message(self, topic: str, log_time: int, row: int, payload: bytes) -> None:
+    def copy_message(self, topic: str, log_time: int, row: int, payload: bytes) -> None:
         """Add an already encoded message of the open episode under a new row number."""
         if topic == FRAME_TOPIC:
             doc = json.loads(bytes(payload))
@@ -570,10 +571,38 @@ class McapShardReader:
     def num_frames(self) -> int:
         return self._num_frames
 
-    def read_fields(self, names, rows=None, *, encoded: bool = False) -> dict:
+    @property
+    def block_rows(self) -> int:
+        """Rows a batch reads together: messages of consecutive frames share chunks."""
+        return BLOCK_ROWS
+
+    @property
+    def stats(self) -> None:
+        """None: an MCAP shard stores no statistics (finalize computes them in a streaming pass)."""
+        return None
+
+    def field_nbytes(self) -> None:
+        """None: a chunk holds the messages of many fields, compressed together."""
+        return None
+
+    def chunk_tasks(self, names, rows) -> list:
+        """Nothing to fetch ahead: read_fields decompresses each chunk once, in file order."""
+        return []
+
+    def read_fields(self, names, rows=None, *, encoded: bool = False, out: dict | None = None,
+                    out_pos: np.ndarray | None = None) -> dict:
         """Values of several fields at `rows` (None: all; a slice, an int array or a bool mask), stacked on a
         leading axis; strings as list[str]; with `encoded`, image fields as list[EncodedImage] (stored bytes).
-        Each chunk the rows need is decompressed once for all the fields."""
+        Each chunk the rows need is decompressed once for all the fields. out/out_pos: fill preallocated
+        outputs at positions out_pos (see ShardReader.read_fields)."""
+        vals = self._read_values(names, rows, encoded)
+        if out is None:
+            return vals
+        for name, v in vals.items():
+            place_values(self.schema[name], out[name], out_pos, v)
+        return out
+
+    def _read_values(self, names, rows, encoded: bool) -> dict:
         idx = _rows_array(rows, self._num_frames)
         names = list(names)
         topics: dict[str, list[str]] = {}
@@ -632,8 +661,9 @@ class McapShardReader:
         out.update(n for n in self.plan.frame_record.fields if n not in rec)
         return out
 
-    def iter_frames(self, *, encoded: bool = False, block: int = 32):
-        """Frames in row order, `block` rows per read (the chunks of a block are decompressed once)."""
+    def iter_frames(self, *, encoded: bool = False, block: int | None = None):
+        """Frames in row order, `block` rows per read (default 32; the chunks of a block are decompressed once)."""
+        block = block or 32
         for start in range(0, self._num_frames, block):
             rows = np.arange(start, min(start + block, self._num_frames))
             vals = self.read_fields(self.schema.names, rows, encoded=encoded)
@@ -729,7 +759,11 @@ def open_mcap_shard(path, schema: FrameSchema | None = None) -> McapShardReader:
     return McapShardReader(path, schema)
 
 
-from .mcap_salvage import salvage_mcap_shard  # noqa: E402  (it writes through McapShardWriter)
+def salvage_mcap_shard(path, shards_dir, new_shard_id: str, schema: FrameSchema | None) -> ShardInfo | None:
+    """Copy every complete episode of a truncated, temp or damaged MCAP file into a new committed shard
+    `shards_dir/new_shard_id` (see mcap_salvage.salvage_into); None, writing nothing, when none is complete."""
+    return salvage_into(path, lambda s: McapShardWriter(Path(shards_dir), new_shard_id, s), schema)
+
 
 __all__ = ["McapShardWriter", "McapShardReader", "open_mcap_shard", "salvage_mcap_shard", "ShardStateError",
            "RowIndexError", "SHARD_META", "EPISODE_META", "EPISODES_META"]

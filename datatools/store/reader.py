@@ -5,8 +5,6 @@ shard needs are fetched in one concurrent trip before any is decoded into the an
 """
 from __future__ import annotations
 
-import functools
-import inspect
 import os
 import warnings
 
@@ -16,23 +14,12 @@ import pyarrow.compute as pc
 
 from schemas import CorruptShardError, FrameSchema, SchemaError
 
+from .base import IMAGE_CODECS, ShardReader
 from .formats import open_shard
 from .identity import identity_mismatch
 from .index import build_tables, read_tables, shards_stamp, trim_mask
 from .location import DatasetLocation
-from .transfer import read_fields_any
-from .zarr_shard import BLOCK_ROWS, IMAGE_CODECS, _check_field_list, alloc_output, run_tasks
-
-
-@functools.cache
-def _reader_fills_outputs(cls) -> bool:
-    fn = getattr(cls, "read_fields", None)
-    return fn is not None and "out" in inspect.signature(fn).parameters
-
-
-def _fills_outputs(reader) -> bool:
-    """The reader can write into preallocated outputs (one copy per value for reads across shards)."""
-    return _reader_fills_outputs(type(reader))
+from .values import alloc_output, check_field_list, run_tasks
 
 
 def _stale(episodes: pa.Table | None, index: pa.Table | None, shards: list[str]) -> bool:
@@ -58,7 +45,7 @@ class Dataset:
         self.root = self.loc.url
         self.manifest = self.loc.read_manifest()
         self.schema: FrameSchema = self.manifest.frame_schema
-        _check_field_list(self.manifest.schema, self.schema, f"{self.root}/dataset.json")
+        check_field_list(self.manifest.schema, self.schema, f"{self.root}/dataset.json")
         episodes, index = read_tables(self.loc)
         self._readers = {}
         # how the tables were found to describe the shards: "stamp" (shards/ unchanged since they were built:
@@ -94,7 +81,7 @@ class Dataset:
                 f"{len(self)} frames, {len(self.shard_names)} shards)")
 
     # ---------------------------------------------------------------- shards
-    def reader(self, shard: str | int):
+    def reader(self, shard: str | int) -> ShardReader:
         """The open reader of a shard (opened lazily, once per process: DataLoader workers open their own)."""
         if os.getpid() != self._pid:
             self._readers, self._pid = {}, os.getpid()
@@ -113,7 +100,7 @@ class Dataset:
         return r
 
     def block_rows(self, shard: str | int) -> int:
-        return int(getattr(self.reader(shard), "block_rows", BLOCK_ROWS))
+        return int(self.reader(shard).block_rows)
 
     def close(self) -> None:
         for r in self._readers.values():
@@ -146,24 +133,11 @@ class Dataset:
         groups = [(int(s), np.flatnonzero(shards == s)) for s in np.unique(shards)]
         tasks = []
         for s, pos in groups:
-            r = self.reader(s)
-            if hasattr(r, "chunk_tasks"):
-                tasks += r.chunk_tasks(names, self.row[rows[pos]])
+            tasks += self.reader(s).chunk_tasks(names, self.row[rows[pos]])
         run_tasks(tasks)  # every shard's missing chunks, decoded concurrently
         out = {spec.name: alloc_output(spec, len(rows), keep_float16=keep_float16, empty=empty) for spec in specs}
         for s, pos in groups:
-            r, shard_rows = self.reader(s), self.row[rows[pos]]
-            if _fills_outputs(r):
-                r.read_fields(names, shard_rows, out=out, out_pos=pos)
-                continue
-            part = read_fields_any(r, names, shard_rows)
-            for spec in specs:
-                vals = part[spec.name]
-                if isinstance(out[spec.name], list):
-                    for p, v in zip(pos, vals):
-                        out[spec.name][p] = v
-                else:
-                    out[spec.name][pos] = vals
+            self.reader(s).read_fields(names, self.row[rows[pos]], out=out, out_pos=pos)
         return out
 
     def read_field(self, name: str, rows):

@@ -24,8 +24,9 @@ import numpy as np
 from schemas import FrameSchema
 from schemas.frame import FieldSpec
 
+from .base import IMAGE_CODECS, EncodedImage, ShardReader
+
 SMALL_FIELD_VALUES = 64
-IMAGE_CODECS = ("jpeg", "png")
 
 
 def _layout(spec: FieldSpec) -> str:
@@ -142,7 +143,6 @@ class ShardStats:
         return copy.deepcopy(self)
 
     def add_frame(self, frame: dict) -> None:
-        from .base import EncodedImage
         for name, acc in self.acc.items():
             v = frame.get(name)
             if v is None:
@@ -173,15 +173,14 @@ class ShardStats:
 STATS_BLOCK_ROWS = 64
 
 
-def shard_stats(reader, schema: FrameSchema) -> dict:
+def shard_stats(reader: ShardReader, schema: FrameSchema) -> dict:
     """The accumulators of one shard: stored by the v2 writer, else computed in a streaming pass."""
-    stored = getattr(reader, "stats", None)
+    stored = reader.stats
     if isinstance(stored, dict) and stored:
         return stored
-    from .transfer import read_fields_any
     acc = ShardStats(schema)
     names = [s.name for s in schema if s.dtype != "str"]
     for start in range(0, reader.num_frames, STATS_BLOCK_ROWS):
         rows = np.arange(start, min(start + STATS_BLOCK_ROWS, reader.num_frames))
-        acc.add_block(read_fields_any(reader, names, rows), len(rows))
+        acc.add_block(reader.read_fields(names, rows), len(rows))
     return acc.to_dict()

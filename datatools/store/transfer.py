@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import logging
-
 import shutil
 import tempfile
 from pathlib import Path
@@ -10,32 +9,21 @@ from typing import Callable
 
 import numpy as np
 
-from schemas import FrameSchema
+from schemas import SHARDS_DIR, FrameSchema, FrameValueError
 
 from .base import EpisodeRecord, ShardReader, ShardWriter
+from .formats import FORMATS, open_shard
+from .identity import dataset_identity
 
 COPY_BLOCK_ROWS = 64
-IMAGE_CODECS = ("jpeg", "png")
-
-
-def read_fields_any(reader: ShardReader, names: list[str], rows: np.ndarray, **kw) -> dict:
-    """{name: values} from any ShardReader: one batched call where the reader has one."""
-    if hasattr(reader, "read_fields"):
-        return reader.read_fields(names, rows, **kw)
-    return {n: reader.read_field(n, rows) for n in names}
 
 
 def read_block(reader: ShardReader, schema: FrameSchema, rows: np.ndarray) -> dict:
-    """Every field for `rows`, image fields as their stored bytes when the reader can hand them out."""
-    if hasattr(reader, "read_fields"):
-        return reader.read_fields(schema.names, rows, encoded=True)
-    encoded = getattr(reader, "read_encoded", None)
-    return {spec.name: encoded(spec.name, rows) if encoded is not None and spec.codec in IMAGE_CODECS
-            else reader.read_field(spec.name, rows) for spec in schema}
+    """Every field for `rows`, image fields as their stored bytes (copied without re-encoding)."""
+    return reader.read_fields(schema.names, rows, encoded=True)
 
 
 def _refuse_non_finite(vals: dict, rec: EpisodeRecord, first_frame: int) -> None:
-    from schemas import FrameValueError
     for name, v in vals.items():
         if isinstance(v, np.ndarray) and v.dtype.kind == "f" and v.size:
             ok = np.isfinite(v.reshape(len(v), -1)).all(axis=1)
@@ -78,13 +66,7 @@ def rewrite_shards(s_loc, d_loc, src_schema: FrameSchema, dst_schema: FrameSchem
     """Every committed shard of `s_loc` read and written anew under `d_loc` (format `fmt`, `dst_schema`),
     episode by episode through `per_episode(reader, record, writer)`; each new shard commits atomically
     (staged locally for a remote root); `on_shard(done, total)` after each. Returns the new shards' ShardInfo,
-    in order; a new id in `done` (already committed there) is skipped.""" 
-    from schemas import SHARDS_DIR
-
-    from .formats import FORMATS, open_shard
-
-    from .identity import dataset_identity
-
+    in order; a new id in `done` (already committed there) is skipped."""
     d_manifest = d_loc.read_manifest()
     options = {"format_version": d_manifest.version} if fmt == "zarr" else {}
     if options.get("format_version") != 1:  # the destination's id and schema hash (v1 shards carry none)

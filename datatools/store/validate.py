@@ -13,7 +13,6 @@ from .formats import format_of, open_shard
 from .identity import identity_mismatch
 from .index import read_tables
 from .location import DatasetLocation
-from .transfer import read_fields_any
 
 VALUE_BLOCK_ROWS = 64
 log = logging.getLogger(__name__)
@@ -75,7 +74,7 @@ def _non_finite(reader, schema, shard: str) -> list[tuple[str, str]]:
     bad_seen: set[str] = set()
     for start in range(0, reader.num_frames, VALUE_BLOCK_ROWS):
         rows = np.arange(start, min(start + VALUE_BLOCK_ROWS, reader.num_frames))
-        vals = read_fields_any(reader, [n for n in names if n not in bad_seen], rows)
+        vals = reader.read_fields([n for n in names if n not in bad_seen], rows)
         for n, v in vals.items():
             finite = np.isfinite(np.asarray(v).reshape(len(rows), -1)).all(axis=1)
             if not finite.all():

@@ -1,4 +1,4 @@
-"""The shard writer in a child process: `DatasetWriter(..., threaded="process")`.
+"""The shard writer in a child process: `DatasetWriter(..., encoder="process")`.
 
 A collector's process then only validates and pickles frames; compression, checksums, I/O and zarr's own
 Python overhead (which holds the GIL, so even a writer thread slows the simulator: bench/collect.py) run on
@@ -23,6 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
+from schemas import FrameSchema
+
+from .base import EpisodeMeta, EpisodeOutcome
+from .sink import ShardSink
+
 _EOF = ("__eof__", ())
 MIN_SHARED_BYTES = 4096  # arrays smaller than this travel pickled on the pipe
 MAX_SHARED_RING_BYTES = 256 << 20
@@ -32,6 +37,7 @@ def _widen_pipe(fd: int) -> None:
     """A pipe buffer of a whole frame or more (Linux: up to fs.pipe-max-size), so that sending a frame is one
     copy into the kernel, not a ping-pong of 64 KiB writes with the child's reader."""
     try:
+        # deferred: fcntl exists only on POSIX systems; elsewhere the default pipe buffer is kept
         import fcntl
         with open("/proc/sys/fs/pipe-max-size") as f:
             size = min(int(f.read()), 8 << 20)
@@ -41,9 +47,11 @@ def _widen_pipe(fd: int) -> None:
 
 
 class EncoderProcess:
-    """Runs a _ShardSink in a child process; the interface of dataset._EncoderThread (local roots only)."""
+    """Runs a ShardSink in a child process; the calls of sink.EncoderThread (local roots only)."""
 
-    def __init__(self, sink, max_queued: int):
+    copies_frames = False  # frame() copies the arrays into the ring (or pickles them) before it returns
+
+    def __init__(self, sink: ShardSink, max_queued: int):
         self.sink = sink
         req_r, req_w = os.pipe()
         rep_r, rep_w = os.pipe()
@@ -128,12 +136,28 @@ class EncoderProcess:
             self._send(("__clear__", ()))
             raise e
 
-    def call(self, op: str, *args) -> None:
+    def _request(self, op: str, *args) -> None:
         self.raise_error()
-        if op == "frame" and self._shm is not None:
-            self._send(("__frame_shm__", self._pack(args[0])))
-        else:
-            self._send((op, args))
+        self._send((op, args))
+
+    def begin(self, meta: EpisodeMeta) -> None:
+        self._request("begin", meta)
+
+    def frame(self, frame: dict) -> None:
+        if self._shm is None:
+            self._request("frame", frame)
+            return
+        self.raise_error()
+        self._send(("__frame_shm__", self._pack(frame)))
+
+    def end(self, outcome: EpisodeOutcome) -> None:
+        self._request("end", outcome)
+
+    def abort_episode(self) -> None:
+        self._request("abort_episode")
+
+    def close(self) -> None:
+        self._request("close")
 
     def wait(self) -> None:
         self._send(("__sync__", ()))
@@ -178,10 +202,6 @@ def _reader(conn: Connection, q: queue.Queue) -> None:
 
 
 def main(argv: list[str]) -> int:
-    from schemas import FrameSchema
-
-    from .dataset import _ShardSink
-
     sys.setswitchinterval(5e-4)  # the reader thread gets the GIL soon, so the caller's write rarely waits
     requests = Connection(int(argv[0]), writable=False)
     replies = Connection(int(argv[1]), readable=False)
@@ -193,8 +213,10 @@ def main(argv: list[str]) -> int:
         os.close(shm_fd)
     op, (args,) = requests.recv()
     assert op == "__init__", op
-    sink = _ShardSink(Path(args.pop("shards_dir")), FrameSchema.from_dict(args.pop("schema")),
-                      on_commit=lambda info: None, **args)
+    sink = ShardSink(Path(args.pop("shards_dir")), FrameSchema.from_dict(args.pop("schema")),
+                     on_commit=lambda info: None, **args)
+    calls = {"begin": sink.begin, "frame": sink.frame, "end": sink.end, "abort_episode": sink.abort_episode,
+             "close": sink.close}
     threading.Thread(target=_reader, args=(requests, q), daemon=True).start()
     failed = False
     while True:
@@ -221,7 +243,7 @@ def main(argv: list[str]) -> int:
         if failed:  # calls queued behind an error are skipped, as on the writer thread
             continue
         try:
-            getattr(sink, op)(*args)
+            calls[op](*args)
         except BaseException as e:
             failed = True
             try:

@@ -56,14 +56,13 @@ from zarr.codecs import BytesCodec, Crc32cCodec, ZstdCodec
 from schemas import CorruptShardError, FieldSpec, FrameSchema, FrameValueError, SchemaError, UnknownVersionError
 
 from . import zarr_shard_v1 as v1
-from .base import EncodedImage, EpisodeMeta, EpisodeOutcome, EpisodeRecord, ShardInfo
+from .base import IMAGE_CODECS, EncodedImage, EpisodeMeta, EpisodeOutcome, EpisodeRecord, ShardInfo
 from .formats import tmp_name
 from .location import remove_path
 from .stats import ShardStats
 from .transfer import copy_episode
-from .zarr_shard_v1 import (  # noqa: F401  (re-exported: readers and benches import them from here)
-    ATTR_KEY, BLOCK_ROWS, CHUNK_BYTES, IMAGE_CODECS, _check_field_list, _copy_into, _extensions_ok, _gather,
-    alloc_output, decode_image, encode_image, run_tasks)
+from .values import alloc_output, check_field_list, consecutive, copy_into
+from .zarr_shard_v1 import ATTR_KEY, _extensions_ok, _gather, decode_image, encode_image
 
 FORMAT = "zarr"
 SHARD_VERSION_V2 = 2
@@ -497,7 +496,7 @@ class ZarrShardReaderV2:
             raise CorruptShardError(f"{p}: shard was never committed (writer interrupted); run `drivekit repair`")
         try:
             stored = FrameSchema.from_dict(self.meta["schema"])
-            _check_field_list(self.meta["schema"], stored, str(p))
+            check_field_list(self.meta["schema"], stored, str(p))
             self.plans = {n: ArrayPlan.from_dict(n, d) for n, d in self.meta["arrays"].items()}
             self.episodes = [EpisodeRecord.from_dict(d) for d in self.meta["episodes"]]
             self._num_frames = int(self.meta["num_frames"])
@@ -704,14 +703,14 @@ class ZarrShardReaderV2:
                 # would copy every big frame twice)
                 cache = caches[0]
                 for p, r in zip(out_pos, rows):
-                    _copy_into(dst, slice(int(p), int(p) + 1), cache[int(r)][None])
+                    copy_into(dst, slice(int(p), int(p) + 1), cache[int(r)][None])
             else:
                 cache = caches[0]
                 vals = np.stack([cache[int(r)] for r in rows]) if len(rows) else np.zeros((0,) + spec.shape)
                 pos = out_pos
-                if len(pos) and v1._consecutive(np.asarray(pos)):
+                if len(pos) and consecutive(np.asarray(pos)):
                     pos = slice(int(pos[0]), int(pos[-1]) + 1)
-                _copy_into(dst, pos, vals)
+                copy_into(dst, pos, vals)
             for a in arrays:
                 self._evict(a)
         return out

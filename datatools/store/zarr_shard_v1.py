@@ -28,7 +28,6 @@ import os
 import shutil
 import warnings
 from collections import OrderedDict
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -40,15 +39,14 @@ from zarr.core.sync import sync
 from schemas import (SHARD_VERSION, CorruptShardError, FieldSpec, FrameSchema, FrameValueError, SchemaError,
                      UnknownVersionError)
 
-from .base import EncodedImage, EpisodeMeta, EpisodeOutcome, EpisodeRecord, ShardInfo
+from .base import IMAGE_CODECS, EncodedImage, EpisodeMeta, EpisodeOutcome, EpisodeRecord, ShardInfo
 from .formats import tmp_name
 from .transfer import copy_episode
+from .values import BLOCK_ROWS, alloc_output, check_field_list, consecutive, copy_into, run_tasks
 
 FORMAT = "zarr"
 ATTR_KEY = "drivekit"
-IMAGE_CODECS = ("jpeg", "png")
 CHUNK_BYTES = 2 << 20
-BLOCK_ROWS = 16
 MAX_CHUNK_ROWS = 1024
 HEAVY_FRAME_BYTES = 4096  # fields with at least this much per frame chunk at most block_rows frames
 CACHE_BYTES_PER_FIELD = 4 << 20
@@ -152,34 +150,6 @@ def decode_image(data: bytes, shape: tuple[int, ...], out: np.ndarray | None = N
     if bgr is None or bgr.shape != tuple(shape):
         raise CorruptShardError(f"stored image does not decode to {tuple(shape)}")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out)
-
-
-def _copy_into(dst: np.ndarray, pos, vals: np.ndarray) -> None:
-    """dst[pos] = vals, casting float16 storage to float32 with torch (numpy's float16 cast is ~5x slower)."""
-    if vals.dtype == dst.dtype or vals.dtype != np.float16:
-        dst[pos] = vals
-        return
-    import torch  # only readers that cast pay for the import
-    with warnings.catch_warnings():  # decoded chunks are read-only buffers; torch only reads them here
-        warnings.simplefilter("ignore", UserWarning)
-        src = torch.from_numpy(np.ascontiguousarray(vals))
-    if isinstance(pos, slice):
-        torch.from_numpy(dst[pos]).copy_(src)
-    else:
-        dst[pos] = src.to(torch.from_numpy(dst[:0]).dtype).numpy()
-
-
-def _consecutive(a: np.ndarray) -> bool:
-    return len(a) > 0 and int(a[-1]) - int(a[0]) == len(a) - 1 and bool(np.all(np.diff(a) == 1))
-
-
-def alloc_output(spec: FieldSpec, n: int, encoded: bool = False, keep_float16: bool = False, empty=np.empty):
-    """An empty result for n values of a field: an array in the field's dtype (float16 for f16 fields
-    when keep_float16), or a list for strings and (encoded) images. `empty(shape, dtype)` makes the array
-    (DriveDataset passes one that allocates in shared memory inside a DataLoader worker)."""
-    if spec.dtype == "str" or (encoded and spec.codec in IMAGE_CODECS):
-        return [None] * n
-    return empty((n,) + spec.shape, np.dtype(np.float16 if keep_float16 and spec.codec == "f16" else spec.np_dtype))
 
 
 def _dir_nbytes(path: Path) -> int:
@@ -439,39 +409,6 @@ class _ChunkDecoder:
         return self.array_bytes._decode_sync(buf, self.spec).as_numpy_array()
 
 
-_POOL: tuple[int, ThreadPoolExecutor] | None = None
-
-
-def run_tasks(tasks: list, return_exceptions: bool = False) -> list:
-    """Run chunk loads on a small thread pool (the codecs release the GIL); every task finishes before
-    this returns, and the first error is raised after (unless return_exceptions)."""
-    global _POOL
-    if not tasks:
-        return []
-    if len(tasks) == 1:
-        try:
-            return [tasks[0]()]
-        except Exception as e:
-            if return_exceptions:
-                return [e]
-            raise
-    if _POOL is None or _POOL[0] != os.getpid():  # a forked DataLoader worker makes its own
-        _POOL = (os.getpid(), ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1),
-                                                 thread_name_prefix="drivekit-chunks"))
-    futures = [_POOL[1].submit(t) for t in tasks]
-    results = []
-    for f in futures:
-        try:
-            results.append(f.result())
-        except Exception as e:
-            results.append(e)
-    if not return_exceptions:
-        for r in results:
-            if isinstance(r, Exception):
-                raise r
-    return results
-
-
 class ZarrShardReader:
     """Reads a committed shard (or, for salvage, the complete episodes of a temp one).
 
@@ -502,7 +439,7 @@ class ZarrShardReader:
         if not self.complete and not allow_incomplete:
             raise CorruptShardError(f"{p}: shard was never committed (writer interrupted); run `drivekit repair`")
         stored = FrameSchema.from_dict(meta["schema"])
-        _check_field_list(meta["schema"], stored, str(p))
+        check_field_list(meta["schema"], stored, str(p))
         if schema is not None and [f.to_dict() for f in schema] != [f.to_dict() for f in stored]:
             raise SchemaError(f"{p}: shard fields differ from the dataset schema")
         self.schema = stored
@@ -540,6 +477,11 @@ class ZarrShardReader:
     def block_rows(self) -> int:
         """Frames per chunk of the big fields: read this many consecutive rows and every chunk is used whole."""
         return int(self.meta.get("block_rows", BLOCK_ROWS))
+
+    @property
+    def stats(self) -> dict | None:
+        """None: a v1 shard stores no statistics (finalize computes them in a streaming pass)."""
+        return None
 
     # ---------------------------------------------------------------- chunked reads
     def _rows(self, rows) -> np.ndarray:
@@ -615,7 +557,7 @@ class ZarrShardReader:
                 cache.move_to_end(int(c))
                 sel = np.flatnonzero(chunk_ids == c)
                 src, pos = rows[sel] - c * r, out_pos[sel]
-                if _consecutive(src) and _consecutive(pos):  # sorted reads: one copy, no gather
+                if consecutive(src) and consecutive(pos):  # sorted reads: one copy, no gather
                     src, pos = slice(src[0], src[-1] + 1), slice(pos[0], pos[-1] + 1)
                 self._place(spec, chunk[src], out[name], pos, encoded)
             self._evict(name)
@@ -637,7 +579,7 @@ class ZarrShardReader:
             for p, v in zip(pos, vals):
                 dst[p] = str(v)
         else:
-            _copy_into(dst, pos, vals)
+            copy_into(dst, pos, vals)
 
     def read_field(self, name: str, rows=None, *, encoded: bool = False):
         return self.read_fields([name], rows, encoded=encoded)[name]
@@ -732,18 +674,6 @@ class ZarrShardReader:
 
     def __exit__(self, *exc):
         self.close()
-
-
-def _check_field_list(stored_dict: dict, schema: FrameSchema, source: str) -> None:
-    """The frame schema is rebuilt from its config; data written when that config built other fields
-    (same schema version, older code) cannot be read field by field, so say so instead of failing later."""
-    written = [f["name"] for f in stored_dict.get("fields", [])]
-    if written and written != schema.names:
-        missing = sorted(set(schema.names) - set(written))
-        extra = sorted(set(written) - set(schema.names))
-        raise SchemaError(f"{source}: written with another field list than this drivekit builds for frame schema "
-                          f"v{stored_dict.get('version')} (not written: {', '.join(missing) or '-'}; "
-                          f"unknown: {', '.join(extra) or '-'}); re-collect or convert with the drivekit that wrote it")
 
 
 def open_zarr_shard(path, schema: FrameSchema | None = None) -> ZarrShardReader:
