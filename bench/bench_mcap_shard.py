@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from datatools.store.base import EpisodeMeta, EpisodeOutcome
-from datatools.store.mcap_shard import McapShardWriter, open_mcap_shard
+from datatools.store.mcap import McapShardWriter, open_mcap_shard
 from schemas import CameraConfig, FrameSchema, FrameSchemaConfig
 from schemas.synthetic import synthetic_episode
 

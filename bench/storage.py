@@ -50,7 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from datatools.read import DriveDataset  # noqa: E402
 from datatools.store import DatasetWriter, EpisodeMeta, EpisodeOutcome, format_available, open_dataset  # noqa: E402
 from datatools.store.base import IMAGE_CODECS  # noqa: E402
-from datatools.store.zarr_shard_v1 import CHUNK_BYTES  # noqa: E402
+from datatools.store.zarr.v1_writer import CHUNK_BYTES  # noqa: E402
 from schemas import FrameSchema  # noqa: E402
 from schemas.synthetic import synthetic_episode  # noqa: E402
 
@@ -127,7 +127,7 @@ class NaiveZarrDataset(TorchDataset):
 
     def __getitem__(self, i):
         import zarr
-        from datatools.store.zarr_shard_v1 import decode_image
+        from datatools.store.images import decode_image
         if self._arrays is None:
             self._arrays = {}
         shard, row = self.ds.shard_names[self.ds.shard_of[i]], int(self.ds.row[i])
@@ -177,7 +177,7 @@ def field_bytes_folder(root: Path, schema: FrameSchema) -> dict[str, int]:
 
 
 def codec_table(episodes: list[list[dict]]) -> None:
-    """The codec alternatives for the big fields, measured on these frames (what zarr_shard.py chose from)."""
+    """The codec alternatives for the big fields, measured on these frames (what the Zarr shards chose from)."""
     from numcodecs import Blosc, Zstd
     frames = episodes[0][:16]
     fields = {"bev.masks": np.stack([f["bev.masks"] for f in frames[:4]]),
@@ -283,7 +283,8 @@ def recipe_fields(schema: FrameSchema) -> tuple[list[str], dict]:
 def decode_floor(root: Path, rows: np.ndarray) -> tuple[float, float, float]:
     """ms per full sample to decode its stored bytes alone, (inner chunks: crc32c + zstd, JPEG, total):
     the bytes are read into memory first, so no I/O, no DataLoader, no copy into the batch is counted."""
-    from datatools.store.zarr_shard import ZarrShardReaderV2, chunk_key, decode_inner
+    from datatools.store.zarr import ZarrShardReaderV2
+    from datatools.store.zarr.v2_layout import chunk_key, decode_inner
     ds = open_dataset(str(root))
     blobs = []  # per sample: [(plan, inner chunk bytes)], jpeg fields marked
     for g in rows:

@@ -17,7 +17,7 @@ def register(app: typer.Typer) -> None:
                                                            help="build it for this dataset's cameras instead of "
                                                                 "the shipped default-sensor layout")) -> None:
         """Write a Foxglove layout for drivekit MCAP shards (Layouts > Import from file)."""
-        from datatools.store.mcap_layout import SHIPPED_LAYOUT, dumps, foxglove_layout as build
+        from datatools.store.mcap.layout import SHIPPED_LAYOUT, dumps, foxglove_layout as build
 
         if root is None:
             text = SHIPPED_LAYOUT.read_text()

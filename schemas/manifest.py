@@ -28,7 +28,7 @@ READABLE_MANIFEST_VERSIONS = (1, 2)
 EPISODES_TABLE_VERSION = 2
 INDEX_TABLE_VERSION = 2
 READABLE_TABLE_VERSIONS = (1, 2)
-SHARD_VERSION = 1  # MCAP shards (unchanged in format 2); Zarr shards carry their own (zarr_shard.py)
+SHARD_VERSION = 1  # MCAP shards (unchanged in format 2); Zarr shards carry their own (datatools/store/zarr)
 
 MANIFEST_NAME = "dataset.json"
 EPISODES_NAME = "episodes.parquet"

@@ -10,7 +10,7 @@ from datatools.store import DatasetWriter, EncodedImage, EpisodeMeta, EpisodeOut
 from schemas import CameraConfig, FrameSchema, FrameSchemaConfig
 from schemas.synthetic import synthetic_episode
 
-MCAP_AVAILABLE = importlib.util.find_spec("datatools.store.mcap_shard") is not None
+MCAP_AVAILABLE = importlib.util.find_spec("datatools.store.mcap") is not None
 FORMATS = ["zarr", pytest.param("mcap", marks=pytest.mark.skipif(not MCAP_AVAILABLE, reason="no MCAP module yet"))]
 
 

@@ -16,8 +16,8 @@ from cli.main import app
 from datatools.store import (DatasetWriter, EpisodeMeta, EpisodeOutcome, filter_table, finalize_dataset, open_dataset,
                              repair_dataset, validate_dataset)
 from datatools.store.migrate import migrate_dataset
-from datatools.store.zarr_shard import EMPTY, SMALL_OUTER_ROWS, ZarrShardReaderV2, parse_index
-from datatools.store import zarr_shard_v1
+from datatools.store.zarr import ZarrShardReaderV1, ZarrShardReaderV2
+from datatools.store.zarr.v2_layout import EMPTY, SMALL_OUTER_ROWS, parse_index
 from schemas import COMMANDS, FrameSchema, read_manifest
 from store_helpers import assert_field_equal, episodes, small_schema, write
 
@@ -141,7 +141,7 @@ def test_v1_fixture_reads_and_migrates_losslessly(tmp_path):
     assert read_manifest(FIXTURE).version == 1
     old, want = _all_values(FIXTURE)
     assert len(old) == 15 and old.episodes.num_rows == 3
-    assert all(isinstance(old.reader(s), zarr_shard_v1.ZarrShardReader) for s in old.shard_names)
+    assert all(isinstance(old.reader(s), ZarrShardReaderV1) for s in old.shard_names)
     src = tmp_path / "v1"
     shutil.copytree(FIXTURE, src)
     out = tmp_path / "v2"
@@ -198,7 +198,7 @@ def test_a_v1_dataset_is_extended_as_v1(tmp_path):
         w.end_episode(EpisodeOutcome("success", 1.0, 3))
     ds = open_dataset(root)
     assert ds.manifest.version == 1 and len(ds) == 18
-    assert all(isinstance(ds.reader(s), zarr_shard_v1.ZarrShardReader) for s in ds.shard_names)
+    assert all(isinstance(ds.reader(s), ZarrShardReaderV1) for s in ds.shard_names)
     assert validate_dataset(root).ok
 
 

@@ -8,8 +8,8 @@ from mcap.reader import make_reader
 from typer.testing import CliRunner
 
 from cli.main import app
-from datatools.store.mcap_channels import ChannelPlan
-from datatools.store.mcap_layout import SHIPPED_LAYOUT, dumps, foxglove_layout, layout_topics
+from datatools.store.mcap.channels import ChannelPlan
+from datatools.store.mcap.layout import SHIPPED_LAYOUT, dumps, foxglove_layout, layout_topics
 from schemas import FrameSchema
 from tests.store_helpers import episodes, small_schema, write
 
@@ -19,7 +19,7 @@ def _leaves(node):
 
 
 def test_shipped_layout_is_the_one_the_channel_plan_gives():
-    # if this fails, topics changed: regenerate with `python -m datatools.store.mcap_layout`
+    # if this fails, topics changed: regenerate with `python -m datatools.store.mcap.layout`
     assert SHIPPED_LAYOUT.read_text() == dumps(foxglove_layout(FrameSchema()))
 
 

@@ -20,8 +20,8 @@ from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap_protobuf.decoder import DecoderFactory
 
 from datatools.store.base import EncodedImage, EpisodeMeta, EpisodeOutcome
-from datatools.store.mcap_shard import (McapShardWriter, RowIndexError, ShardStateError, open_mcap_shard,
-                                        salvage_mcap_shard)
+from datatools.store.mcap import (McapShardWriter, RowIndexError, ShardStateError, open_mcap_shard,
+                                  salvage_mcap_shard)
 from schemas import CameraConfig, CorruptShardError, FrameSchema, FrameSchemaConfig, FrameValueError, SchemaError
 from schemas.proto import TENSOR_FIELDS
 from schemas.synthetic import synthetic_episode
@@ -229,7 +229,7 @@ def test_salvage_of_a_killed_writers_temp_file(tmp_path, small_schema):
         import os, signal
         from pathlib import Path
         from datatools.store.base import EpisodeMeta, EpisodeOutcome
-        from datatools.store.mcap_shard import McapShardWriter
+        from datatools.store.mcap import McapShardWriter
         from schemas import FrameSchema, FrameSchemaConfig, CameraConfig
         from schemas.synthetic import synthetic_episode
         schema = FrameSchema(FrameSchemaConfig(cameras=(CameraConfig("front", 64, 48), CameraConfig("back", 64, 48)),

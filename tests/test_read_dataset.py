@@ -172,8 +172,8 @@ def test_uniform_random_reads_return_the_stored_frames_within_the_open_file_cap(
     in DataLoader workers, and never hold more descriptors than the cap."""
     import cv2
 
-    from datatools.store import zarr_shard
-    monkeypatch.setattr(zarr_shard._OPEN_FILES, "limit", 5)
+    from datatools.store.zarr import v2_reader
+    monkeypatch.setattr(v2_reader._OPEN_FILES, "limit", 5)
     schema = small_schema()
     eps = episodes(schema, 3, 9)  # 9, 10, 11 frames, a shard each
     root = tmp_path / "ds"

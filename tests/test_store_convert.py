@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from datatools.store import convert_dataset, open_dataset, validate_dataset
-from datatools.store.zarr_shard import ZarrShardReader
+from datatools.store.zarr import ZarrShardReader
 from schemas import SchemaError
 from store_helpers import MCAP_AVAILABLE, episodes, small_schema, write
 

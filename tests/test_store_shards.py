@@ -9,9 +9,9 @@ import zarr
 
 from datatools.store import FORMATS as REGISTRY
 from datatools.store import EncodedImage, EpisodeMeta, EpisodeOutcome, new_shard_id, open_shard
-from datatools.store import zarr_shard_v1
-from datatools.store.zarr_shard import (EMPTY, SMALL_OUTER_ROWS, ZarrShardReader, ZarrShardWriter, ZarrShardReaderV2, chunk_key,
-                                         parse_index, salvage_zarr_shard)
+from datatools.store.zarr import ZarrShardReader, ZarrShardReaderV1, ZarrShardReaderV2, ZarrShardWriter, salvage_zarr_shard
+from datatools.store.zarr.v1_writer import chunk_rows as v1_chunk_rows
+from datatools.store.zarr.v2_layout import EMPTY, SMALL_OUTER_ROWS, chunk_key, parse_index
 from schemas import CorruptShardError, FrameValueError, SchemaError, UnknownVersionError
 from store_helpers import FORMATS, assert_field_equal, episodes, small_schema
 
@@ -102,11 +102,11 @@ def test_v2_arrays_use_core_types_and_one_frame_inner_chunks(tmp_path):
 
 def test_v1_chunks_hold_several_frames(tmp_path):
     schema = small_schema()
-    assert zarr_shard_v1.chunk_rows(schema["bev.masks"]) >= 2  # 553 KB frames: several per ~2 MB chunk
-    assert zarr_shard_v1.chunk_rows(schema["step"]) == 1024
+    assert v1_chunk_rows(schema["bev.masks"]) >= 2  # 553 KB frames: several per ~2 MB chunk
+    assert v1_chunk_rows(schema["step"]) == 1024
     _, info = write_shard(tmp_path, schema, episodes(schema, 1, 4), format_version=1)
     r = ZarrShardReader(tmp_path / info.shard_id)
-    assert isinstance(r, zarr_shard_v1.ZarrShardReader) and r.verify() == []
+    assert isinstance(r, ZarrShardReaderV1) and r.verify() == []
     assert r.chunk_rows("step") == 1024
 
 

@@ -9,7 +9,7 @@ import pytest
 import zarr
 
 from datatools.store import finalize_dataset, open_dataset, repair_dataset, validate_dataset
-from datatools.store.zarr_shard import ZarrShardReader
+from datatools.store.zarr import ZarrShardReader
 from store_helpers import assert_field_equal, episodes, small_schema, write
 
 
@@ -103,7 +103,7 @@ def test_counts_index_temp_files_and_duplicates(ds_root):
 
 def test_repair_removes_empty_temp_shards(ds_root, tmp_path):
     root, schema, _ = ds_root
-    from datatools.store.zarr_shard import ZarrShardWriter
+    from datatools.store.zarr import ZarrShardWriter
     ZarrShardWriter(root / "shards", "w00-000009-0000cafe.zarr", schema)  # created, never written, never committed
     assert any("interrupted write" in p for p in validate_dataset(root).problems)
     rep = repair_dataset(root)

@@ -22,7 +22,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from datatools.export.to_lerobot import feature_map
 from datatools.inspect.render import bev_colour
 from datatools.store import open_dataset, validate_dataset
-from datatools.store.mcap_scan import chunk_bytes, iter_chunk_messages
+from datatools.store.mcap.scan import chunk_bytes, iter_chunk_messages
 from typer.testing import CliRunner
 
 from cli.main import app
@@ -125,7 +125,7 @@ def test_colour_bev_route_and_point_cloud_pose(drive):
 
 def test_episodes_of_one_shard_follow_each_other_in_time_with_or_without_a_clock(tmp_path):
     from datatools.store.base import EpisodeMeta, EpisodeOutcome
-    from datatools.store.mcap_shard import McapShardWriter, open_mcap_shard
+    from datatools.store.mcap import McapShardWriter, open_mcap_shard
     from tests.store_helpers import assert_field_equal, episodes, small_schema
 
     schema = small_schema()

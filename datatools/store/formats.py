@@ -5,7 +5,7 @@
   open_shard(path, schema=None) -> ShardReader  raises CorruptShardError for a bad file
   salvage(bad_or_tmp_path, shards_dir, new_shard_id, schema) -> ShardInfo | None
 
-The MCAP module is imported on first use, so everything else works before (or without) it.
+The MCAP package (store/mcap) is imported on first use, so everything else works before (or without) it.
 """
 from __future__ import annotations
 
@@ -30,8 +30,8 @@ SUFFIXES = {"zarr": ".zarr", "mcap": ".mcap"}
 
 # module, then its writer class, reader entry point and salvage function
 _MODULES = {
-    "zarr": ("datatools.store.zarr_shard", "ZarrShardWriter", "open_zarr_shard", "salvage_zarr_shard"),
-    "mcap": ("datatools.store.mcap_shard", "McapShardWriter", "open_mcap_shard", "salvage_mcap_shard"),
+    "zarr": ("datatools.store.zarr", "ZarrShardWriter", "open_zarr_shard", "salvage_zarr_shard"),
+    "mcap": ("datatools.store.mcap", "McapShardWriter", "open_mcap_shard", "salvage_mcap_shard"),
 }
 
 

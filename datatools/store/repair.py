@@ -27,6 +27,7 @@ from .formats import FORMATS, format_of, new_shard_id, open_shard, parse_shard_i
 from .identity import identity_mismatch
 from .location import QUARANTINE_DIR, DatasetLocation, remove_path
 from .lock import holds_root_lock
+from .zarr import ZarrShardReader
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +59,6 @@ def _salvage_id(name: str, fmt: str) -> str:
 def _recorded_episodes(path: Path, fmt: str) -> int | None:
     """How many complete episodes an uncommitted shard says it holds; None when it cannot tell."""
     if fmt == "zarr":
-        from .zarr_shard import ZarrShardReader
         try:
             return len(ZarrShardReader(path, allow_incomplete=True).episodes)
         except (CorruptShardError, SchemaError, UnknownVersionError):
@@ -185,5 +185,4 @@ def _unfinished_frames(p: Path, fmt: str) -> bool:
     """Whether a temp shard holds frames past its last complete episode (an episode cut short)."""
     if fmt != "zarr":
         return True  # cannot tell: keep it
-    from .zarr_shard import ZarrShardReader
     return ZarrShardReader(p, allow_incomplete=True).holds_unfinished_frames()

@@ -25,6 +25,7 @@ from schemas import FrameSchema
 from schemas.frame import FieldSpec
 
 from .base import IMAGE_CODECS, EncodedImage, ShardReader
+from .images import decode_image
 
 SMALL_FIELD_VALUES = 64
 
@@ -150,7 +151,6 @@ class ShardStats:
             if isinstance(v, EncodedImage):
                 if not v.data:
                     continue
-                from .zarr_shard_v1 import decode_image
                 v = decode_image(v.data, acc.spec.shape)
             acc.add(np.asarray(v), frame)
 

@@ -1,7 +1,7 @@
 """A Foxglove layout for drivekit MCAP shards, built from the same ChannelPlan the writer uses.
 
 The package ships it for the default sensor setup (``foxglove_layout.json`` beside this module, written by
-``python -m datatools.store.mcap_layout``); ``drivekit foxglove-layout`` writes it, or builds one for a
+``python -m datatools.store.mcap.layout``); ``drivekit foxglove-layout`` writes it, or builds one for a
 dataset's own cameras. Panels: one Image panel per camera (with its calibration), the 3D panel with the
 LiDAR point cloud, the route line strip, the other vehicles and the BEV grid, the colour BEV, and plots of
 speed, the applied and the policy's own actions, and ``rule_override``.
@@ -13,7 +13,7 @@ from pathlib import Path
 
 from schemas.frame import FrameSchema
 
-from .mcap_channels import FRAME_TOPIC, ChannelPlan
+from .channels import FRAME_TOPIC, ChannelPlan
 
 SHIPPED_LAYOUT = Path(__file__).with_name("foxglove_layout.json")
 

@@ -41,7 +41,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from schemas.errors import CorruptShardError, FrameValueError, SchemaError
 from schemas.frame import CameraConfig, FieldSpec, FrameSchema
 from schemas.proto import Tensor
-from .base import EncodedImage
+from ..base import EncodedImage
 
 JSON_MAX_ELEMENTS = 16  # arrays up to this many values go in the JSON record, larger ones in a Tensor
 FRAME_TOPIC = "/frame"

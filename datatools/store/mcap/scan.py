@@ -19,12 +19,13 @@ from mcap.writer import MCAP0_MAGIC
 
 from schemas.errors import CorruptShardError
 
-# metadata records of a drivekit shard (see mcap_shard for the file layout)
+# metadata records of a drivekit shard (the file layout is in this package's docstring)
 SHARD_META = "drivekit.shard"
 EPISODE_BEGIN_META = "drivekit.episode_begin"
 EPISODE_META = "drivekit.episode"
 EPISODE_ABORTED_META = "drivekit.episode_aborted"
 EPISODES_META = "drivekit.episodes"
+RECORDS_ATTACHMENT = "drivekit.frames/"  # + episode id: an episode's /frame records again, zstd JSON lines
 
 RECORD_HEAD = struct.Struct("<BQ")  # opcode, body length
 MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time

@@ -18,9 +18,9 @@ from mcap.opcode import Opcode
 
 from schemas.errors import CorruptShardError, DatasetNotFoundError, SchemaError
 from schemas.frame import FrameSchema
-from .base import EpisodeRecord, ShardInfo
-from .mcap_channels import ChannelPlan
-from .mcap_scan import (EPISODE_ABORTED_META, EPISODE_BEGIN_META, EPISODE_META, SHARD_META, RecordScan, chunk_bytes,
+from ..base import EpisodeRecord, ShardInfo
+from .channels import ChannelPlan
+from .scan import (EPISODE_ABORTED_META, EPISODE_BEGIN_META, EPISODE_META, SHARD_META, RecordScan, chunk_bytes,
                         iter_chunk_messages, parse_chunk, parse_metadata)
 
 
