@@ -70,7 +70,7 @@ def _plans(n: int, families=("highway", "merge")):
 
 def logging_overhead(col: Collection, episodes: int, steps: int) -> dict:
     from datatools.collect import EpisodeRunner, NullSink
-    from datatools.store.dataset import DatasetWriter
+    from datatools.store.writer import DatasetWriter
 
     cfg = col.cfg(steps)
     plans = [p for p in _plans(episodes, ("highway",))]
@@ -85,7 +85,7 @@ def logging_overhead(col: Collection, episodes: int, steps: int) -> dict:
                 for p in plans:
                     runner.run(p, sink)
             else:
-                with DatasetWriter(d, runner.schema, threaded=mode, finalize_on_close=True) as w:
+                with DatasetWriter(d, runner.schema, encoder=mode, finalize_on_close=True) as w:
                     for p in plans:
                         runner.run(p, w)
             times.setdefault(mode, []).append(time.perf_counter() - t0)
@@ -114,13 +114,13 @@ import functools, json, resource, sys, tempfile
 sys.path.insert(0, sys.argv[3])
 from datatools.collect import EpisodeRunner, CollectConfig, plan_episodes
 from datatools.sim.expert import RuleBasedExpert
-from datatools.store.dataset import DatasetWriter
+from datatools.store.writer import DatasetWriter
 n, steps = int(sys.argv[1]), int(sys.argv[2])
 from schemas import FrameSchemaConfig
 runner = EpisodeRunner(CollectConfig(max_steps=steps, schema=FrameSchemaConfig(taps=())), RuleBasedExpert())
 plans = plan_episodes([("highway", 200 + i) for i in range(n)])
 with tempfile.TemporaryDirectory() as d:
-    with DatasetWriter(d, runner.schema, threaded="process", max_shard_frames=64) as w:
+    with DatasetWriter(d, runner.schema, encoder="process", max_shard_frames=64) as w:
         for p in plans:
             runner.run(p, w)
 print(json.dumps({"peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,

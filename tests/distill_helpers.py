@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 
 from datatools.collect import CollectConfig, EpisodeRunner, plan_episodes
-from datatools.store.dataset import DatasetWriter, finalize_dataset
+from datatools.store.writer import DatasetWriter, finalize_dataset
 from distill.config import DistillConfig, load_yaml_with_base
 from distill.teacher import RoachNet, save_teacher
 from distill.teacher.policy import TeacherPolicy

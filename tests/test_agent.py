@@ -9,7 +9,7 @@ from datatools.collect import CollectConfig, EpisodeRunner, NullSink, Observatio
 from datatools.collect.baselines import ConstantPolicy
 from datatools.sim.policy import Policy
 from datatools.read import DriveDataset
-from datatools.store.dataset import DatasetWriter, finalize_dataset
+from datatools.store.writer import DatasetWriter, finalize_dataset
 from distill.agent import DistillAgent
 from distill.checkpoint import DistillCheckpointError
 from distill.config import ConfigError

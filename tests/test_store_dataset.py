@@ -115,11 +115,11 @@ def test_existing_dataset_must_match(tmp_path):
 
 
 @pytest.mark.parametrize("mode", ["thread", "process"])
-def test_threaded_writer_matches_and_reports_errors(tmp_path, mode):
+def test_background_encoder_matches_and_reports_errors(tmp_path, mode):
     schema = small_schema()
     eps = episodes(schema, 3, 5)
     buf = {k: np.array(v, copy=True) if isinstance(v, np.ndarray) else v for k, v in eps[0][0].items()}
-    with DatasetWriter(tmp_path / "t", schema, threaded=mode, max_shard_frames=6) as w:
+    with DatasetWriter(tmp_path / "t", schema, encoder=mode, max_shard_frames=6) as w:
         for i, ep in enumerate(eps):
             w.begin_episode(EpisodeMeta(ep[0]["episode_id"], "s", i))
             for f in ep:
@@ -138,7 +138,7 @@ def test_threaded_writer_matches_and_reports_errors(tmp_path, mode):
         va, vb = a.read_field(name, rows), b.read_field(name, rows)
         assert (va == vb) if isinstance(va, list) else np.array_equal(va, vb), name
     # an error raised on the writer thread reaches the caller at its next call
-    w = DatasetWriter(tmp_path / "t2", schema, threaded=mode)
+    w = DatasetWriter(tmp_path / "t2", schema, encoder=mode)
     for _ in range(2):  # the same episode id twice in one shard: the shard writer refuses the second
         w.begin_episode(EpisodeMeta("twice", "s", 0))
         w.write_frame(dict(eps[0][0], episode_id="twice"))
@@ -151,8 +151,8 @@ def test_threaded_writer_matches_and_reports_errors(tmp_path, mode):
     w.end_episode(EpisodeOutcome("success", 1.0, 1))
     w.close()
     assert sorted(open_dataset(tmp_path / "t2").episodes["episode_id"].to_pylist()) == ["later", "twice"]
-    with pytest.raises(SchemaError, match="threaded must be"):
-        DatasetWriter(tmp_path / "t3", schema, threaded="fork")
+    with pytest.raises(SchemaError, match="encoder must be"):
+        DatasetWriter(tmp_path / "t3", schema, encoder="fork")
 
 
 def test_memory_url_round_trip(tmp_path, monkeypatch):
@@ -213,8 +213,8 @@ KILLED_WRITER = textwrap.dedent("""
     from datatools.store import DatasetWriter, EpisodeMeta, EpisodeOutcome
     schema = small_schema()
     eps = episodes(schema, 4, 6)
-    mode = {{"inline": False, "process": "process"}}[sys.argv[2]]
-    w = DatasetWriter(sys.argv[1], schema, max_shard_frames=10_000, threaded=mode)
+    mode = sys.argv[2]
+    w = DatasetWriter(sys.argv[1], schema, max_shard_frames=10_000, encoder=mode)
     for i, ep in enumerate(eps):
         w.begin_episode(EpisodeMeta(ep[0]["episode_id"], "synthetic", i))
         for f in ep[: (len(ep) if i < 3 else 4)]:
@@ -222,7 +222,7 @@ KILLED_WRITER = textwrap.dedent("""
         if i < 3:
             w.end_episode(EpisodeOutcome("success", 1.0, len(ep)))
     w.flush()
-    print("READY", w._encoder.proc.pid if mode else 0, flush=True)
+    print("READY", w._encoder.proc.pid if mode == "process" else 0, flush=True)
     time.sleep(60)
 """)
 
@@ -289,8 +289,8 @@ DISK_FULL = textwrap.dedent("""
     with open(ballast, "wb") as f:
         f.write(b"x" * (1 << 18))
     committed, error = 0, None
-    mode = {{"inline": False, "process": "process"}}[sys.argv[2]]
-    w = DatasetWriter(root, schema, max_shard_frames=4, finalize_on_close=False, threaded=mode)
+    mode = sys.argv[2]
+    w = DatasetWriter(root, schema, max_shard_frames=4, finalize_on_close=False, encoder=mode)
     try:
         for i, ep in enumerate(episodes(schema, 400, 4)):
             w.begin_episode(EpisodeMeta(ep[0]["episode_id"], "synthetic", i))

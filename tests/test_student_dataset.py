@@ -11,7 +11,7 @@ from datatools.read.dataset import DriveDataset
 from datatools.sensors import SensorSuite
 from datatools.sim.scenarios import make_scenario
 from datatools.store.base import EpisodeMeta, EpisodeOutcome
-from datatools.store.dataset import DatasetWriter
+from datatools.store.writer import DatasetWriter
 from distill.config import DistillConfig
 from distill.losses import distill_loss
 from distill.model import build_distill_model

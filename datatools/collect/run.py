@@ -49,7 +49,7 @@ class CollectSummary:
 
 def episodes_present(root: str) -> set[str]:
     """Episode ids held by committed shards (temp shards do not count); rebuilds the index first."""
-    from datatools.store.dataset import finalize_dataset
+    from datatools.store.writer import finalize_dataset
     from datatools.store.location import DatasetLocation
 
     loc = DatasetLocation(root)
@@ -108,7 +108,7 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
                  max_shard_frames: int, events, encoder: str = "thread", retried: bool = False) -> dict:
     """Runs in a fresh process: drives `plans` (one env family) and writes this worker's shards
     (root None: a NullSink, for closed-loop evaluation and overhead measurements). encoder: where the
-    shards are encoded, "process" (a child process, for a spare core) or "thread" (DatasetWriter threaded).
+    shards are encoded, "process" (a child process, for a spare core) or "thread" (a DatasetWriter encoder).
     retried: the task may be a rerun of one whose process died (Ray); its predecessor's temp shards go first."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # a torch policy imported later starts with one thread
     if "torch" in sys.modules:  # (importing torch here would cost an expert-only worker about a second)
@@ -116,7 +116,7 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
     from contextlib import nullcontext
 
     from datatools.collect.collector import NullSink
-    from datatools.store.dataset import DatasetWriter
+    from datatools.store.writer import DatasetWriter
 
     policy = policy_factory()
     expert = expert_factory() if expert_factory is not None else None
@@ -131,7 +131,7 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
         sink_ctx = nullcontext(NullSink())
     else:
         sink_ctx = DatasetWriter(root, runner.schema, format=fmt, worker=task_idx, max_shard_frames=max_shard_frames,
-                                 threaded=encoder, finalize_on_close=False, **manifest_extra)
+                                 encoder=encoder, finalize_on_close=False, **manifest_extra)
     with sink_ctx as writer:
         for plan in plans:
             frames = [0]
@@ -173,7 +173,7 @@ def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_fact
             backend: str = "local", encoder: str | None = None, append: bool = False) -> CollectSummary:
     """Drive `plans` and write them into the dataset at `root`; with `resume`, finish a killed run.
     encoder: "process" | "thread" | None (auto: a child process per worker while there is a core to spare)."""
-    from datatools.store.dataset import finalize_dataset
+    from datatools.store.writer import finalize_dataset
     from datatools.store.location import DatasetLocation
 
     t0 = time.perf_counter()

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from rich.table import Table
 
 from datatools.store.index import storage_summary
-from datatools.store.reader import Dataset, open_dataset
+from datatools.store.reader import DatasetReader, open_dataset
 
 
 @dataclass
@@ -51,7 +51,7 @@ class DatasetInfo:
 
 
 def dataset_info(root) -> DatasetInfo:
-    ds = root if isinstance(root, Dataset) else open_dataset(root)
+    ds = root if isinstance(root, DatasetReader) else open_dataset(root)
     recorded = ds.manifest.stats.get("index") or {}
     if getattr(ds, "tables_checked", None) == "stamp" and "stored_bytes" in recorded:
         storage = recorded  # written by finalize with the tables: no shard opened or walked

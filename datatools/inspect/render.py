@@ -186,8 +186,8 @@ def export_episode_video(root, episode_id: str, path, fps: float | None = None, 
     `on_frame(done, total)`, if given, after each frame."""
     import imageio.v2 as imageio
 
-    from datatools.store.reader import Dataset, open_dataset
-    ds = root if isinstance(root, Dataset) else open_dataset(root)
+    from datatools.store.reader import DatasetReader, open_dataset
+    ds = root if isinstance(root, DatasetReader) else open_dataset(root)
     fps = fps or ds.manifest.fps or 2.0
     fields = [f.name for f in ds.schema if not f.name.startswith("teacher.cnn")
               or f.name.split(".", 1)[1] in features]

@@ -12,14 +12,14 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset as TorchDataset, default_collate, get_worker_info
 
-from datatools.store.reader import Dataset, open_dataset
+from datatools.store.reader import DatasetReader, open_dataset
 from schemas import SchemaError
 from schemas.errors import NonFiniteValueError
 
 NONFINITE_POLICIES = ("stop", "skip")
 
 
-def _check_finite(ds: Dataset, got: dict, rows: np.ndarray) -> None:
+def _check_finite(ds: DatasetReader, got: dict, rows: np.ndarray) -> None:
     """Refuse a batch holding NaN/inf, naming the field and the episode (a model fed NaN fails far from the
     cause, or trains on it silently)."""
     for name, v in got.items():
@@ -69,7 +69,7 @@ class DriveDataset(TorchDataset):
         if nonfinite not in NONFINITE_POLICIES:
             raise ValueError(f"nonfinite must be one of {NONFINITE_POLICIES}, got {nonfinite!r}")
         self.nonfinite = nonfinite
-        self.ds: Dataset = root if isinstance(root, Dataset) else open_dataset(root, cache_dir)
+        self.ds: DatasetReader = root if isinstance(root, DatasetReader) else open_dataset(root, cache_dir)
         schema = self.ds.schema
         if fields is None:
             fields = [f.name for f in schema if not (exclude_privileged and f.privileged)]

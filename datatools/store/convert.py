@@ -15,7 +15,7 @@ import numpy as np
 from schemas import MANIFEST_VERSION, SHARDS_DIR, DatasetNotFoundError, SchemaError
 
 from .base import EncodedImage
-from .dataset import finalize_dataset
+from .writer import finalize_dataset
 from .identity import new_dataset_id
 from .formats import FORMATS, SUFFIXES, format_available, format_of, open_shard
 from .location import DatasetLocation, remove_path

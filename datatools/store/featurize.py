@@ -20,7 +20,7 @@ from schemas import MANIFEST_VERSION, SHARDS_DIR, DatasetNotFoundError, FrameSch
 from schemas.errors import disk_full, is_disk_full
 from schemas.taps import ALL_TAPS
 
-from .dataset import finalize_dataset
+from .writer import finalize_dataset
 from .identity import new_dataset_id
 from .location import DatasetLocation, remove_path
 from .transfer import COPY_BLOCK_ROWS, copy_episode, rewrite_shards

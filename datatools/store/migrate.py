@@ -21,7 +21,7 @@ from schemas import (EPISODES_NAME, INDEX_NAME, MANIFEST_NAME, MANIFEST_VERSION,
                      DrivekitError, SchemaError)
 
 from .convert import _compare
-from .dataset import finalize_dataset
+from .writer import finalize_dataset
 from .location import DatasetLocation
 from .lock import root_lock
 from .transfer import copy_episode, rewrite_shards

@@ -1,4 +1,4 @@
-"""open_dataset(root) -> Dataset: the manifest, the tables, and frames by global row.
+"""open_dataset(root) -> DatasetReader: the manifest, the tables, and frames by global row.
 
 A global row is a row of index.parquet. Reads of many rows are grouped by shard, and the chunks every
 shard needs are fetched in one concurrent trip before any is decoded into the answer.
@@ -39,7 +39,10 @@ def _stamp_matches(loc, manifest, episodes: pa.Table | None, index: pa.Table | N
     return isinstance(recorded, int) and recorded == shards_stamp(loc)
 
 
-class Dataset:
+class DatasetReader:
+    """A dataset root opened for reading: the manifest, the tables, and frames by global row (datatools.read
+    wraps it as the torch dataset)."""
+
     def __init__(self, root, cache_dir=None):
         self.loc = DatasetLocation(root, cache_dir)
         self.root = self.loc.url
@@ -77,7 +80,7 @@ class Dataset:
         return self.index.num_rows
 
     def __repr__(self) -> str:
-        return (f"Dataset({self.root!r}: {self.manifest.format}, {self.episodes.num_rows} episodes, "
+        return (f"DatasetReader({self.root!r}: {self.manifest.format}, {self.episodes.num_rows} episodes, "
                 f"{len(self)} frames, {len(self.shard_names)} shards)")
 
     # ---------------------------------------------------------------- shards
@@ -170,12 +173,12 @@ class Dataset:
         return [f.name for f in self.schema if f.codec in IMAGE_CODECS]
 
 
-def open_dataset(root, cache_dir=None) -> Dataset:
-    return Dataset(root, cache_dir)
+def open_dataset(root, cache_dir=None) -> DatasetReader:
+    return DatasetReader(root, cache_dir)
 
 
 def trimmed_index(root, drop_before_collision: int = 10, stuck_tail: int = 5) -> pa.Table:
     """index.parquet rows left after outcome trimming, with their global row in a `global_row` column."""
-    ds = root if isinstance(root, Dataset) else open_dataset(root)
+    ds = root if isinstance(root, DatasetReader) else open_dataset(root)
     rows = ds.trimmed_rows(drop_before_collision, stuck_tail)
     return ds.index.take(rows).append_column("global_row", pa.array(rows, pa.int64()))

@@ -22,7 +22,7 @@ from schemas import SHARDS_DIR, TMP_PREFIX, CorruptShardError, DrivekitError, Sc
 
 from schemas.errors import disk_full, is_disk_full
 
-from .dataset import finalize_dataset
+from .writer import finalize_dataset
 from .formats import FORMATS, format_of, new_shard_id, open_shard, parse_shard_id, shard_id_of_tmp
 from .identity import identity_mismatch
 from .location import QUARANTINE_DIR, DatasetLocation, remove_path

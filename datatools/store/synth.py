@@ -11,7 +11,7 @@ from schemas import FrameSchema, FrameSchemaConfig
 from schemas.synthetic import synthetic_episode
 
 from .base import EpisodeMeta, EpisodeOutcome
-from .dataset import DatasetWriter
+from .writer import DatasetWriter
 
 OUTCOME_CYCLE = ("success", "collision", "timeout", "stuck")
 

@@ -173,7 +173,7 @@ class ZarrShardReaderV2(ReaderCommon):
                     self._cached_bytes[a] = self._cached_bytes.get(a, 0) + added
 
     def chunk_tasks(self, names, rows) -> list:
-        """One callable that decodes what `rows` need (Dataset.read_fields runs them across shards)."""
+        """One callable that decodes what `rows` need (DatasetReader.read_fields runs them across shards)."""
         rows = self._rows(rows)
         names = list(names)
         rows = rows.tolist()

@@ -33,6 +33,7 @@ from .writer_process import EncoderProcess
 
 DEFAULT_MAX_SHARD_FRAMES = 2048
 DEFAULT_MAX_SHARD_BYTES = 1 << 30
+ENCODERS = ("inline", "thread", "process")
 
 
 def _canonical(d: dict) -> dict:
@@ -58,16 +59,16 @@ class DatasetWriter:
     written; the episode stays open, so the caller may go on or abort_episode(). A shard is rolled at an
     episode end once it holds `max_shard_frames` frames or `max_shard_bytes` bytes.
 
-    threaded  False: encode and write in the caller; True or "thread": on a background thread; "process": in a
-              child process (local roots; a remote root falls back to the thread), which is what keeps a
-              collector's logging overhead small (bench/collect.py)
+    encoder   where frames are encoded and written (sink.py): "inline" in the caller; "thread" on a background
+              thread; "process" in a child process (local roots; a remote root falls back to the thread),
+              which is what keeps a collector's logging overhead small (bench/collect.py)
     """
 
     def __init__(self, root, schema: FrameSchema, format: str = "zarr", worker: int = 0, *,
                  max_shard_frames: int = DEFAULT_MAX_SHARD_FRAMES,
                  max_shard_bytes: int | None = DEFAULT_MAX_SHARD_BYTES,
                  teacher_sha256: str | None = None, teacher: dict | None = None, sim: dict | None = None,
-                 collector: dict | None = None, fps: float = 2.0, description: str = "", threaded: bool | str = False,
+                 collector: dict | None = None, fps: float = 2.0, description: str = "", encoder: str = "inline",
                  max_queued_frames: int = 32, shard_options: dict | None = None, finalize_on_close: bool = True,
                  staging_dir: str | None = None):
         if format not in FORMATS:
@@ -79,7 +80,6 @@ class DatasetWriter:
         self.format = format
         self.worker = int(worker)
         self.finalize_on_close = finalize_on_close
-        self._threaded = threaded
         shard_options = dict(shard_options or {})
         new_version = shard_options.get("format_version", MANIFEST_VERSION) if format == "zarr" else MANIFEST_VERSION
         self.format_version = self._ensure_manifest(DatasetManifest(
@@ -101,11 +101,11 @@ class DatasetWriter:
         shards_dir.mkdir(parents=True, exist_ok=True)
         self._sink = ShardSink(shards_dir, schema, format, self.worker, self._next_seq(), max_shard_frames,
                                 max_shard_bytes, shard_options, on_commit)
-        if threaded not in (False, True, "thread", "process"):
-            raise SchemaError(f"threaded must be False, True, 'thread' or 'process', not {threaded!r}")
-        if threaded == "process" and self.loc.is_local:
+        if encoder not in ENCODERS:
+            raise SchemaError(f"encoder must be 'inline', 'thread' or 'process', not {encoder!r}")
+        if encoder == "process" and self.loc.is_local:
             self._encoder = EncoderProcess(self._sink, max_queued_frames)
-        elif threaded:
+        elif encoder != "inline":
             self._encoder = EncoderThread(self._sink, max_queued_frames)
         else:
             self._encoder = InlineEncoder(self._sink)
@@ -189,7 +189,7 @@ class DatasetWriter:
 
     # ---------------------------------------------------------------- lifecycle
     def flush(self) -> None:
-        """Wait until the background thread has written everything queued (no-op when not threaded)."""
+        """Wait until the encoder has written everything queued (no-op for the inline encoder)."""
         self._encoder.wait()
 
     @property
