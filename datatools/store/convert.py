@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from schemas import MANIFEST_VERSION, SHARDS_DIR, DatasetNotFoundError, SchemaError
+from schemas import MANIFEST_VERSION, SHARDS_DIR, SchemaError
 
 from .base import EncodedImage
 from .writer import finalize_dataset
@@ -83,14 +83,7 @@ def convert_dataset(src, dst, to: str, check: bool = False, on_shard=None, resum
         if marker is not None:
             raise SchemaError(f"{dst}: holds an interrupted convert of {marker.get('src')}; continue it with "
                               f"`drivekit convert {marker.get('src')} {dst} --to {marker.get('to')} --resume`")
-        try:
-            d_loc.read_manifest()
-            raise SchemaError(f"{dst}: already holds a dataset; convert into a new folder")
-        except DatasetNotFoundError:
-            pass
-        if d_loc.committed_shards() or d_loc.temp_shards():
-            raise SchemaError(f"{dst}: shards/ is not empty; convert into a new folder")
-        d_loc.makedirs(SHARDS_DIR)
+        d_loc.prepare_destination("convert", shown=dst)
         d_loc.write_bytes(INCOMPLETE_NAME, json.dumps({"src": s_loc.url, "to": to}).encode())
         d_loc.write_manifest(replace(m, format=to, counts={"episodes": 0, "frames": 0, "shards": 0},
                                      version=MANIFEST_VERSION, stats={}, dataset_id=new_dataset_id()))

@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from schemas import MANIFEST_VERSION, SHARDS_DIR, DatasetNotFoundError, FrameSchema, FrameValueError, SchemaError
+from schemas import MANIFEST_VERSION, FrameSchema, FrameValueError, SchemaError
 from schemas.errors import disk_full, is_disk_full
 from schemas.taps import ALL_TAPS
 
@@ -91,17 +91,10 @@ def featurize_dataset(src, dst, features: FeatureFn, teacher_sha256: str, teache
     m = s_loc.read_manifest()
     src_schema = m.frame_schema
     schema = featurized_schema(src_schema, taps)
-    try:
-        d_loc.read_manifest()
-        raise SchemaError(f"{dst}: already holds a dataset; featurize into a new folder")
-    except DatasetNotFoundError:
-        pass
-    if d_loc.committed_shards() or d_loc.temp_shards():
-        raise SchemaError(f"{dst}: shards/ is not empty; featurize into a new folder")
     # a folder that holds nothing but this call's lock (the lock made it) holds nothing of anyone else's
     created = d_loc.is_local and (not d_loc.local_root.exists()
                                   or all(p.name.startswith(LOCK_NAME) for p in d_loc.local_root.iterdir()))
-    d_loc.makedirs(SHARDS_DIR)
+    d_loc.prepare_destination("featurize", shown=dst)
     teacher = {**(teacher_info or {}), "sha256": teacher_sha256, "featurized_from": s_loc.url}
     d_loc.write_manifest(replace(m, schema=schema.to_dict(), teacher_sha256=teacher_sha256, teacher=teacher,
                                  counts={"episodes": 0, "frames": 0, "shards": 0}, version=MANIFEST_VERSION,

@@ -161,6 +161,20 @@ class DatasetLocation:
         self.fs.makedirs(self.join(rel) if rel else self.path, exist_ok=True)
 
     # ---------------------------------------------------------------- shards
+
+    def prepare_destination(self, verb: str, shown: str | None = None) -> None:
+        """Make this root ready for a new dataset that `verb` (convert, migrate, featurize) writes: refused,
+        naming it as `shown` (default: its url), when it already holds a dataset or shards; then shards/ made."""
+        shown = self.url if shown is None else shown
+        try:
+            self.read_manifest()
+        except DatasetNotFoundError:
+            pass
+        else:
+            raise SchemaError(f"{shown}: already holds a dataset; {verb} into a new folder")
+        if self.committed_shards() or self.temp_shards():
+            raise SchemaError(f"{shown}: shards/ is not empty; {verb} into a new folder")
+        self.makedirs(SHARDS_DIR)
     def _shard_entries(self) -> list[str]:
         return sorted(self._listing())
 

@@ -17,8 +17,8 @@ import shutil
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from schemas import (EPISODES_NAME, INDEX_NAME, MANIFEST_NAME, MANIFEST_VERSION, SHARDS_DIR, DatasetNotFoundError,
-                     DrivekitError, SchemaError)
+from schemas import (EPISODES_NAME, INDEX_NAME, MANIFEST_NAME, MANIFEST_VERSION, SHARDS_DIR,
+                     DrivekitError)
 
 from .convert import _compare
 from .writer import finalize_dataset
@@ -54,14 +54,7 @@ class MigrateReport:
 def _copy(s_loc: DatasetLocation, d_loc: DatasetLocation, check: bool, rep: MigrateReport) -> None:
     m = s_loc.read_manifest()
     schema = m.frame_schema
-    try:
-        d_loc.read_manifest()
-        raise SchemaError(f"{d_loc.url}: already holds a dataset; migrate into a new folder")
-    except DatasetNotFoundError:
-        pass
-    if d_loc.committed_shards() or d_loc.temp_shards():
-        raise SchemaError(f"{d_loc.url}: shards/ is not empty; migrate into a new folder")
-    d_loc.makedirs(SHARDS_DIR)
+    d_loc.prepare_destination("migrate")
     d_loc.write_manifest(replace(m, version=MANIFEST_VERSION, counts={"episodes": 0, "frames": 0, "shards": 0},
                                  stats={k: v for k, v in m.stats.items() if k not in ("fields", "index")}))
     infos = rewrite_shards(s_loc, d_loc, schema, schema, m.format,
