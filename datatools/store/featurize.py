@@ -11,6 +11,7 @@ datatools never imports distill: the teacher comes in as a callable, e.g. ``Teac
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, replace
 from typing import Callable
 
@@ -82,8 +83,6 @@ def featurize_dataset(src, dst, features: FeatureFn, teacher_sha256: str, teache
                       taps: tuple[str, ...] = ALL_TAPS, block: int = COPY_BLOCK_ROWS,
                       progress: Callable[[int], None] | None = None) -> FeaturizeReport:
     """Write `dst`: `src` with every teacher field recomputed by `features`; `progress(frames)` after each block."""
-    import time
-
     t0 = time.perf_counter()
     s_loc, d_loc = DatasetLocation(src), DatasetLocation(dst)
     if s_loc.url.rstrip("/") == d_loc.url.rstrip("/"):

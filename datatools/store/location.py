@@ -34,7 +34,7 @@ from schemas import (MANIFEST_NAME, SHARDS_DIR, TMP_PREFIX, DatasetManifest, Dat
 from schemas.errors import DrivekitError, short_reason
 from schemas.manifest import read_manifest
 
-from .formats import format_of
+from .formats import format_of, parse_shard_id, shard_id_of_tmp
 
 QUARANTINE_DIR = ".quarantine"
 # the object a directory shard on a remote root is uploaded last: committed once it is there
@@ -210,8 +210,6 @@ class DatasetLocation:
         """Remove the temp shards of writer `worker`: a task retried after its process died (Ray reruns a task
         whose worker was killed) drives all of its episodes again, so its predecessor's partial shard would
         only duplicate them. Safe only under the root lock, where no live writer shares the index."""
-        from datatools.store.formats import parse_shard_id, shard_id_of_tmp
-
         gone = []
         for n in self.temp_shards():
             sid = shard_id_of_tmp(n) or n  # (an interrupted upload already carries its final name)

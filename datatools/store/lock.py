@@ -22,6 +22,7 @@ import contextlib
 import datetime as _dt
 import functools
 import hashlib
+import inspect
 import json
 import os
 import socket
@@ -228,7 +229,6 @@ def holds_root_lock(command: str, root_arg: int | str = 0):
     """Decorator: run the function under root_lock of its `root_arg` argument (index or keyword name)."""
 
     def deco(fn):
-        import inspect
         names = list(inspect.signature(fn).parameters)
         name = root_arg if isinstance(root_arg, str) else names[root_arg]
         pos = names.index(name)

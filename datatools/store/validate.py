@@ -9,6 +9,7 @@ import numpy as np
 
 from schemas import MANIFEST_NAME, TMP_PREFIX, CorruptShardError, DrivekitError, SchemaError, UnknownVersionError
 
+from .convert import INCOMPLETE_NAME, read_incomplete
 from .formats import format_of, open_shard
 from .identity import identity_mismatch
 from .index import read_tables
@@ -92,7 +93,6 @@ def validate_dataset(root, check_values: bool = True, cache_dir=None, on_shard=N
     m = loc.read_manifest()  # missing dataset / unknown manifest version: raised, one line in the CLI
     schema = m.frame_schema
     rep = ValidationReport(loc.url)
-    from .convert import INCOMPLETE_NAME, read_incomplete
     marker = read_incomplete(loc)
     if marker is not None:
         rep.problem("incomplete", INCOMPLETE_NAME,

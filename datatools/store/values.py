@@ -43,7 +43,8 @@ def copy_into(dst: np.ndarray, pos, vals: np.ndarray) -> None:
     if vals.dtype == dst.dtype or vals.dtype != np.float16:
         dst[pos] = vals
         return
-    import torch  # deferred: torch is a heavy import that only readers which cast float16 pay for
+    # deferred: torch is a heavy import that only readers which cast float16 storage pay for
+    import torch
     with warnings.catch_warnings():  # decoded chunks are read-only buffers; torch only reads them here
         warnings.simplefilter("ignore", UserWarning)
         src = torch.from_numpy(np.ascontiguousarray(vals))

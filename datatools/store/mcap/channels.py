@@ -39,7 +39,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf.timestamp_pb2 import Timestamp
 
 from schemas.errors import CorruptShardError, FrameValueError, SchemaError
-from schemas.frame import CameraConfig, FieldSpec, FrameSchema
+from schemas.frame import OBJECT_COLUMNS, CameraConfig, FieldSpec, FrameSchema
 from schemas.proto import Tensor
 from ..base import EncodedImage
 
@@ -341,7 +341,9 @@ class BevColourTopic(TopicCodec):
     view_only = True
 
     def __init__(self, schema: FrameSchema, spec: FieldSpec):
-        from datatools.bev.colour import bev_colour  # the one palette
+        # the one palette, shared with the BEV previews
+        # deferred: the datatools.bev package imports the simulator's scene state; only this view needs it
+        from datatools.bev.colour import bev_colour
 
         self.colour = lambda masks: bev_colour(masks, schema)
         self.spec = spec
@@ -523,7 +525,6 @@ class ChannelPlan:
         if "route.waypoints" in schema:
             add(RouteTopic())
         if "objects" in schema:
-            from schemas.frame import OBJECT_COLUMNS
             add(ObjectBoxesTopic(OBJECT_COLUMNS))
         if "ego.pose" in schema:
             add(EgoTransformTopic())

@@ -12,6 +12,7 @@ import zlib
 from dataclasses import dataclass
 from typing import BinaryIO, Iterator
 
+import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Chunk, Metadata
@@ -83,9 +84,9 @@ def chunk_bytes(chunk: Chunk, validate_crc: bool = True) -> bytes:
     """The decompressed records of a chunk; raises CorruptShardError on a CRC or decompression failure."""
     try:
         if chunk.compression == "zstd":
-            import zstandard
             data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
         elif chunk.compression == "lz4":
+            # deferred: lz4 is needed only for chunks that another MCAP writer compressed with it
             import lz4.frame
             data = lz4.frame.decompress(chunk.data)
         elif chunk.compression == "":
