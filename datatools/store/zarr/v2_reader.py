@@ -63,6 +63,7 @@ class ZarrShardReaderV2(ReaderCommon):
         self._cache: dict[str, OrderedDict] = {}
         self._cached_bytes: dict[str, int] = {}
         self._cache_bytes = cache_bytes_per_field
+        self._group: zarr.Group | None = None  # opened by array(), for outside-reader access only
 
     @property
     def block_rows(self) -> int:
@@ -81,7 +82,7 @@ class ZarrShardReaderV2(ReaderCommon):
         if name not in self.plans:
             raise SchemaError(f"shard has no array {name!r}")
         try:
-            if getattr(self, "_group", None) is None:
+            if self._group is None:
                 self._group = zarr.open_group(zarr.storage.LocalStore(self.path, read_only=True), mode="r")
             return self._group[name]
         except Exception as e:
