@@ -24,8 +24,6 @@ KNOWN_UPWARD_DATATOOLS: dict = {
 }
 # import loops between modules (counting imports inside functions), each as a sorted tuple of modules
 KNOWN_LOOPS = {
-    ("datatools.read.dataset", "datatools.read.samplers"),
-    ("datatools.sim.env", "datatools.sim.scenarios"),
     ("datatools.store.dataset", "datatools.store.writer_process"),
     ("datatools.store.mcap_salvage", "datatools.store.mcap_shard"),
 }

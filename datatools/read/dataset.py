@@ -10,11 +10,13 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset as TorchDataset, default_collate, get_worker_info
+from torch.utils.data import DataLoader, Dataset as TorchDataset, default_collate, get_worker_info
 
 from datatools.store.reader import DatasetReader, open_dataset
 from schemas import SchemaError
 from schemas.errors import NonFiniteValueError
+
+from .samplers import ChunkBatchSampler
 
 NONFINITE_POLICIES = ("stop", "skip")
 
@@ -215,9 +217,6 @@ class DriveDataset(TorchDataset):
 
     def loader(self, batch_size: int, num_workers: int = 0, shuffle: bool = True, seed: int = 0, **kw):
         """A DataLoader over this dataset with a ChunkBatchSampler and drive_collate."""
-        from torch.utils.data import DataLoader
-
-        from .samplers import ChunkBatchSampler
         sampler = ChunkBatchSampler(self, batch_size, shuffle=shuffle, seed=seed,
                                     **{k: kw.pop(k) for k in ("drop_last", "blocks_per_batch", "num_replicas", "rank")
                                        if k in kw})

@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import TYPE_CHECKING
 
 import numpy as np
 from torch.utils.data import Sampler
 
-from .dataset import DriveDataset
+if TYPE_CHECKING:  # the samplers only read a dataset's index; DriveDataset builds its loader from them
+    from .dataset import DriveDataset
 
 
 class ChunkBatchSampler(Sampler[list[int]]):

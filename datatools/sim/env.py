@@ -23,7 +23,7 @@ from highway_env.vehicle.objects import Obstacle
 
 from datatools.sim.geometry import point_at, project
 from datatools.sim.roadmap import RoadMap, RoutePlan, to_iso
-from datatools.sim.scenarios import ScenarioConfig
+from datatools.sim.scenario_config import ScenarioConfig
 from datatools.sim.state import Actors, EgoState, SceneState, actors_to_ego, world_to_ego
 from datatools.sim.vehicles import EgoContinuousAction, HighwayIDMVehicle, JunctionIDMVehicle, class_path
 from schemas.errors import DrivekitError
