@@ -98,7 +98,7 @@ def data_figures(roots: list[str], batch: int) -> list[tuple]:
     n = sum(len(b["measurements"]) for b in _prefetched(data.train, batches))
     read_fps = n / (time.perf_counter() - t0)
     with tempfile.TemporaryDirectory() as tmp:
-        r = train_teacher(roots, Path(tmp) / "t.pt", cfg, epochs=1, progress=False)
+        r = train_teacher(roots, Path(tmp) / "t", cfg, epochs=1, progress=False)
     return [(f"BC epoch ({n} frames, frames/s)", read_fps, r.train_frames / r.seconds)]
 
 
@@ -111,9 +111,9 @@ def compare_losses(roots: list[str], epochs: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for loss in ("nll", "kl"):
             cfg = replace(TeacherTrainConfig.from_yaml(), loss=loss, val_fraction=0.2)
-            r = train_teacher(roots, Path(tmp) / f"{loss}.pt", cfg, epochs=epochs, progress=False)
+            r = train_teacher(roots, Path(tmp) / loss, cfg, epochs=epochs, progress=False)
             f = r.final
-            print(f"{loss:<6} {f['val_accel_l1']:>24.4f} {f['val_steer_l1']:>24.4f} {r.seconds:>8.0f}")
+            print(f"{loss:<6} {f['error/accel_l1']:>24.4f} {f['error/steer_l1']:>24.4f} {r.seconds:>8.0f}")
 
 
 def main() -> None:

@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from datatools.collect import CollectConfig, collect, plan_episodes  # noqa: E402
 from datatools.read import ChunkBatchSampler, DriveDataset  # noqa: E402
 from distill.config import DistillConfig  # noqa: E402
-from distill.curves import read_metrics  # noqa: E402
+from distill.runs import read_metrics  # noqa: E402
 from distill.inputs import TrainCollate, input_fields, model_inputs, target_fields  # noqa: E402
 from distill.losses import distill_loss  # noqa: E402
 from distill.model import build_distill_model  # noqa: E402

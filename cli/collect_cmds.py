@@ -18,13 +18,15 @@ def policy_factory(spec: str):
         from datatools.sim.expert import RuleBasedExpert
 
         return functools.partial(RuleBasedExpert), None, {}
-    path = Path(spec)
+    from distill.teacher.checkpoint import load_teacher, teacher_path
+    from distill.teacher.policy import TeacherPolicy
+
+    path = teacher_path(spec)
     if not path.is_file():
         from schemas.errors import NotFoundError
 
-        fail(f"--policy: {spec} is neither 'expert' nor a teacher checkpoint file", NotFoundError.exit_code)
-    from distill.teacher.checkpoint import load_teacher
-    from distill.teacher.policy import TeacherPolicy
+        fail(f"--policy: {spec} is neither 'expert' nor a teacher checkpoint (file or run folder)",
+             NotFoundError.exit_code)
     from schemas import FrameSchemaConfig, get_layout
 
     # refuses a wrong layout with a clear message before any worker starts
@@ -41,7 +43,7 @@ def register(app: typer.Typer) -> None:
         out: str = typer.Option(..., "--out", help="dataset root (folder or fsspec URL)"),
         benchmark: str = typer.Option("default", help="benchmark name (configs/benchmarks/NAME.yaml)"),
         split: str = typer.Option("train", help="benchmark split"),
-        policy: str = typer.Option("expert", help="'expert' or a teacher checkpoint PATH.pt"),
+        policy: str = typer.Option("expert", help="'expert' or a teacher checkpoint (PATH.pt or a teacher run folder)"),
         fmt: str = typer.Option("zarr", "--format", help="zarr or mcap"),
         episodes: Optional[int] = typer.Option(None, min=1, help="episodes to drive (default: the split's pairs once)"),
         workers: int = typer.Option(1, min=1, help="simulator processes"),

@@ -18,7 +18,7 @@ def register(app: typer.Typer) -> None:
     def train_cmd(
         config: str = typer.Argument(..., help="distillation recipe: a shipped name (driveadapter, bc_student, ...; see configs/distill) or a YAML path"),
         data: str = typer.Option(..., "--data", help="dataset root with teacher features"),
-        teacher: str = typer.Option(..., "--teacher", help="the teacher checkpoint PATH.pt that featurized it"),
+        teacher: str = typer.Option(..., "--teacher", help="the teacher checkpoint that featurized it (PATH.pt or a teacher run folder)"),
         out: str = typer.Option(..., "--out", help="run folder: checkpoints, metrics.jsonl, curves/"),
         epochs: Optional[int] = typer.Option(None, min=1, help="epochs (default: the config's)"),
         max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, help="stop after this many steps in all"),

@@ -111,7 +111,7 @@ def _print_study(r) -> None:
         lines += [f"  - {x}" for x in reused]
     lines += [
              "  datasets:   " + ", ".join(f"{k} {v}" for k, v in r.datasets.items()),
-             f"  teacher:    {r.teacher}  (curves {r.teacher}.curves.png)"]
+             f"  teacher:    {r.teacher}  (curves {Path(r.teacher).parent}/curves/)"]
     for name, run in r.runs.items():
         lines.append(f"  agent {name}: {run}  (checkpoints last.pt/best.pt, curves {run}/curves/)")
     if r.preview:

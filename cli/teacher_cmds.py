@@ -28,11 +28,11 @@ def _figures(summary: dict | None, rule: bool) -> str:
 @handle_errors
 def train(
     data: List[str] = typer.Option(..., "--data", help="dataset root with expert actions (repeat for several)"),
-    out: str = typer.Option(..., "--out", help="teacher checkpoint to write (PATH.pt)"),
+    out: str = typer.Option(..., "--out", help="run folder: OUT/teacher.pt, OUT/last.pt (resume), metrics.jsonl, curves/"),
     config: Optional[str] = typer.Option(None, "--config", help="teacher recipe: a shipped name (configs/teacher) or a YAML path (default: default)"),
     epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="epochs (default: the recipe's)"),
     init: Optional[str] = typer.Option(None, "--init", help="start from this teacher checkpoint (warm start)"),
-    resume: bool = typer.Option(True, "--resume/--no-resume", help="continue from OUT.state when it exists"),
+    resume: bool = typer.Option(True, "--resume/--no-resume", help="continue from OUT/last.pt when it exists"),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, help="stop after this many optimizer steps"),
     threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch CPU threads"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
@@ -45,7 +45,7 @@ def train(
     state = "finished" if r.finished else f"stopped at step {r.steps} (run again to resume)"
     console.print(f"teacher {state}: {r.checkpoint} (sha256 {r.sha256[:12]}), {r.steps} steps, "
                   f"{r.train_frames} train / {r.val_frames} validation frames, {r.seconds:.0f} s", highlight=False)
-    val = {k: v for k, v in (r.final or {}).items() if k.startswith("val")}
+    val = r.validation
     if val:
         console.print("validation: " + ", ".join(f"{k} {v:.4f}" for k, v in val.items()), highlight=False)
     console.print(f"metrics {r.metrics}\ncurves  {r.curves}", highlight=False)
@@ -87,7 +87,7 @@ def dagger(
                   _figures(dr, True))
     console.print(t)
     final = Path(out) / "teacher.pt"
-    console.print(f"checkpoint {final}\ncurves     {final}.curves.png (per round: {out}/round*/teacher.pt.curves.png)\n"
+    console.print(f"checkpoint {final}\ncurves     {Path(out) / 'curves'}/ (per round: {out}/round*/curves/)\n"
                   f"figures    {out}/rounds.json, {out}/round*/eval-*/summary.md", highlight=False)
 
 
@@ -98,7 +98,7 @@ def register(app: typer.Typer) -> None:
     @handle_errors
     def featurize(
         root: str = typer.Argument(..., help="dataset root whose teacher features to recompute"),
-        teacher: str = typer.Option(..., "--teacher", help="teacher checkpoint PATH.pt"),
+        teacher: str = typer.Option(..., "--teacher", help="teacher checkpoint (PATH.pt or a teacher run folder)"),
         out: Optional[str] = typer.Option(None, "--out", help="new dataset root (default: ROOT-teacher-<sha12>)"),
         batch: int = typer.Option(64, "--batch", min=1, help="frames per teacher forward pass"),
         threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch CPU threads"),

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from schemas.errors import DrivekitError, NotFoundError
 
-AGENT_HELP = ("expert | constant | teacher:PATH.pt | distill:RUN_DIR_OR_CKPT "
+AGENT_HELP = ("expert | constant | teacher:RUN_DIR_OR_PATH.pt | distill:RUN_DIR_OR_CKPT "
               "(a bare .pt path means teacher:PATH)")
 
 
@@ -23,9 +23,10 @@ def agent_factory(spec: str):
     if not arg and spec.endswith(".pt"):
         kind, arg = "teacher", spec
     if kind == "teacher":
-        if not Path(arg).is_file():
-            raise NotFoundError(f"teacher checkpoint {arg} not found")
+        from distill.teacher.checkpoint import teacher_path
         from distill.teacher.policy import TeacherPolicy
+        if not teacher_path(arg).is_file():
+            raise NotFoundError(f"teacher checkpoint {arg} not found")
         return functools.partial(TeacherPolicy, arg), "teacher"
     if kind == "distill":
         if not Path(arg).exists():

@@ -7,25 +7,22 @@ needs) and best.pt (lowest validation loss: the weights and everything needed to
 """
 from __future__ import annotations
 
-import io
 import os
 import pickle
-import random
 import zipfile
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from schemas.errors import DrivekitError, short_reason
-from schemas.manifest import atomic_write_bytes
 
 from .config import DistillConfig
 from .model import DistillModel, build_distill_model
+from .runs import RunFolder, save_state
 
 CHECKPOINT_FORMAT = "drivekit.distill"
 CHECKPOINT_VERSION = 1
-LAST, BEST = "last.pt", "best.pt"
+LAST, BEST = RunFolder.LAST, RunFolder.BEST
 # what only a resume needs: kept in last.pt, left out of best.pt (the optimizer state is twice the weights)
 RESUME_ONLY = ("optimizer", "scheduler", "rng")
 
@@ -36,25 +33,8 @@ class DistillCheckpointError(DrivekitError):
     exit_code = 4
 
 
-def rng_state() -> dict:
-    """torch, python and numpy RNG states in types weights_only loading accepts."""
-    kind, keys, pos, has_gauss, gauss = np.random.get_state()
-    return {"torch": torch.get_rng_state(), "python": list(random.getstate()),
-            "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, gauss]}
-
-
-def set_rng_state(s: dict) -> None:
-    torch.set_rng_state(s["torch"])
-    version, internal, gauss = s["python"]
-    random.setstate((version, tuple(internal), gauss))
-    kind, keys, pos, has_gauss, gauss = s["numpy"]
-    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
-
-
 def save_checkpoint(path: str | os.PathLike, payload: dict) -> None:
-    buf = io.BytesIO()
-    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **payload}, buf)
-    atomic_write_bytes(Path(path), buf.getvalue())
+    save_state(path, {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **payload})
 
 
 def checkpoint_path(path: str | os.PathLike) -> Path:

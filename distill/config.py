@@ -35,6 +35,7 @@ class OptimConfig:
     weight_decay: float = 1e-7
     schedule: str = "cosine"  # "cosine" | "constant"
     warmup_steps: int = 0
+    final_lr_fraction: float = 0.0  # the cosine decays from lr to lr * final_lr_fraction (distill/runs.py)
     grad_clip: float = 35.0  # L2 norm
     # the schedule's (and the run's) length in optimizer steps; 0: the recipe's epochs x steps per epoch. A short
     # run (the study's) sets it, so that its cosine reaches the end instead of stopping near the peak lr
@@ -147,6 +148,8 @@ class DistillConfig:
                 raise ConfigError(f"config {self.name!r}: {k} must be >= 1")
         if self.optim.lr <= 0:
             raise ConfigError(f"config {self.name!r}: optim.lr must be > 0")
+        if not 0.0 <= self.optim.final_lr_fraction <= 1.0:
+            raise ConfigError(f"config {self.name!r}: optim.final_lr_fraction must lie in [0, 1]")
         for k in ("warmup_steps", "schedule_steps"):
             if getattr(self.optim, k) < 0:
                 raise ConfigError(f"config {self.name!r}: optim.{k} must be >= 0")

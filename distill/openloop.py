@@ -41,7 +41,7 @@ from schemas.manifest import atomic_write_bytes
 from .checkpoint import load_checkpoint, model_from_checkpoint
 from .inputs import TrainCollate, batch_to, input_fields, model_inputs, target_fields
 from .losses import beta_mode_torch
-from .progress import StepProgress
+from .runs import StepProgress
 from .train import trained_taps
 
 FINAL_ACTION = "action.final_native"  # applied (accel, steer) in [-1, 1], after the rule (schemas/frame.py)

@@ -23,10 +23,8 @@ stopped by --max-steps and resumed takes exactly the steps of an uninterrupted o
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
-import random
 import time
 import warnings
 from dataclasses import dataclass, field, replace
@@ -41,18 +39,18 @@ from datatools.read import DriveDataset
 from datatools.read.samplers import BATCH_SAMPLERS, ChunkBatchSampler
 from datatools.store import open_dataset
 from schemas.errors import DrivekitError, NonFiniteValueError
-from schemas.manifest import atomic_write_bytes
 
-from .checkpoint import BEST, LAST, RESUME_ONLY, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from .checkpoint import RESUME_ONLY, load_checkpoint, save_checkpoint
 from .config import DistillConfig
-from .curves import MetricsLog, plot_curves
 from .inputs import SKIPPED, TrainCollate, batch_to, input_fields, model_inputs, target_fields
 from .losses import distill_loss
 from .model import DistillModel, build_distill_model
-from .progress import StepProgress
+from .runs import (MetricsLog, RunFolder, StepProgress, cosine_lr_factor, lr_factor, plot_curves, rng_state,
+                   seed_everything, set_rng_state, split_episodes)
 from .teacher.checkpoint import check_teacher_matches, load_teacher
 
-METRICS = "metrics.jsonl"
+__all__ = ["EpochBatches", "TrainError", "TrainSummary", "cosine_lr_factor", "split_episodes", "train",
+           "weights_sha256"]
 
 
 class TrainError(DrivekitError):
@@ -86,21 +84,6 @@ class TrainSummary:
 
 
 # ---------------------------------------------------------------------------------------------- helpers
-def split_episodes(episode_ids, val_fraction: float) -> tuple[list[str], list[str]]:
-    """Deterministic split by episode: an episode is validation when its id's hash falls below `val_fraction`
-    (stable as a dataset grows); at least one of each when there are two or more episodes."""
-    ids = sorted(set(episode_ids))
-    if val_fraction <= 0 or len(ids) < 2:
-        return ids, []
-    u = {e: int.from_bytes(hashlib.sha256(e.encode()).digest()[:8], "big") / 2.0 ** 64 for e in ids}
-    val = {e for e in ids if u[e] < val_fraction}
-    if not val:
-        val = {min(ids, key=u.get)}
-    if len(val) == len(ids):
-        val.discard(max(val, key=u.get))
-    return [e for e in ids if e not in val], sorted(val)
-
-
 def weights_sha256(model: torch.nn.Module) -> str:
     """Fingerprint of every parameter and buffer (DDP ranks must end with the same one)."""
     h = hashlib.sha256()
@@ -108,16 +91,6 @@ def weights_sha256(model: torch.nn.Module) -> str:
         h.update(name.encode())
         h.update(t.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
-
-
-def cosine_lr_factor(step: int, total: int, warmup: int = 0, schedule: str = "cosine") -> float:
-    """lr multiplier: linear warmup, then cosine from 1 to 0 over the remaining steps (or constant)."""
-    if warmup and step < warmup:
-        return (step + 1) / warmup
-    if schedule == "constant":
-        return 1.0
-    progress = min(1.0, (step - warmup) / max(1, total - warmup))
-    return 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 def parameters_without_gradient(model: DistillModel, batch: dict, config: DistillConfig) -> list[str]:
@@ -206,39 +179,149 @@ def train(config: DistillConfig, data: str | os.PathLike, teacher: str | os.Path
             dist.destroy_process_group()
 
 
+class _Ranks:
+    """The DDP collectives the loop needs, each a no-op in a single process; every rank calls them in the same
+    order."""
+
+    def __init__(self, world: int, rank: int):
+        self.world, self.rank, self.main = world, rank, rank == 0
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            dist.barrier()
+
+    def gather(self, obj) -> list:
+        if self.world == 1:
+            return [obj]
+        out = [None] * self.world
+        dist.all_gather_object(out, obj)
+        return out
+
+    def first_reason(self, reason: str | None) -> str | None:
+        """Any rank's reason (the first rank's that has one), the same on every rank."""
+        if self.world > 1:
+            flag = torch.tensor([1.0 if reason else 0.0])
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            if flag.item():
+                reason = next(r for r in self.gather(reason) if r)
+        return reason
+
+    def mean(self, values: dict) -> dict:
+        if self.world == 1:
+            return values
+        keys = sorted(values)
+        t = torch.tensor([values[k] for k in keys] + [1.0], dtype=torch.float64)
+        dist.all_reduce(t)
+        return {k: float(v) for k, v in zip(keys, (t[:-1] / t[-1]).tolist())}
+
+    def sum(self, values: list[float]) -> list[float]:
+        if self.world == 1:
+            return values
+        t = torch.tensor(values, dtype=torch.float64)
+        dist.all_reduce(t)
+        return t.tolist()
+
+    def sync_buffers(self, model: torch.nn.Module) -> None:
+        # DDP broadcasts rank 0's buffers (BatchNorm statistics) before each forward; every rank's own last
+        # update is dropped here the same way, so validation and the final weights agree on every rank
+        if self.world > 1:
+            for b in model.buffers():
+                dist.broadcast(b, 0)
+
+
+class _NonFinite:
+    """The `--nan stop|skip` policy: a batch holding NaN/inf stops the run naming the checkpoint kept, or is
+    counted and left out."""
+
+    def __init__(self, policy: str, last: Path, saved_step: int | None):
+        self.policy, self.last, self.saved_step = policy, last, saved_step
+        self.skips = {"training": 0, "validation": 0}
+        self.first: str | None = None
+
+    def check(self, reason: str | None, where: str, step: int) -> str | None:
+        """`reason` back when the batch is to be left out (None: train on it); raises under "stop"."""
+        if reason is None:
+            return None
+        if self.policy == "stop":
+            kept = (f"{self.last} holds step {self.saved_step}" if self.saved_step is not None
+                    else "no checkpoint was written")
+            raise NonFiniteValueError(f"{reason}; training stopped in the {where} batch after step {step} "
+                                      f"({kept}); pass --nan skip to leave such batches out") from None
+        self.skips[where] += 1
+        self.first = self.first or reason
+        return reason
+
+
+@torch.no_grad()
+def validate(model: DistillModel, loader, config: DistillConfig, dev, term_names, ranks: _Ranks,
+             nonfinite: _NonFinite, step: int) -> dict:
+    """Mean loss terms over the validation batches of every rank ({} without any); batches holding NaN/inf
+    follow the run's policy."""
+    ranks.sync_buffers(model)
+    if loader is None:
+        return {}
+    model.eval()  # the bare module: ranks may hold different numbers of validation batches
+    sums = dict.fromkeys(sorted(term_names), 0.0)  # the same keys on every rank, even one with no batch
+    n, bad = 0, None
+    for batch in loader:
+        if SKIPPED in batch:
+            bad = bad or batch[SKIPPED]
+            nonfinite.skips["validation"] += nonfinite.policy == "skip"
+            continue
+        batch = batch_to(batch, dev)
+        terms = distill_loss(model(model_inputs(batch, model.student.fields)), batch, config)
+        b = len(batch["rule_override"])
+        for k, v in terms.items():
+            sums[k] += float(v) * b
+        n += b
+    model.train()
+    if bad is not None and nonfinite.policy == "skip":
+        nonfinite.first = nonfinite.first or bad
+    elif nonfinite.policy == "stop":
+        nonfinite.check(ranks.first_reason(bad), "validation", step)
+    *totals, n = ranks.sum([*sums.values(), n])
+    sums = dict(zip(sums, totals))
+    return {k: v / n for k, v in sums.items()} if n else {}
+
+
+def resumable_checkpoint(run: RunFolder, config: DistillConfig, teacher_sha: str, teacher_path: Path, world: int,
+                         resume: bool, main: bool) -> dict | None:
+    """The run's last.pt to continue from (None: a new run); refuses one of another config, teacher or world."""
+    if not run.last.exists():
+        if resume and main:
+            print(f"nothing to resume in {run.root}: starting a new run")
+        return None
+    out = run.root
+    if not resume:
+        raise TrainError(f"{out} already holds a training run ({run.LAST}); pass --resume to continue it or "
+                         "choose another --out")
+    ckpt = load_checkpoint(run.last)
+    if ckpt["config"] != config.to_dict():
+        diff = sorted(k for k in config.to_dict() if ckpt["config"].get(k) != config.to_dict()[k])
+        raise TrainError(f"{out} holds a run of another config (differs in {', '.join(diff)}); resume with "
+                         "the same config and --epochs, or choose another --out")
+    if ckpt["teacher_sha256"] != teacher_sha:
+        raise TrainError(f"{out} was trained with teacher sha256 {ckpt['teacher_sha256'][:12]}..., not "
+                         f"{teacher_sha[:12]}... ({teacher_path}); resume with that teacher")
+    if ckpt["world_size"] != world:
+        raise TrainError(f"{out} was trained with {ckpt['world_size']} process(es); resume it with the same "
+                         f"number (got {world}) so the batches follow the same order")
+    return ckpt
+
+
 def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_steps, resume, workers, val_fraction,
            eval_every, checkpoint_every, trimmed, dev, progress, world, rank, nonfinite="stop") -> TrainSummary:
-    main = rank == 0
+    run, ranks = RunFolder(out), _Ranks(world, rank)
 
     # ----------------------------------------------------------------- refuse what cannot work, before writing
     teacher_sha = check_teacher_matches(teacher_path, data)  # one line naming `drivekit featurize` on mismatch
-    ckpt = None
-    if (out / LAST).exists():
-        if not resume:
-            raise TrainError(f"{out} already holds a training run ({LAST}); pass --resume to continue it or "
-                             "choose another --out")
-        ckpt = load_checkpoint(out / LAST)
-        if ckpt["config"] != config.to_dict():
-            diff = sorted(k for k in config.to_dict() if ckpt["config"].get(k) != config.to_dict()[k])
-            raise TrainError(f"{out} holds a run of another config (differs in {', '.join(diff)}); resume with "
-                             "the same config and --epochs, or choose another --out")
-        if ckpt["teacher_sha256"] != teacher_sha:
-            raise TrainError(f"{out} was trained with teacher sha256 {ckpt['teacher_sha256'][:12]}..., not "
-                             f"{teacher_sha[:12]}... ({teacher_path}); resume with that teacher")
-        if ckpt["world_size"] != world:
-            raise TrainError(f"{out} was trained with {ckpt['world_size']} process(es); resume it with the same "
-                             f"number (got {world}) so the batches follow the same order")
-    elif resume and main:
-        print(f"nothing to resume in {out}: starting a new run")
-
+    ckpt = resumable_checkpoint(run, config, teacher_sha, teacher_path, world, resume, ranks.main)
     dataset = open_dataset(data)
     schema = dataset.schema
     loaded = load_teacher(teacher_path, expected_layout=schema.layout)
 
     # ----------------------------------------------------------------- model and data
-    torch.manual_seed(config.seed)
-    np.random.seed(config.seed)
-    random.seed(config.seed)
+    seed_everything(config.seed)
     model = build_distill_model(config, loaded.model, schema).to(dev)
     fields = input_fields(model.student.fields)
     fields += [n for n in target_fields(config, trained_taps(model), schema) if n not in fields]
@@ -247,10 +330,8 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
     if ckpt is not None:
         train_eps, val_eps = ckpt["dataset"]["train_episodes"], ckpt["dataset"]["val_episodes"]
     # the loader hands a batch holding NaN/inf over as a marker; the loop decides (the same on every rank)
-    train_ds = DriveDataset(dataset, fields=fields, history=history, trimmed=trimmed, episodes=train_eps,
-                            nonfinite="skip")
-    val_ds = DriveDataset(dataset, fields=fields, history=history, trimmed=trimmed, episodes=val_eps,
-                          nonfinite="skip")
+    train_ds, val_ds = (DriveDataset(dataset, fields=fields, history=history, trimmed=trimmed, episodes=eps,
+                                     nonfinite="skip") for eps in (train_eps, val_eps))
     if len(train_ds) == 0:
         raise TrainError(f"{data}: no training frames ({len(train_eps)} training episodes"
                          f"{', after outcome trimming' if trimmed else ''})")
@@ -270,17 +351,16 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
         val_loader = DataLoader(val_ds, batch_sampler=ChunkBatchSampler(val_ds, rank_batch, shuffle=False,
                                                                         num_replicas=world, rank=rank), **loader_kw)
 
+    # ----------------------------------------------------------------- optimizer, schedule, DDP, resume
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=config.optim.lr, weight_decay=config.optim.weight_decay)
     total_steps = config.optim.schedule_steps or epochs * steps_per_epoch
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: cosine_lr_factor(s, total_steps, config.optim.warmup_steps, config.optim.schedule))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, total_steps, config.optim))
     net = model
     if world > 1:
         probe = collate(train_ds.__getitems__(next(iter(sampler))))
         net = torch.nn.parallel.DistributedDataParallel(
             model, find_unused_parameters=bool(parameters_without_gradient(model, batch_to(probe, dev), config)))
-
     step, best_val = 0, None
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
@@ -290,110 +370,30 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
         step, best_val = int(ckpt["step"]), ckpt.get("best_val")
     stop = total_steps if max_steps is None else min(total_steps, max_steps)
 
-    if world > 1:
-        dist.barrier()  # every rank has passed the checks above before rank 0 writes anything
-    log = MetricsLog(out / METRICS, enabled=main, tensorboard_dir=out / "tensorboard")
-    if main:
-        out.mkdir(parents=True, exist_ok=True)
-        import yaml
-
-        atomic_write_bytes(out / "config.yaml", yaml.safe_dump(config.to_dict(), sort_keys=False).encode())
+    # ----------------------------------------------------------------- the run folder
+    ranks.barrier()  # every rank has passed the checks above before rank 0 writes anything
+    log = MetricsLog(run.metrics, enabled=ranks.main, tensorboard_dir=run.tensorboard)
+    if ranks.main:
+        run.write_config(config.to_dict())
     log.open(keep_until_step=step if ckpt is not None else -1)
+    nan = _NonFinite(nonfinite, run.last, int(ckpt["step"]) if ckpt is not None else None)
+    fixed = {"config": config.to_dict(), "teacher_sha256": teacher_sha,
+             "teacher": {"path": str(teacher_path), "model_config": loaded.model.config.to_dict(),
+                         "bev_layout": loaded.layout.to_dict()},
+             "frame_schema": schema.to_dict(), "world_size": world,
+             "dataset": {"root": str(data), "fps": float(dataset.manifest.fps), "train_episodes": train_eps,
+                         "val_episodes": val_eps}}
 
-    def payload() -> dict:
-        rngs = rng_state()
-        if world > 1:
-            gathered = [None] * world
-            dist.all_gather_object(gathered, rngs)
-            rngs = gathered
-        return {"step": step,
-                "epoch": step // steps_per_epoch, "config": config.to_dict(),
-                "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "rng": rngs,
-                "teacher_sha256": teacher_sha,
-                "teacher": {"path": str(teacher_path), "model_config": loaded.model.config.to_dict(),
-                            "bev_layout": loaded.layout.to_dict()},
-                "frame_schema": schema.to_dict(), "world_size": world, "best_val": best_val,
-                "dataset": {"root": str(data), "fps": float(dataset.manifest.fps), "train_episodes": train_eps,
-                            "val_episodes": val_eps}}
-
-    saved = {"last": int(ckpt["step"]) if ckpt is not None else None}
-
-    def checkpoint(best: bool = False) -> None:
-        p = payload()  # a collective under DDP: every rank takes part
-        if main:
-            save_checkpoint(out / LAST, p)
+    def save(best: bool) -> None:
+        state = {"step": step, "epoch": step // steps_per_epoch, **fixed, "best_val": best_val,
+                 "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                 "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                 "rng": ranks.gather(rng_state()) if world > 1 else rng_state()}  # a collective: every rank
+        if ranks.main:
+            save_checkpoint(run.last, state)
             if best:
-                save_checkpoint(out / BEST, {k: v for k, v in p.items() if k not in RESUME_ONLY})
-        saved["last"] = step
-
-    skips = {"training": 0, "validation": 0, "first": None}
-
-    def nonfinite_batch(reason: str | None, where: str) -> str | None:
-        """The reason any rank's batch holds NaN/inf (None: none does); stops the run under "stop"."""
-        if world > 1:
-            flag = torch.tensor([1.0 if reason else 0.0])
-            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-            if flag.item():
-                reasons = [None] * world
-                dist.all_gather_object(reasons, reason)
-                reason = next(r for r in reasons if r)
-        if reason is None:
-            return None
-        if nonfinite == "stop":
-            kept = (f"{out / LAST} holds step {saved['last']}" if saved["last"] is not None
-                    else "no checkpoint was written")
-            raise NonFiniteValueError(f"{reason}; training stopped in the {where} batch after step {step} "
-                                      f"({kept}); pass --nan skip to leave such batches out") from None
-        skips[where] += 1
-        skips["first"] = skips["first"] or reason
-        return reason
-
-    def mean_over_ranks(values: dict, weight: float = 1.0) -> dict:
-        if world == 1:
-            return values
-        keys = sorted(values)
-        t = torch.tensor([values[k] * weight for k in keys] + [weight], dtype=torch.float64)
-        dist.all_reduce(t)
-        return {k: float(v) for k, v in zip(keys, (t[:-1] / t[-1]).tolist())}
-
-    def sync_buffers() -> None:
-        # DDP broadcasts rank 0's buffers (BatchNorm statistics) before each forward; every rank's own last
-        # update is dropped here the same way, so validation and the final weights agree on every rank
-        if world > 1:
-            for b in model.buffers():
-                dist.broadcast(b, 0)
-
-    @torch.no_grad()
-    def validate(term_names) -> dict:
-        sync_buffers()
-        if val_loader is None:
-            return {}
-        model.eval()  # the bare module: ranks may hold different numbers of validation batches
-        sums = dict.fromkeys(sorted(term_names), 0.0)  # the same keys on every rank, even one with no batch
-        n = 0
-        bad = None
-        for batch in val_loader:
-            if SKIPPED in batch:
-                bad = bad or batch[SKIPPED]
-                skips["validation"] += nonfinite == "skip"
-                continue
-            batch = batch_to(batch, dev)
-            terms = distill_loss(model(model_inputs(batch, model.student.fields)), batch, config)
-            b = len(batch["rule_override"])
-            for k, v in terms.items():
-                sums[k] += float(v) * b
-            n += b
-        model.train()
-        if bad is not None and nonfinite == "skip":
-            skips["first"] = skips["first"] or bad
-        elif nonfinite == "stop":
-            nonfinite_batch(bad, "validation")
-        if world > 1:
-            t = torch.tensor([*sums.values(), n], dtype=torch.float64)
-            dist.all_reduce(t)
-            sums, n = dict(zip(sums, t[:-1].tolist())), float(t[-1])
-        return {k: v / n for k, v in sums.items()} if n else {}
+                save_checkpoint(run.best, {k: v for k, v in state.items() if k not in RESUME_ONLY})
+        nan.saved_step = step
 
     # ----------------------------------------------------------------- the loop
     eval_every = eval_every or steps_per_epoch
@@ -413,7 +413,7 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
             t_ready = time.perf_counter()
             for batch in it:
                 t_data = time.perf_counter()
-                reason = nonfinite_batch(batch.get(SKIPPED), "training")
+                reason = nan.check(ranks.first_reason(batch.get(SKIPPED)), "training", step)
                 if reason is not None:  # dropped: the step is counted (resume and the schedule stay aligned)
                     step += 1
                     with warnings.catch_warnings():  # the scheduler steps without an optimizer step
@@ -422,8 +422,7 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
                     log.write({"split": "skipped", "step": step, "epoch": epoch, "reason": reason})
                 else:
                     batch = batch_to(batch, dev)
-                    out_ = net(model_inputs(batch, model.student.fields))
-                    terms = distill_loss(out_, batch, config)
+                    terms = distill_loss(net(model_inputs(batch, model.student.fields)), batch, config)
                     term_names = list(terms)
                     optimizer.zero_grad(set_to_none=True)
                     terms["total"].backward()
@@ -434,24 +433,24 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
                     scheduler.step()
                     step += 1
                     t_done = time.perf_counter()
-                    b = len(batch["rule_override"])
-                    rec_terms = mean_over_ranks({f"loss/{k}": float(v.detach()) for k, v in terms.items()})
+                    samples = len(batch["rule_override"]) * world
+                    rec_terms = ranks.mean({f"loss/{k}": float(v.detach()) for k, v in terms.items()})
                     data_s, step_s = t_data - t_ready, t_done - t_ready
                     if not first_batch:  # the run's first batch waits for the loader's workers to start
                         wait_s += data_s
                         busy_s += step_s
-                        timed_samples += b * world
+                        timed_samples += samples
                     first_batch = False
                     last_train = {k.split("/", 1)[1]: v for k, v in rec_terms.items()}
                     log.write({"split": "train", "step": step, "epoch": epoch, "lr": lr, **rec_terms,
-                               "grad_norm": float(grad_norm), "batch": b * world, "data_s": data_s,
-                               "step_s": step_s, "samples_per_s": b * world / step_s})
-                    bar.update(f"loss {last_train['total']:.4g}  {b * world / step_s:.1f} samples/s")
+                               "grad_norm": float(grad_norm), "batch": samples, "data_s": data_s,
+                               "step_s": step_s, "samples_per_s": samples / step_s})
+                    bar.update(f"loss {last_train['total']:.4g}  {samples / step_s:.1f} samples/s")
                 end_of_epoch = step % steps_per_epoch == 0
                 finished = step >= stop
                 improved = False
                 if (step % eval_every == 0 or end_of_epoch or finished) and term_names is not None:
-                    last_val = validate(term_names)
+                    last_val = validate(model, val_loader, config, dev, term_names, ranks, nan, step)
                     if last_val:
                         log.write({"split": "val", "step": step, "epoch": epoch,
                                    **{f"loss/{k}": v for k, v in last_val.items()}})
@@ -460,10 +459,10 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
                                                                          or last_val["total"] < best_val)
                         best_val = last_val["total"] if improved else best_val
                 if step % checkpoint_every == 0 or end_of_epoch or finished or improved:
-                    checkpoint(best=improved)
+                    save(best=improved)
                     # plotting costs about a second: at the end, and at checkpoints a minute apart
-                    if main and (finished or time.monotonic() - plotted_at > 60):
-                        plot_curves(out / METRICS, out / "curves")
+                    if ranks.main and (finished or time.monotonic() - plotted_at > 60):
+                        plot_curves(run.metrics, run.curves)
                         plotted_at = time.monotonic()
                 if finished:
                     break
@@ -472,20 +471,17 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
     log.close()
 
     # ----------------------------------------------------------------- every rank ends with the same weights
-    sync_buffers()
-    hashes = [weights_sha256(model)]
-    if world > 1:
-        hashes = [None] * world
-        dist.all_gather_object(hashes, weights_sha256(model))
+    ranks.sync_buffers(model)
+    hashes = ranks.gather(weights_sha256(model))
     summary = TrainSummary(out=str(out), step=step, epochs=epochs, steps_per_epoch=steps_per_epoch,
                            world_size=world, train_episodes=train_eps, val_episodes=val_eps,
                            train_samples=len(train_ds), last_train=last_train, last_val=last_val, best_val=best_val,
                            samples_per_s=timed_samples / busy_s if busy_s else 0.0,
                            data_wait_share=wait_s / busy_s if busy_s else 0.0, rank_weight_sha256=hashes,
-                           skipped_batches=skips["training"], skipped_val_batches=skips["validation"],
-                           first_skip=skips["first"])
-    if main:
-        atomic_write_bytes(out / "summary.json", json.dumps(summary.to_dict(), indent=2).encode())
+                           skipped_batches=nan.skips["training"], skipped_val_batches=nan.skips["validation"],
+                           first_skip=nan.first)
+    if ranks.main:
+        run.write_summary(summary.to_dict())
     if len(set(hashes)) != 1:
         raise TrainError(f"DDP ranks ended with different weights ({', '.join(h[:12] for h in hashes)})")
     return summary

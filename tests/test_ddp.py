@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 
 from distill.checkpoint import load_checkpoint, model_from_checkpoint
-from distill.curves import read_metrics
+from distill.runs import read_metrics
 from distill.model import build_distill_model
 from distill.teacher import load_teacher
 from distill.train import weights_sha256

@@ -22,7 +22,7 @@ def test_tiny_study_end_to_end(tmp_path):
     assert len(z) == len(m) > 0 and "teacher.cnn5" in z.schema
     # the run's checkpoint: a loadable model, trained on this teacher's features, its steps all logged
     from distill.checkpoint import load_checkpoint, model_from_checkpoint
-    from distill.curves import read_metrics
+    from distill.runs import read_metrics
     from distill.teacher import checkpoint_sha256
 
     run = out / "runs" / "driveadapter"

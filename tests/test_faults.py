@@ -535,7 +535,7 @@ def skipped_run(collection, tmp_path_factory):
 
 def test_nan_in_training_data_is_skipped_with_the_flag(skipped_run):
     from distill.checkpoint import load_checkpoint
-    from distill.curves import read_metrics
+    from distill.runs import read_metrics
     r, out, _ = skipped_run
     rec = record("NaN", "NaN measurements in a training episode: distill train --nan skip", r)
     assert r["rc"] == 0 and not rec["traceback"], r["output"]
@@ -649,11 +649,11 @@ def _full_disk_refused(cls_case: str, r: dict, command: str) -> None:
 
 def test_disk_full_teacher_train_says_what_it_kept_and_leaves_no_empty_metrics(pristine, tmp_path):
     root = pristine[0]
-    out = tmp_path / "full" / "t.pt"
+    out = tmp_path / "full" / "t"
     r = on_full_disk(tmp_path, ["teacher", "train", "--data", root, "--out", out, "--epochs", 1, "--quiet"])
     _full_disk_refused("teacher train, no space at all", r, "teacher train")
     assert "nothing was saved yet" in r["error_lines"][0], r["error_lines"]
-    assert not any(p.endswith(".metrics.jsonl") for p in r["files"]), r["files"]
+    assert not any(p.endswith("metrics.jsonl") for p in r["files"]), r["files"]
 
 
 def test_disk_full_video_leaves_no_mp4_and_no_ffmpeg_lines(pristine, tmp_path):

@@ -76,11 +76,11 @@ def test_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     info = json.loads(sh([dk, "info", "expert", "--json"], cwd=work).stdout)
     assert info["episodes"] == 1 and info["frames"] > 0
     assert json.loads(sh([dk, "validate", "expert", "--json"], cwd=work).stdout)["ok"]
-    sh([dk, "teacher", "train", "--data", "expert", "--out", "teacher.pt", "--max-steps", 2, "--quiet"], cwd=work)
-    sh([dk, "collect", "--out", "distill", "--benchmark", "smoke", "--policy", "teacher.pt", "--episodes", 1,
+    sh([dk, "teacher", "train", "--data", "expert", "--out", "teacher", "--max-steps", 2, "--quiet"], cwd=work)
+    sh([dk, "collect", "--out", "distill", "--benchmark", "smoke", "--policy", "teacher", "--episodes", 1,
         "--max-steps", 10, "--lidar-points", 256, "--quiet"], cwd=work)
     # a recipe by its bare name, found in the installed package's configs
-    sh([dk, "distill", "train", "driveadapter", "--data", "distill", "--teacher", "teacher.pt", "--out", "run",
+    sh([dk, "distill", "train", "driveadapter", "--data", "distill", "--teacher", "teacher", "--out", "run",
         "--max-steps", 2, "--workers", 0, "--batch-size", 2, "--val-fraction", 0, "--quiet"], cwd=work)
     assert (work / "run" / "last.pt").stat().st_size > 1_000_000
 

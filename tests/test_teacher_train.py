@@ -2,6 +2,8 @@
 import json
 from dataclasses import replace
 
+import yaml
+
 import numpy as np
 import pytest
 import torch
@@ -15,8 +17,8 @@ from datatools.store import DatasetWriter, open_dataset
 from distill.teacher import load_teacher
 from distill.teacher.config import TeacherTrainConfig
 from distill.teacher.dagger import run_dagger, spread_pairs, teacher_data_config, warm_start_config
-from distill.teacher.train import (FIELDS, TrainStateError, bc_loss, expert_labels, shuffle_previous_action,
-                                   state_path, train_teacher)
+from distill.runs import RunFolder
+from distill.teacher.train import FIELDS, TrainStateError, bc_loss, expert_labels, shuffle_previous_action, train_teacher
 from schemas.actions import triple_to_native
 
 TINY = TeacherTrainConfig(batch_size=16, epochs=2, val_fraction=0.0, log_every=1, checkpoint_every=2,
@@ -46,7 +48,7 @@ def test_bc_run_lowers_the_loss_and_writes_checkpoint_metrics_and_curves(tmp_pat
     cfg = replace(TINY, epochs=4)
     init = tmp_path / "init.pt"
     train_teacher([expert_root], init, cfg, max_steps=0, progress=False)  # the seeded initial weights
-    r = train_teacher([expert_root], tmp_path / "t.pt", cfg, progress=False)
+    r = train_teacher([expert_root], tmp_path / "t", cfg, progress=False)
     assert r.finished and r.steps == 4 * 4  # 54 frames in batches of 16: 4 steps per epoch
     before = _dataset_loss(load_teacher(init).model, expert_root, cfg)
     after = _dataset_loss(load_teacher(r.checkpoint).model, expert_root, cfg)
@@ -54,10 +56,13 @@ def test_bc_run_lowers_the_loss_and_writes_checkpoint_metrics_and_curves(tmp_pat
     ck = load_teacher(r.checkpoint)
     assert ck.sha256 == r.sha256 and ck.provenance["epochs"] == 4 and ck.provenance["loss"] == "kl"
     assert ck.provenance["data_roots"] == [str(expert_root.resolve())] and ck.provenance["train_frames"] == 54
+    assert r.checkpoint == str(tmp_path / "t" / "teacher.pt")  # the run folder layout of distill/runs.py
     recs = [json.loads(x) for x in open(r.metrics)]
-    assert [x["step"] for x in recs if x["kind"] == "train"] == list(range(1, 17))
-    assert sum(x["kind"] == "epoch" for x in recs) == 4
-    assert open(r.curves, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+    assert [x["step"] for x in recs if x["split"] == "train"] == list(range(1, 17))
+    assert sum(x["split"] == "val" for x in recs) == 4
+    for name in ("total", "main", "entropy"):
+        assert (tmp_path / "t" / "curves" / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert yaml.safe_load((tmp_path / "t" / "config.yaml").read_text())["epochs"] == 4
 
 
 def test_labels_are_the_expert_where_it_labelled_else_the_drivers_own(expert_root):
@@ -85,14 +90,14 @@ def test_previous_action_shuffle_moves_only_the_previous_action_between_samples(
 
 
 def test_resume_continues_at_the_same_step_and_ends_where_an_unbroken_run_does(tmp_path, expert_root):
-    out = tmp_path / "r.pt"
+    out = tmp_path / "r"
     first = train_teacher([expert_root], out, TINY, max_steps=3, progress=False)
-    assert not first.finished and first.steps == 3 and state_path(out).exists()
+    assert not first.finished and first.steps == 3 and RunFolder(out).last.exists()
     second = train_teacher([expert_root], out, TINY, progress=False)
     assert second.resumed_from == 3 and second.steps == 8 and second.finished
     steps = [json.loads(x)["step"] for x in open(second.metrics) if '"train"' in x]
     assert steps == list(range(1, 9))  # no step lost or repeated across the break
-    unbroken = train_teacher([expert_root], tmp_path / "u.pt", TINY, progress=False)
+    unbroken = train_teacher([expert_root], tmp_path / "u", TINY, progress=False)
     a, b = load_teacher(out).model.state_dict(), load_teacher(unbroken.checkpoint).model.state_dict()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=k)
@@ -132,10 +137,11 @@ def test_spread_pairs_and_the_warm_start_recipe():
 
 
 def test_cli_train_and_its_one_line_errors(tmp_path, expert_root):
-    r = CliRunner().invoke(app, ["teacher", "train", "--data", str(expert_root), "--out", str(tmp_path / "c.pt"),
+    r = CliRunner().invoke(app, ["teacher", "train", "--data", str(expert_root), "--out", str(tmp_path / "c"),
                                  "--epochs", "1", "--quiet"])
     assert r.exit_code == 0, r.output
-    assert "c.pt" in r.output and (tmp_path / "c.pt.curves.png").exists()
+    assert str(tmp_path / "c" / "teacher.pt") in r.output.replace("\n", "")
+    assert (tmp_path / "c" / "curves" / "total.png").exists()
     bad = CliRunner().invoke(app, ["teacher", "train", "--data", str(tmp_path / "nothing"), "--out",
                                    str(tmp_path / "d.pt"), "--quiet"])
     from schemas.errors import DatasetNotFoundError

@@ -8,7 +8,7 @@ import torch
 from typer.testing import CliRunner
 
 from distill.checkpoint import load_checkpoint, model_from_checkpoint
-from distill.curves import read_metrics
+from distill.runs import read_metrics
 from distill.teacher import load_teacher
 from distill.train import TrainError, cosine_lr_factor, split_episodes, train, weights_sha256
 from schemas.errors import TeacherMismatchError
@@ -66,6 +66,9 @@ def test_schedule_steps_sets_the_run_length_and_the_cosine_reaches_zero_at_its_e
     assert lrs == pytest.approx([1e-3 * cosine_lr_factor(i, 6, 2) for i in range(6)])
     assert lrs[0] == pytest.approx(5e-4) and lrs[1] == pytest.approx(1e-3) and lrs[-1] < 0.2 * lrs[1]
     assert cosine_lr_factor(6, 6, 2) == pytest.approx(0.0)  # the step after the last one would have lr 0
+    # the teacher's recipe ends its cosine at a tenth of the peak (optim.final_lr_fraction), with the same function
+    assert cosine_lr_factor(6, 6, 2, final=0.1) == pytest.approx(0.1)
+    assert cosine_lr_factor(4, 6, 2, final=0.1) == pytest.approx(0.1 + 0.9 * cosine_lr_factor(4, 6, 2))
 
 
 def _tensorboard_scalars(logdir, tag):

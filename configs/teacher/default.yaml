@@ -31,4 +31,5 @@ optim:
   weight_decay: 1.0e-5
   schedule: cosine
   warmup_steps: 20
+  final_lr_fraction: 0.1  # the cosine ends at a tenth of the peak lr
   grad_clip: 35.0

@@ -22,6 +22,7 @@ from schemas.bev import BevLayout
 from schemas.errors import DrivekitError, SchemaError, TeacherMismatchError, short_reason
 from schemas.manifest import DatasetManifest, atomic_write_bytes
 
+from ..runs import RunFolder
 from .model import RoachConfig, RoachNet
 
 CHECKPOINT_FORMAT = "drivekit.teacher"
@@ -43,8 +44,15 @@ class TeacherCheckpoint:
     path: str = ""
 
 
+def teacher_path(path: str | os.PathLike) -> Path:
+    """A teacher checkpoint file, or the one a teacher run folder holds (RUN/teacher.pt, distill/runs.py)."""
+    path = Path(path)
+    return RunFolder(path).teacher if path.is_dir() else path
+
+
 def checkpoint_sha256(path: str | os.PathLike) -> str:
     """sha256 of the checkpoint file's bytes (what a dataset manifest records as teacher_sha256)."""
+    path = teacher_path(path)
     h = hashlib.sha256()
     try:
         with open(path, "rb") as f:
@@ -90,8 +98,9 @@ def _layout_difference(got: BevLayout, expected: BevLayout) -> str:
 
 def load_teacher(path: str | os.PathLike, expected_layout: BevLayout | None = None,
                  expected_sha256: str | None = None, map_location: str = "cpu") -> TeacherCheckpoint:
-    """Load a teacher; refuse a layout other than `expected_layout` or a file whose hash is not `expected_sha256`."""
-    path = Path(path)
+    """Load a teacher (a checkpoint file or a teacher run folder); refuse a layout other than `expected_layout` or
+    a file whose hash is not `expected_sha256`."""
+    path = teacher_path(path)
     sha = checkpoint_sha256(path)
     if expected_sha256 is not None and sha != expected_sha256:
         raise TeacherMismatchError(_mismatch_message(path, sha, expected_sha256, "the dataset"))

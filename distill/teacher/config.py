@@ -31,7 +31,7 @@ class TeacherTrainConfig:
     action_eps: float = 1e-3  # expert actions in [0, 1] are clipped to [eps, 1 - eps] for the Beta likelihood
     entropy_weight: float = 1e-3  # keeps the Beta from collapsing onto the expert's deterministic action
     scenarios: list = field(default_factory=lambda: ["highway", "merge", "intersection", "roundabout"])
-    optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=3e-4, weight_decay=1e-5))
+    optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=3e-4, weight_decay=1e-5, final_lr_fraction=0.1))
     # --- BC loss and data (distill/teacher/train.py)
     loss: str = "kl"  # "nll": -log Beta(expert action); "kl": KL(target Beta around the expert action || Beta)
     target_concentration: float = 20.0  # alpha + beta of the KL target Beta (its mode is the expert action)

@@ -29,7 +29,9 @@ from datatools.sim.benchmarks import load_benchmark
 from datatools.sim.expert import RuleBasedExpert
 from datatools.store import open_dataset
 from schemas import FrameSchemaConfig
+from schemas.manifest import atomic_write_bytes
 
+from ..runs import RunFolder, plot_curves, read_metrics
 from .config import TeacherTrainConfig
 from .policy import TeacherPolicy
 from .train import train_teacher
@@ -143,7 +145,7 @@ def run_dagger(out_dir, cfg: TeacherTrainConfig | None = None, *, rounds: int | 
     rounds = cfg.dagger_rounds if rounds is None else rounds
     per_round = cfg.dagger_episodes if episodes_per_round is None else episodes_per_round
     n_expert = cfg.expert_episodes if expert_episodes is None else expert_episodes
-    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    RunFolder(out).write_config(cfg.to_dict())
     train_pairs = load_benchmark(benchmark).split("train")
     n_scen = len({s for s, _ in train_pairs})
     results: list[RoundResult] = _read_rounds(out)
@@ -153,7 +155,8 @@ def run_dagger(out_dir, cfg: TeacherTrainConfig | None = None, *, rounds: int | 
     for r in range(rounds + 1):
         n = n_expert if r == 0 else per_round
         root = out / "data" / f"round{r}"
-        ckpt = out / f"round{r}" / "teacher.pt"
+        round_run = RunFolder(out / f"round{r}")  # the round's training run; its eval-*/ figures beside
+        ckpt = round_run.teacher
         roots.append(str(root))
         pairs = spread_pairs(train_pairs, n, start=seed_cursor)
         seed_cursor += -(-n // n_scen)
@@ -178,10 +181,10 @@ def run_dagger(out_dir, cfg: TeacherTrainConfig | None = None, *, rounds: int | 
         log(f"round {r}: collected {summary.done} episodes ({summary.frames} frames) into {root} "
             f"in {t_collect:.0f} s; outcomes {summary.outcomes}")
         round_epochs = epochs or (cfg.epochs if r == 0 else (cfg.dagger_epochs or cfg.epochs))
-        tr = train_teacher(roots, ckpt, cfg if r == 0 else warm_start_config(cfg), epochs=round_epochs,
+        tr = train_teacher(roots, round_run.root, cfg if r == 0 else warm_start_config(cfg), epochs=round_epochs,
                            init_from=prev_ckpt, progress=progress)
         log(f"round {r}: trained {tr.steps} steps in {tr.seconds:.0f} s -> {ckpt} "
-            f"(validation {', '.join(f'{k} {v:.3f}' for k, v in tr.final.items() if k.startswith('val'))})")
+            f"(validation {', '.join(f'{k} {v:.3f}' for k, v in tr.validation.items())})")
         driving = {}
         if eval_episodes:
             for name, rule in (("teacher", False), ("teacher+rule", True)):
@@ -198,27 +201,23 @@ def run_dagger(out_dir, cfg: TeacherTrainConfig | None = None, *, rounds: int | 
         results = [x for x in results if x.round != r] + [res]
         _write_rounds(out, results)
         prev_ckpt = str(ckpt)
-    final = out / "teacher.pt"
-    shutil.copyfile(prev_ckpt, final)
+    final = RunFolder(out)
+    shutil.copyfile(prev_ckpt, final.teacher)
     results = sorted(results, key=lambda x: x.round)
-    write_round_curves([x.checkpoint for x in results], final)
+    write_round_curves([RunFolder(Path(x.checkpoint).parent) for x in results], final)
     return results
 
 
-def write_round_curves(checkpoints: list[str], final: Path) -> None:
-    """Every round's metrics in one file beside the final checkpoint (steps counted on across rounds), plotted."""
-    from schemas.manifest import atomic_write_bytes
-
-    from .train import _read_jsonl, curves_path, metrics_path, plot_curves
-
+def write_round_curves(rounds: list[RunFolder], final: RunFolder) -> None:
+    """Every round's metrics in the whole run's metrics.jsonl (steps counted on across rounds), plotted."""
     lines, offset = [], 0
-    for r, ck in enumerate(checkpoints):
-        recs = _read_jsonl(metrics_path(Path(ck)))
+    for r, run in enumerate(rounds):
+        recs = read_metrics(run.metrics)
         for rec in recs:
             lines.append(json.dumps({**rec, "round": r, "round_step": rec["step"], "step": rec["step"] + offset}))
         offset += max((rec["step"] for rec in recs), default=0)
-    atomic_write_bytes(metrics_path(final), ("\n".join(lines) + "\n").encode())
-    plot_curves(metrics_path(final), curves_path(final))
+    atomic_write_bytes(final.metrics, ("\n".join(lines) + "\n").encode())
+    plot_curves(final.metrics, final.curves)
 
 
 def _read_rounds(out: Path) -> list[RoundResult]:
@@ -229,7 +228,5 @@ def _read_rounds(out: Path) -> list[RoundResult]:
 
 
 def _write_rounds(out: Path, results: list[RoundResult]) -> None:
-    from schemas.manifest import atomic_write_bytes
-
     data = json.dumps([asdict(x) for x in sorted(results, key=lambda x: x.round)], indent=2)
     atomic_write_bytes(out / "rounds.json", data.encode())

@@ -9,6 +9,7 @@ import os
 
 from schemas.taps import ALL_TAPS
 
+from ..runs import StepProgress
 from .policy import TeacherPolicy
 
 
@@ -23,31 +24,6 @@ def featurize(root, teacher_path: str | os.PathLike, out=None, *, taps: tuple[st
                             num_threads=num_threads)
     dst = out if out is not None else default_featurized_root(str(root), teacher.sha256)
     info = {"path": str(teacher_path), "sha256": teacher.sha256, "provenance": teacher.provenance}
-    with _FrameBar(int(manifest.counts.get("frames", 0)), progress) as bar:
+    with StepProgress("featurize", progress, int(manifest.counts.get("frames", 0))) as bar:
         return featurize_dataset(root, dst, teacher.act_batch, teacher.sha256, info, taps=taps, block=batch,
                                  progress=bar.advance)
-
-
-class _FrameBar:
-    def __init__(self, total: int, enabled: bool):
-        self.total, self.enabled = total, enabled
-
-    def __enter__(self):
-        if self.enabled:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-            from rich.console import Console
-
-            self.p = Progress(TextColumn("featurize"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
-                              TimeElapsedColumn(), console=Console(stderr=True))
-            self.p.__enter__()
-            self.task = self.p.add_task("featurize", total=self.total or None)
-        return self
-
-    def advance(self, n: int) -> None:
-        if self.enabled:
-            self.p.advance(self.task, n)
-
-    def __exit__(self, *a):
-        if self.enabled:
-            self.p.__exit__(*a)

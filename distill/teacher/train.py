@@ -29,20 +29,19 @@ Three choices make BC learn in the few thousand steps a CPU affords (each measur
 Roach's orthogonal init (`roach_init`), the measurement encoder's first weights scaled by the data's spread
 (`scale_measurement_init`), and the previous action swapped between samples (`shuffle_previous_action`).
 
-Training is nanoGPT style: AdamW, linear warmup + cosine decay, grad-norm clip, seeded, a resumable
-training state (`<out>.state`: weights, optimizer, step) written atomically every `checkpoint_every` steps
-and at every epoch end, the teacher checkpoint (`save_teacher`, with provenance) at every epoch end,
-metrics to `<out>.metrics.jsonl` and the curves to `<out>.curves.png`. Validation is split by episode.
+Training is nanoGPT style and uses the toolkit it shares with distillation (distill/runs.py): AdamW, linear
+warmup + cosine decay (to `optim.final_lr_fraction` of the peak), grad-norm clip, seeded, validation split by
+episode, and one run folder OUT: the resumable state OUT/last.pt (weights, optimizer, step, RNG states) written
+atomically every `checkpoint_every` steps and at every epoch end, the teacher checkpoint OUT/teacher.pt
+(`save_teacher`, with provenance) at every epoch end, OUT/config.yaml, OUT/metrics.jsonl and OUT/curves/.
 """
 from __future__ import annotations
 
-import io
 import json
 import math
 import time
-import zlib
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -51,8 +50,9 @@ from torch.distributions import Beta, kl_divergence
 
 from datatools.read import ChunkBatchSampler, DriveDataset
 from schemas.errors import DrivekitError, SchemaError, disk_full, is_disk_full
-from schemas.manifest import atomic_write_bytes
 
+from ..runs import (MetricsLog, RunFolder, StepProgress, lr_factor, plot_curves, rng_state, save_state,
+                    set_rng_state, split_episodes)
 from .checkpoint import load_teacher, save_teacher
 from .config import TeacherTrainConfig
 from .model import RoachNet
@@ -78,11 +78,6 @@ def expert_labels(batch: dict) -> torch.Tensor:
     expert_native = torch.stack([torch.where(brake > 0, -brake, throttle), steer], dim=-1)
     has = batch["action.has_expert"].bool().unsqueeze(-1)
     return torch.where(has, expert_native, batch["action.teacher_native"].float()).clamp(-1, 1)
-
-
-def is_val_episode(episode_id: str, seed: int, fraction: float) -> bool:
-    """Stable per-episode split: the same episode is held out in every round of DAgger, whatever else is added."""
-    return zlib.crc32(f"{seed}:{episode_id}".encode()) % 10_000 < fraction * 10_000
 
 
 @dataclass
@@ -114,11 +109,8 @@ class BCData:
                 raise SchemaError(f"{root}: no frames to train on (empty dataset, or every row trimmed)")
             ids = ds.ds.index["episode_id"].to_numpy(zero_copy_only=False)[ds.anchors]
             episodes = sorted(set(ids))
-            held = {e for e in episodes if is_val_episode(e, cfg.seed, cfg.val_fraction)}
-            if cfg.val_fraction > 0 and not held and len(episodes) > 1:
-                held = {min(episodes, key=lambda e: zlib.crc32(f"{cfg.seed}:{e}".encode()))}
-            if len(held) == len(episodes):
-                held = set()  # one episode only: it has to train
+            # the split distillation uses: the same episode is held out in every round of DAgger
+            held = set(split_episodes(episodes, cfg.val_fraction)[1])
             train.append(DriveDataset(ds.ds, fields=FIELDS, trimmed=cfg.trim, episodes=set(episodes) - held))
             if held:
                 val.append(DriveDataset(ds.ds, fields=FIELDS, trimmed=cfg.trim, episodes=held))
@@ -232,36 +224,10 @@ def beta_mode_native(alpha: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
     return beta_mode_torch(alpha, beta) * 2 - 1
 
 
-# ---------------------------------------------------------------------------------------------- schedule
-def lr_at(step: int, total: int, cfg: TeacherTrainConfig) -> float:
-    """Linear warmup, then cosine decay to a tenth of the peak (or constant)."""
-    o = cfg.optim
-    if o.warmup_steps and step < o.warmup_steps:
-        return o.lr * (step + 1) / o.warmup_steps
-    if o.schedule == "constant" or total <= o.warmup_steps:
-        return o.lr
-    t = min(1.0, (step - o.warmup_steps) / max(1, total - o.warmup_steps))
-    return o.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * t)))
-
-
 # ---------------------------------------------------------------------------------------------- state
-def state_path(out: Path) -> Path:
-    return out.with_name(out.name + ".state")
-
-
-def metrics_path(out: Path) -> Path:
-    return out.with_name(out.name + ".metrics.jsonl")
-
-
-def curves_path(out: Path) -> Path:
-    return out.with_name(out.name + ".curves.png")
-
-
 def _save_state(path: Path, model, opt, step: int, run_key: dict) -> None:
-    buf = io.BytesIO()
-    torch.save({"format": STATE_FORMAT, "run": run_key, "step": step,
-                "model": model.state_dict(), "optimizer": opt.state_dict()}, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    save_state(path, {"format": STATE_FORMAT, "run": run_key, "step": step, "rng": rng_state(),
+                      "model": model.state_dict(), "optimizer": opt.state_dict()})
 
 
 def _load_state(path: Path, run_key: dict) -> dict:
@@ -294,16 +260,25 @@ class TrainResult:
     history: list = field(default_factory=list)  # the epoch records (also in metrics.jsonl)
 
     @property
+    def run(self) -> RunFolder:
+        return RunFolder(Path(self.checkpoint).parent)
+
+    @property
     def metrics(self) -> str:
-        return str(metrics_path(Path(self.checkpoint)))
+        return str(self.run.metrics)
 
     @property
     def curves(self) -> str:
-        return str(curves_path(Path(self.checkpoint)))
+        return str(self.run.curves)
 
     @property
     def final(self) -> dict:
         return self.history[-1] if self.history else {}
+
+    @property
+    def validation(self) -> dict:
+        """The last epoch's validation figures (loss/main, error/accel_l1, error/steer_l1), {} without any."""
+        return {k: v for k, v in self.final.items() if k.startswith(("loss/", "error/"))}
 
 
 @torch.no_grad()
@@ -322,16 +297,16 @@ def evaluate_bc(model: RoachNet, data: BCData, cfg: TeacherTrainConfig) -> dict:
         err += (beta_mode_native(out["alpha"], out["beta"]) - label).abs().sum(0)
         n += b
     model.train(was_training)
-    return {"val_loss": loss / n, "val_accel_l1": float(err[0]) / n, "val_steer_l1": float(err[1]) / n}
+    return {"loss/main": loss / n, "error/accel_l1": float(err[0]) / n, "error/steer_l1": float(err[1]) / n}
 
 
 def train_teacher(data_roots, out, cfg: TeacherTrainConfig | None = None, *, epochs: int | None = None,
                   init_from=None, resume: bool = True, max_steps: int | None = None, progress: bool = True,
                   num_threads: int | None = None) -> TrainResult:
-    """Train (or continue training) a teacher on `data_roots`; write the checkpoint to `out`.
+    """Train (or continue training) a teacher on `data_roots` into the run folder `out` (OUT/teacher.pt).
 
     init_from   a teacher checkpoint to start from (DAgger's warm start); its optimizer state is not kept
-    resume      continue from `<out>.state` when it exists (same data, recipe and epochs), at its step
+    resume      continue from OUT/last.pt when it exists (same data, recipe and epochs), at its step
     max_steps   stop after this many optimizer steps in total (the state is saved; a later call resumes)
     """
     t0 = time.perf_counter()
@@ -341,8 +316,12 @@ def train_teacher(data_roots, out, cfg: TeacherTrainConfig | None = None, *, epo
         raise SchemaError("--epochs must be >= 1")
     if num_threads:
         torch.set_num_threads(num_threads)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    run = RunFolder(out)
+    if run.root.is_file():
+        raise SchemaError(f"--out {run.root} is a file; the teacher is trained into a run folder "
+                          f"(its checkpoint is {run.root}/{run.TEACHER})")
+
+    # ----------------------------------------------------------------- data, model, optimizer
     data = BCData.open(data_roots, cfg)
     torch.manual_seed(cfg.seed)
     model = RoachNet(data.layout)
@@ -357,57 +336,43 @@ def train_teacher(data_roots, out, cfg: TeacherTrainConfig | None = None, *, epo
     opt = torch.optim.AdamW(model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
     steps_per_epoch = len(data.train_batches(0, cfg.batch_size, cfg.seed))
     total = epochs * steps_per_epoch
+
+    # ----------------------------------------------------------------- resume or start over
     recipe = {k: v for k, v in json.loads(json.dumps(cfg.to_dict())).items() if k in RECIPE_KEYS}
     run_key = {"data": [str(Path(r).resolve()) if "://" not in r else r for r in data.roots], "recipe": recipe,
                "epochs": epochs, "steps_per_epoch": steps_per_epoch, "init_from": str(init_from) if init_from else None}
-    step, resumed_from = 0, 0
-    spath, mpath = state_path(out), metrics_path(out)
-    if resume and spath.exists():
-        st = _load_state(spath, run_key)
+    step = resumed_from = 0
+    if resume and run.last.exists():
+        st = _load_state(run.last, run_key)
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
+        set_rng_state(st["rng"])
         step = resumed_from = int(st["step"])
-        # records a killed run wrote after its last saved state are trained again: drop them
-        kept = [r for r in _read_jsonl(mpath) if r.get("step", 0) <= step]
-        atomic_write_bytes(mpath, "".join(json.dumps(r) + "\n" for r in kept).encode())
-    elif mpath.exists():
-        mpath.unlink()  # a fresh run: the curves start over
-    history = [r for r in _read_jsonl(mpath) if r.get("kind") == "epoch"]
     provenance = {"data_roots": run_key["data"], "epochs": epochs, "steps_per_epoch": steps_per_epoch,
                   "train_frames": data.train_frames, "val_frames": data.val_frames,
                   "train_episodes": data.train_episodes, "val_episodes": data.val_episodes,
                   "config": json.loads(json.dumps(cfg.to_dict())), "init_from": run_key["init_from"], "loss": cfg.loss,
                   "measurement_init_scale": meas_scale}
-
     kept = {"state": resumed_from if resumed_from else None, "checkpoint": None}
 
-    def log(record: dict) -> None:
-        line = (json.dumps(record) + "\n").encode()
-        with open(mpath, "ab") as f:
-            at = f.tell()
-            try:
-                f.write(line)
-                f.flush()
-            except OSError:
-                f.truncate(at)  # no half record
-                raise
-
-    def save_state() -> None:
-        _save_state(spath, model, opt, step, run_key)
-        kept["state"] = step
-
     def save_checkpoint(epoch_record: dict | None) -> str:
-        sha_ = save_teacher(out, model, data.layout, {**provenance, "step": step,
-                                                      "metrics": epoch_record or {}})
+        sha_ = save_teacher(run.teacher, model, data.layout, {**provenance, "step": step,
+                                                              "metrics": epoch_record or {}})
         kept["checkpoint"] = f" (epoch {epoch_record['epoch']})" if epoch_record else ""
         return sha_
 
-    bar = _Bar(total, resumed_from, enabled=progress)
+    def save_training_state() -> None:
+        _save_state(run.last, model, opt, step, run_key)
+        kept["state"] = step
 
-    def _loop() -> tuple[str, bool, int]:
-        nonlocal step
-        sha, stopped = "", False
-        with bar:
+    # ----------------------------------------------------------------- the loop
+    sha, stopped = "", False
+    log = MetricsLog(run.metrics)
+    try:
+        run.write_config(replace(cfg, epochs=epochs).to_dict())
+        # records a killed run wrote after its last saved state are trained again: dropped; a fresh run starts over
+        history = [r for r in log.open(keep_until_step=step if resumed_from else -1) if r.get("split") == "val"]
+        with StepProgress("train teacher", progress, total, resumed_from) as bar:
             seen, t_log = 0, time.perf_counter()
             for epoch in range(step // steps_per_epoch if steps_per_epoch else 0, epochs):
                 batches = data.train_batches(epoch, cfg.batch_size, cfg.seed)[step - epoch * steps_per_epoch:]
@@ -416,7 +381,7 @@ def train_teacher(data_roots, out, cfg: TeacherTrainConfig | None = None, *, epo
                         stopped = True
                         break
                     for g in opt.param_groups:
-                        g["lr"] = lr_at(step, total, cfg)
+                        g["lr"] = o.lr * lr_factor(step, total, o)
                     meas = shuffle_previous_action(batch["measurements"].float(), cfg.prev_action_shuffle,
                                                    cfg.seed * 1_000_003 + step)
                     out_ = model(batch["bev.masks"], meas)
@@ -427,115 +392,41 @@ def train_teacher(data_roots, out, cfg: TeacherTrainConfig | None = None, *, epo
                     opt.step()
                     step += 1
                     seen += len(batch["measurements"])
+                    info = None
                     if step % cfg.log_every == 0 or step == total:
                         now = time.perf_counter()
                         fps = seen / max(1e-9, now - t_log)
                         seen, t_log = 0, now
-                        log({"kind": "train", "step": step, "epoch": epoch, "lr": opt.param_groups[0]["lr"],
-                             "loss": terms["loss"].item(), "main": terms["main"].item(),
-                             "entropy": terms["entropy"].item(), "grad_norm": float(grad_norm), "frames_per_s": fps})
-                        bar.update(step, terms["loss"].item(), fps)
-                    else:
-                        bar.update(step)
+                        log.write({"split": "train", "step": step, "epoch": epoch, "lr": opt.param_groups[0]["lr"],
+                                   "loss/total": terms["loss"].item(), "loss/main": terms["main"].item(),
+                                   "loss/entropy": terms["entropy"].item(), "grad_norm": float(grad_norm),
+                                   "frames_per_s": fps})
+                        info = f"loss {terms['loss'].item():.3f}  {fps:.0f} frames/s"
+                    bar.update(info)
                     if step % cfg.checkpoint_every == 0:
-                        save_state()
+                        save_training_state()
                 if stopped:
-                    save_state()
+                    save_training_state()
                     sha = save_checkpoint(history[-1] if history else None)
                     break
-                record = {"kind": "epoch", "step": step, "epoch": epoch + 1, **evaluate_bc(model, data, cfg)}
-                log(record)
+                record = {"split": "val", "step": step, "epoch": epoch + 1, **evaluate_bc(model, data, cfg)}
+                log.write(record)
                 history.append(record)
                 sha = save_checkpoint(record)
-                save_state()
-                plot_curves(mpath, curves_path(out))
+                save_training_state()
+                plot_curves(run.metrics, run.curves)
         if not sha:  # a resumed run that had nothing left to do
             sha = save_checkpoint(history[-1] if history else None)
-        return sha, stopped, step
-
-    try:
-        sha, stopped, step = _loop()
+        log.close()
+        plot_curves(run.metrics, run.curves)
     except BaseException as e:
-        if mpath.exists() and mpath.stat().st_size == 0:
-            mpath.unlink()  # never leave an empty metrics file behind
+        log.close(drop_if_empty=True)
         if not is_disk_full(e):
             raise
-        what = [f"the training state of step {kept['state']} ({spath})" if kept["state"] is not None else None,
-                f"the teacher checkpoint {out}{kept['checkpoint']}" if kept["checkpoint"] is not None else None]
+        what = [f"the training state of step {kept['state']} ({run.last})" if kept["state"] is not None else None,
+                f"the teacher checkpoint {run.teacher}{kept['checkpoint']}" if kept["checkpoint"] is not None else None]
         what = [w for w in what if w]
         raise disk_full("teacher train", e, ("kept " + " and ".join(what) + ", which the same command resumes")
                         if what else "nothing was saved yet (no training state, no checkpoint)") from None
-    plot_curves(mpath, curves_path(out))
-    return TrainResult(str(out), sha, step, epochs, data.train_frames, data.val_frames,
+    return TrainResult(str(run.teacher), sha, step, epochs, data.train_frames, data.val_frames,
                        time.perf_counter() - t0, resumed_from, not stopped, history)
-
-
-def _read_jsonl(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:  # a line cut by a killed run
-            continue
-    return out
-
-
-def plot_curves(metrics: Path, png: Path) -> None:
-    """Train loss per logged step, validation loss and action errors per epoch (matplotlib Agg)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    recs = _read_jsonl(Path(metrics))
-    tr = [r for r in recs if r.get("kind") == "train"]
-    ep = [r for r in recs if r.get("kind") == "epoch" and "val_loss" in r]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
-    if tr:
-        a.plot([r["step"] for r in tr], [r["main"] for r in tr], lw=0.8, label="train")
-    if ep:
-        a.plot([r["step"] for r in ep], [r["val_loss"] for r in ep], "o-", label="validation")
-        b.plot([r["step"] for r in ep], [r["val_accel_l1"] for r in ep], "o-", label="accel |mode - expert|")
-        b.plot([r["step"] for r in ep], [r["val_steer_l1"] for r in ep], "o-", label="steer |mode - expert|")
-    for ax, ylabel in ((a, "BC loss"), (b, "validation action error")):
-        ax.set_xlabel("step")
-        ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3)
-        if ax.lines:
-            ax.legend()
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90)
-    plt.close(fig)
-    atomic_write_bytes(png, buf.getvalue())
-
-
-class _Bar:
-    """rich progress bar over optimizer steps: loss and frames/s."""
-
-    def __init__(self, total: int, start: int, enabled: bool):
-        self.enabled, self.total, self.start = enabled, total, start
-
-    def __enter__(self):
-        if self.enabled:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-            from rich.console import Console
-
-            self.p = Progress(TextColumn("train teacher"), BarColumn(), MofNCompleteColumn(),
-                              TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=Console(stderr=True))
-            self.p.__enter__()
-            self.task = self.p.add_task("train", total=self.total, completed=self.start, info="")
-        return self
-
-    def update(self, step: int, loss: float | None = None, fps: float | None = None) -> None:
-        if not self.enabled:
-            return
-        kw = {"info": f"loss {loss:.3f}  {fps:.0f} frames/s"} if loss is not None else {}
-        self.p.update(self.task, completed=step, **kw)
-
-    def __exit__(self, *a):
-        if self.enabled:
-            self.p.__exit__(*a)
