@@ -3,6 +3,7 @@ stdout never truncates when it is not a terminal; --json output; logging set up 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import errno
 import functools
 import io
@@ -72,6 +73,17 @@ def setup_logging(verbosity: int) -> None:
 def echo_json(obj) -> None:
     """One JSON document on stdout (the schemas are in docs/cli.md)."""
     typer.echo(json.dumps(obj, indent=2, default=_json_default))
+
+
+def print_report(rep, json_out: bool, lines=()) -> None:
+    """A command's closing report: the dataclass as one JSON document (--json), else `lines` (one each) and its
+    summary()."""
+    if json_out:
+        echo_json(dataclasses.asdict(rep))
+        return
+    for line in lines:
+        console.print(line, highlight=False, soft_wrap=True)
+    console.print(rep.summary(), highlight=False, soft_wrap=True)
 
 
 def _json_default(o):

@@ -6,7 +6,7 @@ from typing import Optional
 
 import typer
 
-from cli.common import (ShardProgress, console, echo_csv, echo_json, err_console, fail, handle_errors,
+from cli.common import (ShardProgress, console, echo_csv, echo_json, err_console, fail, handle_errors, print_report,
                         show_progress)
 
 JSON_HELP = "print one JSON document instead of tables (schema: docs/cli.md)"
@@ -91,17 +91,10 @@ def register(app: typer.Typer) -> None:
                json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
                quiet: bool = typer.Option(False, "--quiet", help="no progress bar")) -> None:
         """Salvage complete episodes from interrupted and damaged shards, quarantine the rest, rebuild the index."""
-        from dataclasses import asdict
-
         from datatools.store import repair_dataset
         with ShardProgress(show_progress(quiet)) as bar:
             rep = repair_dataset(root, on_shard=bar)
-        if json_out:
-            echo_json(asdict(rep))
-            return
-        for a in rep.actions:
-            console.print(f"- {a}", highlight=False, soft_wrap=True)
-        console.print(rep.summary(), highlight=False, soft_wrap=True)
+        print_report(rep, json_out, [f"- {a}" for a in rep.actions])
 
     @app.command()
     @handle_errors
@@ -114,15 +107,10 @@ def register(app: typer.Typer) -> None:
                 json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
                 quiet: bool = typer.Option(False, "--quiet", help="no progress bar")) -> None:
         """Convert a dataset between Zarr and MCAP shard by shard, without loss."""
-        from dataclasses import asdict
-
         from datatools.store import convert_dataset
         with ShardProgress(show_progress(quiet)) as bar:
             rep = convert_dataset(src, dst, to, check=check, on_shard=bar, resume=resume)
-        if json_out:
-            echo_json(asdict(rep))
-            return
-        console.print(rep.summary(), highlight=False, soft_wrap=True)
+        print_report(rep, json_out)
 
     @app.command()
     @handle_errors
@@ -131,14 +119,9 @@ def register(app: typer.Typer) -> None:
                 check: bool = typer.Option(True, "--check/--no-check", help="compare every frame after migrating"),
                 json_out: bool = typer.Option(False, "--json", help=JSON_HELP)) -> None:
         """Rewrite a format-v1 dataset as format v2 (Zarr core types, labelled tables, statistics), losslessly."""
-        from dataclasses import asdict
-
         from datatools.store.migrate import migrate_dataset
         rep = migrate_dataset(root, out, check=check)
-        if json_out:
-            echo_json(asdict(rep))
-            return
-        console.print(rep.summary(), highlight=False, soft_wrap=True)
+        print_report(rep, json_out)
 
     @app.command()
     @handle_errors
