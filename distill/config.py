@@ -6,21 +6,16 @@ file says exactly what it changes. Unknown keys and bad values are refused with 
 from __future__ import annotations
 
 import dataclasses
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
-from schemas.errors import DrivekitError
+from schemas.config_loader import ConfigError, build, load_yaml_with_base
+from schemas.paths import resolve_config
 from schemas.taps import CONV_TAPS
 
-
-class ConfigError(DrivekitError):
-    """A YAML recipe has an unknown key or a bad value."""
-
-    exit_code = 2
-
+__all__ = ["ConfigError", "DistillConfig", "LossConfig", "OptimConfig", "load_yaml_with_base"]
+# a run folder's config.yaml (distill/runs.py) records the recipe and, under this key, the command's knobs
+RUN_KNOBS = "run"
 
 TARGETS = ("bev", "cnn2", "cnn4", "cnn6", "latent", "action")
 # The paper's CNN-i counts Roach's convs from 1; our taps count from 0 (cnn0..cnn5).
@@ -165,15 +160,16 @@ class DistillConfig:
 
     @staticmethod
     def from_dict(d: dict, source: str = "config") -> "DistillConfig":
-        return _build(DistillConfig, d, source)
+        return build(DistillConfig, d, source)
 
     @staticmethod
     def from_yaml(path: str | Path) -> "DistillConfig":
-        """A recipe YAML path, or a shipped recipe's name (`driveadapter` = configs/distill/driveadapter.yaml)."""
-        from schemas.paths import resolve_config
-
+        """A recipe YAML path, a shipped recipe's name (`driveadapter` = configs/distill/driveadapter.yaml), or a run
+        folder's config.yaml (its `run:` knobs left aside)."""
         path = resolve_config("distill", path)
-        return DistillConfig.from_dict(load_yaml_with_base(path), source=str(path))
+        d = load_yaml_with_base(path)
+        d.pop(RUN_KNOBS, None)
+        return DistillConfig.from_dict(d, source=str(path))
 
 
 # ---------------------------------------------------------------------------------------------- YAML plumbing
@@ -183,62 +179,3 @@ def _plain(x):
     if isinstance(x, (list, tuple)):
         return [_plain(v) for v in x]
     return x
-
-
-def _merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
-def load_yaml_with_base(path: str | Path, _seen: tuple = ()) -> dict:
-    path = Path(path)
-    if path.resolve() in _seen:
-        raise ConfigError(f"{path}: `base:` chain loops back to itself")
-    try:
-        d = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"config file {path} does not exist") from None
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
-    if d is None or d == {}:
-        raise ConfigError(f"{path}: the recipe is empty (no keys); give at least `base:` or one setting")
-    if not isinstance(d, dict):
-        raise ConfigError(f"{path}: a config must be a mapping of keys to values")
-    base = d.pop("base", None)
-    if base is None:
-        return d
-    return _merge(load_yaml_with_base(path.parent / base, _seen + (path.resolve(),)), d)
-
-
-def _build(cls, d: dict, source: str):
-    if not isinstance(d, dict):
-        raise ConfigError(f"{source}: {cls.__name__} section must be a mapping, got {type(d).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(d) - names
-    if unknown:
-        raise ConfigError(f"{source}: unknown key(s) {', '.join(sorted(unknown))} for {cls.__name__}; "
-                          f"known: {', '.join(sorted(names))}")
-    kw = {}
-    for k, v in d.items():
-        t = hints[k]
-        if dataclasses.is_dataclass(t):
-            kw[k] = _build(t, v, f"{source}: {k}")
-        elif t is tuple and isinstance(v, list):
-            kw[k] = tuple(v)
-        elif t is float and isinstance(v, (int, str)) and not isinstance(v, bool):
-            # YAML 1.1 reads "1e-4" (no dot) as a string
-            try:
-                kw[k] = float(v)
-            except ValueError:
-                raise ConfigError(f"{source}: {k} must be a number, got {v!r}") from None
-        elif t in (int, float, bool, str) and not isinstance(v, t):
-            raise ConfigError(f"{source}: {k} must be {t.__name__}, got {v!r}")
-        else:
-            kw[k] = v
-    try:
-        return cls(**kw)
-    except TypeError as e:
-        raise ConfigError(f"{source}: {e}") from None

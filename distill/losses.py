@@ -14,11 +14,16 @@ import torch
 import torch.nn.functional as F
 from torch.distributions import Beta, kl_divergence
 
-from schemas.taps import CONV_TAPS
+from schemas.actions import beta_mode
 
-DEFAULT_TAP_WEIGHTS = {**dict(zip(CONV_TAPS, (50.0, 20.0, 10.0, 5.0, 2.0, 1.0))), "latent": 2.5}
-OVERRIDE_ACCEL_BETA = (0.8, 5.5)
-ACTION_WEIGHT = 2.0
+from .config import LossConfig
+
+# the loss constants are stated once, as the recipe's defaults (distill/config.py: LossConfig); these are the
+# defaults of the functions below when called without a recipe
+_RECIPE = LossConfig()
+DEFAULT_TAP_WEIGHTS = {tap: w for tap, w in _RECIPE.tap_weights.items() if w > 0}  # the taps the recipe aligns
+OVERRIDE_ACCEL_BETA = _RECIPE.override_accel_beta
+ACTION_WEIGHT = _RECIPE.action_weight
 
 
 def masked_alignment_loss(adapted: dict, target: dict, override: torch.Tensor,
@@ -59,16 +64,6 @@ def override_target_beta(alpha_t: torch.Tensor, beta_t: torch.Tensor, override: 
     return alpha_t, beta_t
 
 
-def beta_mode_torch(alpha: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
-    """Mode in [0, 1] with Roach's fallbacks (same as schemas.actions.beta_mode)."""
-    mode = (alpha - 1) / (alpha + beta - 2).clamp(min=1e-6)
-    mean = alpha / (alpha + beta)
-    out = torch.where((alpha > 1) & (beta > 1), mode,
-          torch.where((alpha <= 1) & (beta > 1), torch.zeros_like(mode),
-          torch.where((beta <= 1) & (alpha > 1), torch.ones_like(mode), mean)))
-    return out.clamp(0, 1)
-
-
 def action_kl_loss(alpha_p: torch.Tensor, beta_p: torch.Tensor, alpha_t: torch.Tensor, beta_t: torch.Tensor,
                    override: torch.Tensor, steer: torch.Tensor | None = None, weight: float = ACTION_WEIGHT,
                    accel_beta: tuple | None = OVERRIDE_ACCEL_BETA) -> torch.Tensor:
@@ -81,7 +76,7 @@ def action_kl_loss(alpha_p: torch.Tensor, beta_p: torch.Tensor, alpha_t: torch.T
     """
     alpha_t, beta_t = override_target_beta(alpha_t.float(), beta_t.float(), override, accel_beta)
     if steer is None:
-        steer = beta_mode_torch(alpha_t[:, 1], beta_t[:, 1]) * 2 - 1
+        steer = beta_mode(alpha_t[:, 1], beta_t[:, 1]) * 2 - 1
     w = (1 + steer.float().abs()) ** 3 / 2.0  # (B,)
     kl = kl_divergence(Beta(alpha_t, beta_t), Beta(alpha_p.float(), beta_p.float()))  # (B, 2)
     per_sample = 0.5 * kl[:, 0] + 0.5 * kl[:, 1]

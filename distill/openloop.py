@@ -40,7 +40,6 @@ from schemas.manifest import atomic_write_bytes
 
 from .checkpoint import load_checkpoint, model_from_checkpoint
 from .inputs import TrainCollate, batch_to, input_fields, model_inputs, target_fields
-from .losses import beta_mode_torch
 from .runs import StepProgress
 from .train import trained_taps
 
@@ -148,8 +147,8 @@ def _per_frame(out: dict, batch: dict, taps: list[str], with_seg: bool) -> dict:
         pf["sq"][tap] = (a - t).pow(2).flatten(1).sum(1).cpu()
         pf["norm"][tap] = t.pow(2).flatten(1).sum(1).cpu()
         pf["elems"][tap] = a[0].numel()
-    pred = beta_mode_torch(out["alpha"].double(), out["beta"].double()) * 2 - 1
-    teacher = beta_mode_torch(batch["teacher.alpha"].double(), batch["teacher.beta"].double()).to(pred.device) * 2 - 1
+    pred = beta_mode(out["alpha"].double(), out["beta"].double()) * 2 - 1
+    teacher = beta_mode(batch["teacher.alpha"].double(), batch["teacher.beta"].double()).to(pred.device) * 2 - 1
     final = batch[FINAL_ACTION].to(pred.device, torch.float64)
     pf["abs_teacher"] = (pred - teacher).abs().cpu()
     pf["abs_final"] = (pred - final).abs().cpu()

@@ -11,11 +11,11 @@ import functools
 import json
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-
-from schemas import FrameSchemaConfig, CameraConfig, ALL_TAPS, default_cameras
+from schemas import ALL_TAPS, FrameSchemaConfig, default_cameras
+from schemas.config_loader import ConfigError, build, load_yaml_with_base
 from schemas.errors import DrivekitError
 from schemas.paths import configs_dir
 
@@ -39,15 +39,44 @@ ROW_NAMES = {
 }
 
 
+@dataclass
+class ExperimentConfig:
+    """configs/experiments/<name>.yaml: what the study runs. Each section is handed to the stage that reads it
+    (teacher: the DAgger sizes; distill_data: the distillation collection; train: every agent's recipe overrides
+    and run knobs; eval: the closed-loop evaluation; preview: one video)."""
+
+    name: str
+    benchmark: str = "default"
+    agents: list = field(default_factory=list)
+    teacher: dict = field(default_factory=dict)
+    distill_data: dict = field(default_factory=dict)
+    train: dict = field(default_factory=dict)
+    eval: dict = field(default_factory=dict)
+    preview: dict | None = None
+    workers: int = 1
+    bev_layout: str = "roach15"
+    description: str = ""
+    note: str = ""
+
+    def __post_init__(self):
+        for section in ("teacher", "distill_data", "train", "eval"):
+            if not getattr(self, section):
+                raise ConfigError(f"experiment {self.name!r}: the {section} section is missing or empty")
+        if not self.agents:
+            raise ConfigError(f"experiment {self.name!r}: agents lists no recipe to train")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
 def load_experiment(name_or_path: str) -> dict:
+    """The experiment's sections (ExperimentConfig, `base:` inheritance as every YAML has), as a mapping."""
     p = Path(name_or_path)
     if not p.is_file():
         p = configs_dir() / "experiments" / f"{name_or_path}.yaml"
     if not p.is_file():
         raise DrivekitError(f"no experiment {name_or_path!r} (looked for {p})")
-    from distill.config import load_yaml_with_base  # `base:` inheritance, as the distillation recipes have
-
-    return load_yaml_with_base(p)
+    return build(ExperimentConfig, load_yaml_with_base(p), str(p)).to_dict()
 
 
 def _scaled(n, scale: float) -> int:

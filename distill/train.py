@@ -41,7 +41,7 @@ from datatools.store import open_dataset
 from schemas.errors import DrivekitError, NonFiniteValueError
 
 from .checkpoint import RESUME_ONLY, load_checkpoint, save_checkpoint
-from .config import DistillConfig
+from .config import RUN_KNOBS, DistillConfig
 from .inputs import SKIPPED, TrainCollate, batch_to, input_fields, model_inputs, target_fields
 from .losses import distill_loss
 from .model import DistillModel, build_distill_model
@@ -373,14 +373,18 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
     # ----------------------------------------------------------------- the run folder
     ranks.barrier()  # every rank has passed the checks above before rank 0 writes anything
     log = MetricsLog(run.metrics, enabled=ranks.main, tensorboard_dir=run.tensorboard)
+    # the command's knobs that change what the run computes or reads, beside the recipe (and in last.pt)
+    knobs = {"val_fraction": val_fraction, "eval_every": eval_every, "checkpoint_every": checkpoint_every,
+             "trimmed": trimmed, "workers": workers, "max_steps": max_steps, "nonfinite": nonfinite,
+             "world_size": world, "device": str(dev)}
     if ranks.main:
-        run.write_config(config.to_dict())
+        run.write_config({**config.to_dict(), RUN_KNOBS: knobs})
     log.open(keep_until_step=step if ckpt is not None else -1)
     nan = _NonFinite(nonfinite, run.last, int(ckpt["step"]) if ckpt is not None else None)
     fixed = {"config": config.to_dict(), "teacher_sha256": teacher_sha,
              "teacher": {"path": str(teacher_path), "model_config": loaded.model.config.to_dict(),
                          "bev_layout": loaded.layout.to_dict()},
-             "frame_schema": schema.to_dict(), "world_size": world,
+             "frame_schema": schema.to_dict(), "world_size": world, "run": knobs,
              "dataset": {"root": str(data), "fps": float(dataset.manifest.fps), "train_episodes": train_eps,
                          "val_episodes": val_eps}}
 

@@ -24,21 +24,28 @@ def triple_to_native(triple) -> np.ndarray:
     return np.array([np.clip(a, -1, 1), np.clip(s, -1, 1)], dtype=np.float32)
 
 
-def beta_mode(alpha: np.ndarray, beta: np.ndarray) -> np.ndarray:
-    """Mode of Beta(alpha, beta) on [0, 1] with Roach's fallbacks where it is not unimodal.
+def beta_mode(alpha, beta):
+    """Mode of Beta(alpha, beta) on [0, 1] with Roach's fallbacks where it is not unimodal, for numpy arrays (float32
+    out) and torch tensors alike (same dtype out, differentiable): the one statement of the action a Beta drives.
 
     alpha > 1, beta > 1: (alpha - 1) / (alpha + beta - 2); alpha <= 1 < beta: 0; beta <= 1 < alpha: 1;
     both <= 1: the mean alpha / (alpha + beta) (Roach uses 0.5 there; the mean keeps the sign of the skew).
     """
-    alpha = np.asarray(alpha, dtype=np.float64)
-    beta = np.asarray(beta, dtype=np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        mode = (alpha - 1) / (alpha + beta - 2)
+    tensor = hasattr(alpha, "clamp")  # a torch tensor; schemas does not import torch
+    if not tensor:
+        alpha = np.asarray(alpha, dtype=np.float64)
+        beta = np.asarray(beta, dtype=np.float64)
+    denom = alpha + beta - 2  # > 0 wherever the mode is taken; kept away from 0 elsewhere
+    mode = (alpha - 1) / (denom.clamp(min=1e-6) if tensor else np.maximum(denom, 1e-6))
     mean = alpha / (alpha + beta)
-    out = np.where((alpha > 1) & (beta > 1), mode,
-          np.where((alpha <= 1) & (beta > 1), 0.0,
-          np.where((beta <= 1) & (alpha > 1), 1.0, mean)))
-    return np.clip(out, 0.0, 1.0).astype(np.float32)
+    if tensor:
+        zero, one, where = mode.new_zeros(mode.shape), mode.new_ones(mode.shape), lambda c, a, b: a.where(c, b)
+    else:
+        zero, one, where = 0.0, 1.0, np.where
+    out = where((alpha > 1) & (beta > 1), mode,
+          where((alpha <= 1) & (beta > 1), zero,
+          where((beta <= 1) & (alpha > 1), one, mean)))
+    return out.clamp(0, 1) if tensor else np.clip(out, 0.0, 1.0).astype(np.float32)
 
 
 def beta_to_native(alpha, beta) -> np.ndarray:

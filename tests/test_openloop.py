@@ -11,7 +11,7 @@ from datatools.read import DriveDataset
 from datatools.store import open_dataset
 from distill.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from distill.inputs import TrainCollate, input_fields, model_inputs
-from distill.losses import beta_mode_torch
+from schemas.actions import beta_mode
 from distill.model import build_distill_model
 from distill.openloop import GROUPS, OpenLoopError, evaluate_open_loop
 from distill.teacher.featurize import featurize
@@ -115,8 +115,8 @@ def test_metrics_equal_a_recomputation_by_hand(runs, collection):
         if o.any():
             assert res.groups["override"]["align"][tap]["mse"] == pytest.approx(
                 torch.mean((a[o] - t[o]) ** 2).item(), rel=1e-6)
-    native = beta_mode_torch(out["alpha"], out["beta"]).double() * 2 - 1
-    teacher = beta_mode_torch(batch["teacher.alpha"], batch["teacher.beta"]).double() * 2 - 1
+    native = beta_mode(out["alpha"], out["beta"]).double() * 2 - 1
+    teacher = beta_mode(batch["teacher.alpha"], batch["teacher.beta"]).double() * 2 - 1
     final = batch["action.final_native"].double()
     for i, d in enumerate(("accel", "steer")):
         assert res.groups["all"]["action_vs_teacher"][d] == pytest.approx(

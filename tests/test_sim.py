@@ -215,9 +215,13 @@ def test_bad_input_gives_clear_errors(tmp_path):
         ScenarioConfig.from_dict({"name": "x", "family": "merge", "speed": 3})
     with pytest.raises(ScenarioError, match="multiple of policy_hz"):
         ScenarioConfig(name="x", family="merge", sim_hz=15, policy_hz=10)
+    # a scenario may name a `base:` scenario and change a few fields (the loader every YAML shares)
+    dense, plain = load_scenario("highway-dense"), load_scenario("highway")
+    assert (dense.lanes_count, dense.vehicles_count, dense.name) == (4, 40, "highway-dense")
+    assert (dense.family, dense.target_speed, dense.route_length_m) == (plain.family, plain.target_speed, 400.0)
     bad = tmp_path / "broken.yaml"
     bad.write_text("name: [unclosed\n")
-    with pytest.raises(ScenarioError, match="invalid YAML"):
+    with pytest.raises(ScenarioError, match="not valid YAML"):
         load_scenario(bad)
     sim = make_scenario("merge", 0)
     with pytest.raises(SimError, match="reset"):

@@ -62,7 +62,9 @@ def test_bc_run_lowers_the_loss_and_writes_checkpoint_metrics_and_curves(tmp_pat
     assert sum(x["split"] == "val" for x in recs) == 4
     for name in ("total", "main", "entropy"):
         assert (tmp_path / "t" / "curves" / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert yaml.safe_load((tmp_path / "t" / "config.yaml").read_text())["epochs"] == 4
+    saved = yaml.safe_load((tmp_path / "t" / "config.yaml").read_text())
+    assert saved["epochs"] == 4 and saved["run"]["data"] == [str(expert_root.resolve())]
+    assert TeacherTrainConfig.from_yaml(tmp_path / "t" / "config.yaml").epochs == 4  # a run's config is a recipe
 
 
 def test_labels_are_the_expert_where_it_labelled_else_the_drivers_own(expert_root):

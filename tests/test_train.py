@@ -1,6 +1,8 @@
 """distill.train on a small real collection (highway-env, random teacher, safety rule, teacher taps in Zarr)."""
 import json
 
+import yaml
+
 import imageio.v3 as iio
 import numpy as np
 import pytest
@@ -8,6 +10,7 @@ import torch
 from typer.testing import CliRunner
 
 from distill.checkpoint import load_checkpoint, model_from_checkpoint
+from distill.config import DistillConfig
 from distill.runs import read_metrics
 from distill.teacher import load_teacher
 from distill.train import TrainError, cosine_lr_factor, split_episodes, train, weights_sha256
@@ -51,6 +54,10 @@ def test_a_short_real_run_lowers_the_loss_and_writes_its_records(trained, collec
         png = iio.imread(out / "curves" / f"{term}.png")
         assert png.ndim == 3 and png.shape[0] > 100
     assert 0.0 <= s.data_wait_share < 1.0 and s.samples_per_s > 0
+    # the run's config: the recipe, loadable as one, and the command's knobs that change the run
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert saved["run"]["val_fraction"] == 0.0 and saved["run"]["workers"] == 1 and saved["run"]["trimmed"] is True
+    assert DistillConfig.from_yaml(out / "config.yaml").to_dict() == tiny_config(epochs=20).to_dict()
     # the same scalars in TensorBoard's event files
     tb = _tensorboard_scalars(out / "tensorboard", "train/loss/total")
     assert [e.step for e in tb] == list(range(1, 13))

@@ -22,13 +22,8 @@ optim:
   warmup_steps: 0
   grad_clip: 35.0
   schedule_steps: 0   # 0: the cosine spans epochs x steps per epoch; N: it (and the run) spans N steps
-loss:
-  tap_weights: {cnn0: 50.0, cnn1: 20.0, cnn2: 10.0, cnn3: 5.0, cnn4: 2.0, cnn5: 1.0, latent: 2.5, policy_head: 0.0}
-  action_weight: 2.0
-  override_accel_beta: [0.8, 5.5]
-  seg_weight: 1.0
-  seg_bce_weight: 1.0
-  seg_dice_weight: 1.0
+# loss: the paper's constants (tap weights 50 20 10 5 2 1 and latent 2.5, action weight 2.0, the override
+# frames' accel Beta (0.8, 5.5), seg weights 1) are stated once, as LossConfig's defaults in distill/config.py
 student:
   bev_res_m: 0.4        # 96 x 96 cells over the teacher's 38.4 m window, upsampled x2 to 192 px
   margin_m: 0.0

@@ -16,9 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
-from datatools.sim.scenarios import list_scenarios, scenarios_dir
+from datatools.sim.scenarios import list_scenarios, load_scenario, scenarios_dir
+from schemas.config_loader import load_yaml_with_base
 from schemas.errors import DrivekitError
 from schemas.paths import configs_dir
 
@@ -101,12 +100,7 @@ def load_benchmark(name_or_path: str | Path) -> Benchmark:
         p = benchmarks_dir() / f"{name_or_path}.yaml"
     if not p.is_file():
         raise BenchmarkError(f"unknown benchmark {str(name_or_path)!r} (known: {', '.join(list_benchmarks()) or 'none'})")
-    try:
-        data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as e:
-        raise BenchmarkError(f"benchmark file {p.name}: invalid YAML ({str(e).splitlines()[0]})") from None
+    data = load_yaml_with_base(p, BenchmarkError)  # a benchmark may name a `base:` benchmark too
     bench = parse_benchmark(data, p.stem, source=str(p))
-    from datatools.sim.scenarios import load_scenario
-
     bench.families = {s: load_scenario(s).family for s in bench.scenarios()}
     return bench

@@ -7,10 +7,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import yaml
-
 from datatools.sim.env import DrivingSim
 from datatools.sim.scenario_config import DEFAULT_DESTINATIONS, FAMILIES, ScenarioConfig, ScenarioError
+from schemas.config_loader import load_yaml_with_base
 from schemas.paths import configs_dir
 
 __all__ = ["DEFAULT_DESTINATIONS", "FAMILIES", "ScenarioConfig", "ScenarioError", "list_scenarios", "load_scenario",
@@ -32,11 +31,8 @@ def load_scenario(name_or_path: str | Path) -> ScenarioConfig:
     if not p.is_file():
         known = ", ".join(list_scenarios()) or "none"
         raise ScenarioError(f"unknown scenario {str(name_or_path)!r} (known: {known})")
-    try:
-        data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as e:
-        raise ScenarioError(f"scenario file {p.name}: invalid YAML ({str(e).splitlines()[0]})") from None
-    return ScenarioConfig.from_dict(data or {}, name=p.stem)
+    data = load_yaml_with_base(p, ScenarioError)  # a scenario may name a `base:` scenario and change a few fields
+    return ScenarioConfig.from_dict(data, name=p.stem)
 
 
 def make_scenario(name_or_config: str | ScenarioConfig, seed: int = 0):

@@ -11,9 +11,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from schemas.paths import configs_dir
+from schemas.config_loader import ConfigError, build, load_yaml_with_base
+from schemas.paths import configs_dir, resolve_config
 
-from ..config import ConfigError, OptimConfig, _build, load_yaml_with_base
+from ..config import RUN_KNOBS, OptimConfig
 
 
 @dataclass
@@ -79,11 +80,11 @@ class TeacherTrainConfig:
 
     @staticmethod
     def from_dict(d: dict, source: str = "teacher config") -> "TeacherTrainConfig":
-        return _build(TeacherTrainConfig, d, source)
+        return build(TeacherTrainConfig, d, source)
 
     @staticmethod
     def from_yaml(path: str | Path | None = None) -> "TeacherTrainConfig":
-        from schemas.paths import resolve_config
-
         path = resolve_config("teacher", path) if path is not None else configs_dir() / "teacher" / "default.yaml"
-        return _build(TeacherTrainConfig, load_yaml_with_base(path), str(path))
+        d = load_yaml_with_base(path)
+        d.pop(RUN_KNOBS, None)  # a run folder's config.yaml: the recipe and, under `run:`, the command's knobs
+        return build(TeacherTrainConfig, d, str(path))

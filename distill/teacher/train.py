@@ -49,10 +49,12 @@ import torch
 from torch.distributions import Beta, kl_divergence
 
 from datatools.read import ChunkBatchSampler, DriveDataset
+from schemas.actions import beta_mode
 from schemas.errors import DrivekitError, SchemaError, disk_full, is_disk_full
 
 from ..runs import (MetricsLog, RunFolder, StepProgress, lr_factor, plot_curves, rng_state, save_state,
                     set_rng_state, split_episodes)
+from ..config import RUN_KNOBS
 from .checkpoint import load_teacher, save_teacher
 from .config import TeacherTrainConfig
 from .model import RoachNet
@@ -219,9 +221,7 @@ def bc_loss(alpha: torch.Tensor, beta: torch.Tensor, native: torch.Tensor, cfg: 
 
 def beta_mode_native(alpha: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
     """The action the teacher drives with (schemas.actions.beta_to_native), in torch."""
-    from distill.losses import beta_mode_torch
-
-    return beta_mode_torch(alpha, beta) * 2 - 1
+    return beta_mode(alpha, beta) * 2 - 1
 
 
 # ---------------------------------------------------------------------------------------------- state
@@ -369,7 +369,9 @@ def train_teacher(data_roots, out, cfg: TeacherTrainConfig | None = None, *, epo
     sha, stopped = "", False
     log = MetricsLog(run.metrics)
     try:
-        run.write_config(replace(cfg, epochs=epochs).to_dict())
+        run.write_config({**replace(cfg, epochs=epochs).to_dict(),
+                          RUN_KNOBS: {"data": run_key["data"], "init_from": run_key["init_from"], "max_steps": max_steps,
+                                      "steps_per_epoch": steps_per_epoch}})
         # records a killed run wrote after its last saved state are trained again: dropped; a fresh run starts over
         history = [r for r in log.open(keep_until_step=step if resumed_from else -1) if r.get("split") == "val"]
         with StepProgress("train teacher", progress, total, resumed_from) as bar:
