@@ -8,6 +8,8 @@ from typing import Optional
 import typer
 
 from cli.common import console, echo_json, handle_errors, fail, show_progress
+from schemas import ALL_TAPS, FrameSchemaConfig, get_layout
+from schemas.errors import NotFoundError
 
 
 def policy_factory(spec: str):
@@ -15,19 +17,19 @@ def policy_factory(spec: str):
 
     This is where cli/ wires distill into the collector: datatools itself never imports distill."""
     if spec == "expert":
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from datatools.sim.expert import RuleBasedExpert
 
         return functools.partial(RuleBasedExpert), None, {}
+    # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
     from distill.teacher.checkpoint import load_teacher, teacher_path
     from distill.teacher.policy import TeacherPolicy
 
     path = teacher_path(spec)
     if not path.is_file():
-        from schemas.errors import NotFoundError
 
         fail(f"--policy: {spec} is neither 'expert' nor a teacher checkpoint (file or run folder)",
              NotFoundError.exit_code)
-    from schemas import FrameSchemaConfig, get_layout
 
     # refuses a wrong layout with a clear message before any worker starts
     ckpt = load_teacher(path, expected_layout=get_layout(FrameSchemaConfig().bev_layout))
@@ -66,9 +68,9 @@ def register(app: typer.Typer) -> None:
         json_out: bool = typer.Option(False, "--json", help="print the summary as one JSON document (docs/cli.md)"),
     ) -> None:
         """Drive a benchmark split with a policy + the safety rule and write Zarr or MCAP shards."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from rich.table import Table
 
-        from schemas import FrameSchemaConfig, ALL_TAPS
         from datatools.collect import CollectConfig, collect as run_collect, plan_episodes
         from datatools.sim.benchmarks import load_benchmark
 
@@ -89,6 +91,7 @@ def register(app: typer.Typer) -> None:
                             sensors=sensors, schema=schema_cfg)
         expert_factory = None
         if dagger:
+            # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
             from datatools.sim.expert import RuleBasedExpert
             expert_factory = functools.partial(RuleBasedExpert)
         plans = plan_episodes(pairs, episodes, prefix=f"{benchmark}-{split}-")

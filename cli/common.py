@@ -13,6 +13,7 @@ import sys
 
 import typer
 from rich.console import Console, ConsoleDimensions
+from schemas.errors import DrivekitError, NotFoundError, StorageFullError, one_line
 
 # wide enough that no table column is ever cut when stdout is a pipe or a file
 PIPE_WIDTH = 100_000
@@ -126,8 +127,6 @@ def handle_errors(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from schemas.errors import DrivekitError, NotFoundError, StorageFullError, one_line
-
         try:
             return fn(*args, **kwargs)
         except typer.Exit:

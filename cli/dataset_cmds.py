@@ -8,6 +8,8 @@ import typer
 
 from cli.common import (ShardProgress, console, echo_csv, echo_json, err_console, fail, handle_errors, print_report,
                         show_progress)
+from schemas import FrameSchemaConfig, default_cameras
+from schemas.errors import CorruptShardError
 
 JSON_HELP = "print one JSON document instead of tables (schema: docs/cli.md)"
 
@@ -18,6 +20,7 @@ def register(app: typer.Typer) -> None:
     def info(root: str = typer.Argument(..., help="dataset root (folder or fsspec URL)"),
              json_out: bool = typer.Option(False, "--json", help="print the summary as JSON")) -> None:
         """Counts, fields (dtype, shape, codec, bytes per frame) and episode outcomes."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from dataclasses import asdict
 
         from datatools.inspect import dataset_info
@@ -37,6 +40,7 @@ def register(app: typer.Typer) -> None:
                  json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
                  fmt: str = typer.Option("table", "--format", help="table, csv or json")) -> None:
         """List episodes (episodes.parquet), optionally filtered."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from rich.table import Table
 
         from datatools.store import filter_table, open_dataset
@@ -69,6 +73,7 @@ def register(app: typer.Typer) -> None:
                  json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
                  quiet: bool = typer.Option(False, "--quiet", help="no progress bar")) -> None:
         """Check schema, versions, every chunk's checksum, counts and the index; exit 1 listing each problem."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from datatools.store import validate_dataset
         with ShardProgress(show_progress(quiet)) as bar:
             rep = validate_dataset(root, check_values=values, on_shard=bar)
@@ -91,6 +96,7 @@ def register(app: typer.Typer) -> None:
                json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
                quiet: bool = typer.Option(False, "--quiet", help="no progress bar")) -> None:
         """Salvage complete episodes from interrupted and damaged shards, quarantine the rest, rebuild the index."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from datatools.store import repair_dataset
         with ShardProgress(show_progress(quiet)) as bar:
             rep = repair_dataset(root, on_shard=bar)
@@ -107,6 +113,7 @@ def register(app: typer.Typer) -> None:
                 json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
                 quiet: bool = typer.Option(False, "--quiet", help="no progress bar")) -> None:
         """Convert a dataset between Zarr and MCAP shard by shard, without loss."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from datatools.store import convert_dataset
         with ShardProgress(show_progress(quiet)) as bar:
             rep = convert_dataset(src, dst, to, check=check, on_shard=bar, resume=resume)
@@ -119,6 +126,7 @@ def register(app: typer.Typer) -> None:
                 check: bool = typer.Option(True, "--check/--no-check", help="compare every frame after migrating"),
                 json_out: bool = typer.Option(False, "--json", help=JSON_HELP)) -> None:
         """Rewrite a format-v1 dataset as format v2 (Zarr core types, labelled tables, statistics), losslessly."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from datatools.store.migrate import migrate_dataset
         rep = migrate_dataset(root, out, check=check)
         print_report(rep, json_out)
@@ -131,11 +139,11 @@ def register(app: typer.Typer) -> None:
               json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
               quiet: bool = typer.Option(False, "--quiet", help="no progress bar")) -> None:
         """Show, or rebuild from the shards, the episode and frame tables and the per-field statistics."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from datatools.store import finalize_dataset, open_dataset
         if rebuild:
             import warnings
 
-            from schemas.errors import CorruptShardError
             left_out: list = []
             with ShardProgress(show_progress(quiet)) as bar, warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # what was left out is said below, once
@@ -166,6 +174,7 @@ def register(app: typer.Typer) -> None:
                                                                 "-1 is the last frame)"),
              out: Path = typer.Option(Path("frame.png"), "--out", "-o", dir_okay=False, help="PNG to write")) -> None:
         """Render one frame (cameras, every BEV channel, teacher maps) to a PNG."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from datatools.inspect import render_frame_grid, save_png
         from datatools.store import open_dataset
         ds = open_dataset(root)
@@ -182,6 +191,7 @@ def register(app: typer.Typer) -> None:
               fps: Optional[float] = typer.Option(None, min=0.1, help="frames per second (default: the dataset's)"),
               quiet: bool = typer.Option(False, "--quiet", help="no progress bar")) -> None:
         """Export one episode as an mp4 of frame grids."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from datatools.inspect import export_episode_video
         with ShardProgress(show_progress(quiet), unit="frames") as bar:
             n = export_episode_video(root, episode, out, fps=fps, on_frame=lambda d, t: bar("video", d, t))
@@ -198,8 +208,7 @@ def register(app: typer.Typer) -> None:
               lidar_points: int = typer.Option(8192, min=1, help="LiDAR point budget per frame"),
               max_shard_frames: int = typer.Option(2048, min=1)) -> None:
         """Write a synthetic dataset (schemas.synthetic frames; outcomes cycle success/collision/timeout/stuck)."""
-        from schemas import FrameSchemaConfig, default_cameras
-
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from datatools.store.synth import write_synthetic_dataset
         cfg = FrameSchemaConfig(cameras=default_cameras()[:cameras], lidar_max_points=lidar_points)
         write_synthetic_dataset(root, episodes, frames, format=format, seed=seed, config=cfg,

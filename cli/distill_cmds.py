@@ -36,6 +36,7 @@ def register(app: typer.Typer) -> None:
                                 "the episode) or skip it (no update; counted in the summary)"),
     ) -> None:
         """Train CONFIG on --data with the frozen --teacher; under torchrun, every process trains a share."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from distill.config import DistillConfig
         from distill.train import train
 
@@ -77,10 +78,12 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, help="no progress bar"),
     ) -> None:
         """Open loop on stored frames: per-tap alignment error, action error and BEV mIoU, split by rule override."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from distill.openloop import evaluate_open_loop, rich_table
 
         episodes = None
         if all_episodes:
+            # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
             from datatools.store import open_dataset
 
             episodes = open_dataset(data).episodes["episode_id"].to_pylist()

@@ -6,11 +6,13 @@ from typing import List, Optional
 import typer
 
 from cli.common import console, echo_json, err_console, handle_errors, show_progress
+from schemas.errors import disk_full, is_disk_full
 
 JSON_HELP = "print the summary as one JSON document (schema: docs/cli.md); the log goes to stderr"
 
 
 def register(app: typer.Typer) -> None:
+    # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
     from distill.agents import AGENT_HELP
 
     register_study(app)
@@ -31,12 +33,11 @@ def register(app: typer.Typer) -> None:
         json_out: bool = typer.Option(False, "--json", help=JSON_HELP),
     ) -> None:
         """Drive agents closed-loop and report route completion, infraction score and driving score."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from pathlib import Path
 
         from distill.agents import agent_factory
         from distill.evaluate import evaluate_policy, markdown_table, rich_table
-
-        from schemas.errors import disk_full, is_disk_full
 
         results = []
         try:
@@ -158,6 +159,7 @@ def register_study(app: typer.Typer) -> None:
 
 def _run_study(experiment: str, out: str, scale: float, workers, quiet: bool, json_out: bool,
                results: Optional[str] = None) -> None:
+    # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
     from dataclasses import asdict
 
     from distill.pipeline import run_study

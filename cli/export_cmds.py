@@ -17,11 +17,13 @@ def register(app: typer.Typer) -> None:
                                                            help="build it for this dataset's cameras instead of "
                                                                 "the shipped default-sensor layout")) -> None:
         """Write a Foxglove layout for drivekit MCAP shards (Layouts > Import from file)."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from datatools.store.mcap.layout import SHIPPED_LAYOUT, dumps, foxglove_layout as build
 
         if root is None:
             text = SHIPPED_LAYOUT.read_text()
         else:
+            # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
             from datatools.store import open_dataset
             text = dumps(build(open_dataset(root).schema))
         out.write_text(text)
@@ -42,12 +44,14 @@ def register(app: typer.Typer) -> None:
         if to == "rerun":
             if out is None or dst is not None:
                 fail("--to rerun writes one file: give it with -o drive.rrd (and no DST)", 2)
+            # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
             from datatools.export.to_rerun import export_rerun
             r = export_rerun(root, out, episodes=episode, overwrite=overwrite)
             where = out
         elif to == "lerobot":
             if dst is None or out is not None:
                 fail("--to lerobot writes a folder: give it as DST (drivekit export ROOT --to lerobot DST)", 2)
+            # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
             from datatools.export.to_lerobot import export_lerobot
             r = export_lerobot(root, dst, repo_id=repo_id, episodes=episode, overwrite=overwrite)
             where = dst

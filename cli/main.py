@@ -6,6 +6,9 @@ from typing import Optional
 import typer
 
 from schemas.errors import EXIT_CODES
+from schemas import FRAME_SCHEMA_VERSION
+from schemas.manifest import MANIFEST_VERSION
+from cli.common import setup_logging
 
 EXIT_HELP = "Exit codes: " + "; ".join(f"{code} {what}" for code, what in EXIT_CODES.items()) + "."
 
@@ -21,9 +24,6 @@ app = typer.Typer(
 
 def version_text() -> str:
     from importlib.metadata import PackageNotFoundError, version as _v
-
-    from schemas import FRAME_SCHEMA_VERSION
-    from schemas.manifest import MANIFEST_VERSION
 
     try:
         v = _v("drivekit")
@@ -51,7 +51,6 @@ def _root(
     Every command that reports something takes --json (one JSON document on stdout; schemas in docs/cli.md).
     Output to a pipe or a file is never cut to the terminal's width.
     """
-    from cli.common import setup_logging
 
     setup_logging(-1 if quiet else verbose)
 

@@ -22,6 +22,7 @@ def register(app: typer.Typer) -> None:
                 max_steps: Optional[int] = typer.Option(None, min=1, help="cap on policy steps"),
                 every: int = typer.Option(1, min=1, help="render every K-th policy step")) -> None:
         """Drive the expert on one scenario: cameras, LiDAR top view and BEV side by side."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from datatools.inspect.preview import preview_episode
 
         png = png or out.lower().endswith(".png")
@@ -35,6 +36,7 @@ def register(app: typer.Typer) -> None:
     @handle_errors
     def scenarios() -> None:
         """List the scenario configs."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from datatools.sim.scenarios import list_scenarios
 
         for s in list_scenarios():

@@ -12,6 +12,7 @@ teacher_app = typer.Typer(help="Train the privileged Roach teacher: behaviour cl
 
 
 def _config(path: Optional[str]):
+    # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
     from distill.teacher.config import TeacherTrainConfig
 
     return TeacherTrainConfig.from_yaml(path)
@@ -38,6 +39,7 @@ def train(
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ) -> None:
     """Behaviour cloning of the expert on privileged BEV + measurements (resumable)."""
+    # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
     from distill.teacher.train import train_teacher
 
     r = train_teacher(data, out, _config(config), epochs=epochs, init_from=init, resume=resume, max_steps=max_steps,
@@ -67,6 +69,7 @@ def dagger(
     quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
 ) -> None:
     """From scratch: expert data (BEV-only), behaviour cloning, then DAgger rounds; prints per-round figures."""
+    # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
     from pathlib import Path
 
     from rich.table import Table
@@ -105,6 +108,7 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
     ) -> None:
         """Recompute the teacher taps + alpha/beta/value of a dataset with another teacher, into a new root."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
         from distill.teacher.featurize import featurize as run
 
         rep = run(root, teacher, out, batch=batch, progress=show_progress(quiet), num_threads=threads)

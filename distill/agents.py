@@ -15,14 +15,17 @@ def agent_factory(spec: str):
     """Returns (factory, display name)."""
     kind, _, arg = spec.partition(":")
     if spec == "expert":
+        # deferred: a spec imports only the policy it names (the expert and the constant agent need no torch)
         from datatools.sim.expert import RuleBasedExpert
         return functools.partial(RuleBasedExpert), "expert"
     if spec == "constant":
+        # deferred: a spec imports only the policy it names (the expert and the constant agent need no torch)
         from datatools.collect.baselines import ConstantPolicy
         return functools.partial(ConstantPolicy, 0.3, 0.0), "constant"
     if not arg and spec.endswith(".pt"):
         kind, arg = "teacher", spec
     if kind == "teacher":
+        # deferred: a spec imports only the policy it names (the expert and the constant agent need no torch)
         from distill.teacher.checkpoint import teacher_path
         from distill.teacher.policy import TeacherPolicy
         if not teacher_path(arg).is_file():
@@ -31,6 +34,7 @@ def agent_factory(spec: str):
     if kind == "distill":
         if not Path(arg).exists():
             raise NotFoundError(f"distill checkpoint {arg} not found")
+        # deferred: a spec imports only the policy it names (the expert and the constant agent need no torch)
         from distill.agent import DistillAgent
         return functools.partial(DistillAgent, arg), f"distill:{Path(arg).name}"
     raise DrivekitError(f"unknown agent {spec!r}; use {AGENT_HELP}")

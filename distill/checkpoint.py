@@ -19,6 +19,9 @@ from schemas.errors import DrivekitError, short_reason
 from .config import DistillConfig
 from .model import DistillModel, build_distill_model
 from .runs import RunFolder, save_state
+from schemas.bev import BevLayout
+from schemas.frame import FrameSchema
+from .teacher.model import RoachConfig, RoachNet
 
 CHECKPOINT_FORMAT = "drivekit.distill"
 CHECKPOINT_VERSION = 1
@@ -65,10 +68,6 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
 
 def model_from_checkpoint(ckpt: dict) -> DistillModel:
     """The trained DistillModel (student, adapters and the teacher they adapt), in eval mode."""
-    from schemas.bev import BevLayout
-    from schemas.frame import FrameSchema
-
-    from .teacher.model import RoachConfig, RoachNet
 
     schema = FrameSchema.from_dict(ckpt["frame_schema"])
     teacher = RoachNet(BevLayout.from_dict(ckpt["teacher"]["bev_layout"]),

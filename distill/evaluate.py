@@ -14,6 +14,7 @@ from schemas import FrameSchemaConfig
 from datatools.collect import CollectConfig, drive, plan_episodes
 from datatools.sim.benchmarks import load_benchmark
 from distill.metrics import EpisodeScore, infractions_of, summarize
+from datatools.inspect.preview import preview_episode
 
 EVAL_STORE_EVERY = 10 ** 9  # nothing is stored in closed-loop evaluation: only the first frame is assembled
 
@@ -80,7 +81,6 @@ def evaluate_policy(policy_factory, benchmark: str, split: str = "eval", *, use_
 
 def record_videos(policy_factory, cfg, plans, scores, out: Path) -> list[dict]:
     """Each plan driven again (same seed, same config) and written as out/<episode_id>.mp4, at 10 fps."""
-    from datatools.inspect.preview import preview_episode
 
     import sys
 

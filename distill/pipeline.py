@@ -14,6 +14,22 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from datatools.collect import CollectConfig, collect, plan_episodes
+from datatools.inspect.preview import preview_episode
+from datatools.inspect.render import render_frame_grid, save_png
+from datatools.sim.benchmarks import load_benchmark
+from datatools.store import open_dataset
+from datatools.store.convert import convert_dataset
+from datatools.store.location import DatasetLocation
+from distill.agents import agent_factory  # the same agent specs as `drivekit eval`
+from distill.config import DistillConfig
+from distill.evaluate import EvalResult, evaluate_policy, markdown_table
+from distill.study_summary import build_summary, load_episode_scores, write_results
+from distill.teacher.checkpoint import checkpoint_sha256
+from distill.teacher.config import TeacherTrainConfig
+from distill.teacher.dagger import run_dagger
+from distill.teacher.policy import TeacherPolicy
+from distill.train import train
 from schemas import ALL_TAPS, FrameSchemaConfig, default_cameras
 from schemas.config_loader import ConfigError, build, load_yaml_with_base
 from schemas.errors import DrivekitError
@@ -109,15 +125,6 @@ def distill_schema(exp: dict) -> FrameSchemaConfig:
 
 def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int | None = None, progress: bool = True,
               log=print, results_dir=None) -> StudyResult:
-    from datatools.collect import CollectConfig, collect, plan_episodes
-    from datatools.sim.benchmarks import load_benchmark
-    from datatools.store.convert import convert_dataset
-    from datatools.store.location import DatasetLocation
-    from distill.evaluate import evaluate_policy, markdown_table
-    from distill.teacher.config import TeacherTrainConfig
-    from distill.teacher.dagger import run_dagger
-    from distill.teacher.policy import TeacherPolicy
-
     t_start = time.perf_counter()
     exp = load_experiment(experiment) if isinstance(experiment, str) else experiment
     out = Path(out)
@@ -163,7 +170,6 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     zarr_root = out / "data" / "distill-zarr"
     pairs = load_benchmark(bench).split("train")
     plans = plan_episodes(pairs, _scaled(d["episodes"], scale), prefix="distill-")
-    from distill.teacher.checkpoint import checkpoint_sha256
 
     sha = checkpoint_sha256(teacher)
     cfg = CollectConfig(store_every=int(d.get("store_every", 5)), max_steps=d.get("max_steps"), schema=distill_schema(exp))
@@ -221,7 +227,6 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     eval_dir = out / "eval"
     results = []
     n_eval = _scaled(ev["episodes"], scale)
-    from distill.agents import agent_factory  # the same agent specs as `drivekit eval`
 
     specs = []
     for ref in ev.get("reference_agents", []):
@@ -236,7 +241,6 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     # agents also evaluated with the rule on top (row NAME+rule), e.g. DriveAdapter + rule as in the paper's Table 1
     specs += [(f"{name}+rule", f"distill:{runs[name]}", True) for name in ev.get("agents_with_rule", [])
               if name in runs]
-    from distill.evaluate import EvalResult
 
     for row, spec, rule in specs:
         done = eval_dir / row / "summary.json"
@@ -266,7 +270,6 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     (out / "results.json").write_text(json.dumps([r.to_dict() for r in results], indent=2))
 
     # figures with intervals: summary.json, results.md, ds.png (results_dir: also a copy to commit) ---------------
-    from distill.study_summary import build_summary, load_episode_scores, write_results
 
     rows = [(row, ROW_NAMES.get(row, row), rule, load_episode_scores(eval_dir / row)) for row, _, rule in specs]
     meta = {"experiment": exp["name"], "benchmark": bench, "split": ev.get("split", "eval"), "scale": scale,
@@ -284,14 +287,11 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     preview = None
     pv = exp.get("preview")
     if pv:
-        from datatools.inspect.preview import preview_episode
 
         log("[5/5] preview video of an expert episode")
         preview = str(out / "preview.mp4")
         preview_episode(pv["scenario"], int(pv["seed"]), preview, max_steps=pv.get("max_steps"),
                         every=int(pv.get("every", 1)))
-    from datatools.inspect.render import render_frame_grid, save_png
-    from datatools.store import open_dataset
 
     ds = open_dataset(zarr_root)
     save_png(render_frame_grid(ds.read_frame(min(5, len(ds) - 1)), ds.schema), out / "frame.png")
@@ -304,8 +304,6 @@ def _train_agent(name: str, zarr_root: str, teacher: str, run_dir: str, tr: dict
                  progress: bool) -> str:
     """Train one study agent: its recipe (configs/distill/NAME.yaml) with the experiment's study-size overrides
     (`train.student`, `train.adapter`); writes `done` beside the checkpoints when finished."""
-    from distill.config import DistillConfig
-    from distill.train import train
 
     cfg_a = DistillConfig.from_yaml(configs_dir() / "distill" / f"{name}.yaml")
     if tr.get("student"):
@@ -357,8 +355,6 @@ def _machine() -> dict:
 
 
 def _complete(root: Path, n: int) -> bool:
-    from datatools.store import open_dataset
-
     try:
         return open_dataset(root).episodes.num_rows >= n
     except DrivekitError:

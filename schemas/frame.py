@@ -16,6 +16,7 @@ import numpy as np
 from .bev import get_layout, BevLayout
 from .errors import FrameValueError, SchemaError
 from .taps import ALL_TAPS, tap_shapes
+from .errors import UnknownVersionError
 
 FRAME_SCHEMA_VERSION = 1
 
@@ -26,6 +27,7 @@ FRAME_SCHEMA_VERSION = 1
 #  jpeg       encoded image, lossy (bounded mean abs error, see tolerance)
 #  png        encoded image, lossless
 CODECS = ("raw", "mask", "f16", "jpeg", "png")
+IMAGE_CODECS = ("jpeg", "png")  # the codecs that encode a field as images, frame by frame
 
 RULE_IDS = {0: "none", 1: "vehicle_ahead", 2: "pedestrian_ahead", 3: "collision_imminent"}
 COMMANDS = {0: "follow", 1: "left", 2: "right", 3: "straight", 4: "change_left", 5: "change_right"}
@@ -259,7 +261,6 @@ class FrameSchema:
     def from_dict(d: dict) -> "FrameSchema":
         v = d.get("version")
         if v != FRAME_SCHEMA_VERSION:
-            from .errors import UnknownVersionError
             raise UnknownVersionError(f"frame schema version {v!r} is not known (this drivekit reads {FRAME_SCHEMA_VERSION})")
         return FrameSchema(FrameSchemaConfig.from_dict(d["config"]))
 

@@ -19,6 +19,7 @@ import pyarrow as pa
 
 from .errors import DatasetNotFoundError, SchemaError, UnknownVersionError
 from .frame import COMMANDS, RULE_IDS, FrameSchema, FRAME_SCHEMA_VERSION
+from .manifest_model import check_manifest
 
 # The dataset format version is the manifest's: 2 (Zarr core types + sharding, labelled tables, stats) for
 # every new dataset; 1 for datasets written before, which stay readable and extendable as they are, and which
@@ -74,7 +75,6 @@ class DatasetManifest:
         if sv != FRAME_SCHEMA_VERSION:
             raise UnknownVersionError(f"{source}: frame schema version {sv!r} is not known "
                                       f"(this drivekit reads version {FRAME_SCHEMA_VERSION}); upgrade drivekit")
-        from .manifest_model import check_manifest
         check_manifest(d, source)  # every member's type, in one place
         known = set(DatasetManifest.__dataclass_fields__)
         return DatasetManifest(**{k: v for k, v in d.items() if k in known})

@@ -4,6 +4,9 @@ Read from the source with `ast`, nothing is imported. An import inside a functio
 hiding an arrow in a function does not make it point the other way. The imports that break the rule today are listed
 below with the reason they are still there; the list may only shrink (a listed arrow that is gone fails the test too,
 so the list cannot go stale).
+
+A project import inside a function is either moved to the top of its file or says why it waits, on the line above it
+(or above the run of imports it opens) in a comment starting with `# deferred:`.
 """
 from __future__ import annotations
 
@@ -27,6 +30,10 @@ KNOWN_LOOPS = {
     ("datatools.store.dataset", "datatools.store.writer_process"),
     ("datatools.store.mcap_salvage", "datatools.store.mcap_shard"),
 }
+# folders whose function-level project imports may still go without a `# deferred:` reason (being restructured on
+# another branch); the list may only shrink, like the ones above
+KNOWN_UNEXPLAINED_DEFERRED = ("datatools/store/",)
+DEFERRED = "# deferred:"
 
 
 def _modules(root: Path) -> dict[str, Path]:
@@ -38,6 +45,16 @@ def _modules(root: Path) -> dict[str, Path]:
                 parts.pop()
             mods[".".join(parts)] = f
     return mods
+
+
+def _imported_names(node, package: str) -> list[str]:
+    if isinstance(node, ast.Import):
+        return [a.name for a in node.names]
+    base = node.module or ""
+    if node.level:
+        up = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+        base = ".".join(up + ([node.module] if node.module else []))
+    return [f"{base}.{a.name}" for a in node.names]
 
 
 def _resolve(name: str, mods) -> str | None:
@@ -62,20 +79,45 @@ def import_arrows(root: Path = ROOT) -> set[tuple[str, str]]:
         for node in ast.walk(tree):
             if id(node) in type_checking:
                 continue
-            names = []
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom):
-                base = node.module or ""
-                if node.level:
-                    up = package.split(".")[: len(package.split(".")) - (node.level - 1)]
-                    base = ".".join(up + ([node.module] if node.module else []))
-                names = [f"{base}.{a.name}" for a in node.names]
+            names = _imported_names(node, package) if isinstance(node, (ast.Import, ast.ImportFrom)) else []
             for name in names:
                 target = _resolve(name, mods)
                 if target and target != mod:
                     arrows.add((mod, target))
     return arrows
+
+
+def unexplained_deferred_imports(root: Path = ROOT) -> list[str]:
+    """`path:line` of every project import inside a function without a `# deferred:` reason on the line above it
+    or above the run of import statements it belongs to."""
+    mods = _modules(root)
+    found = set()
+    for mod, path in mods.items():
+        package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+        lines = path.read_text().splitlines()
+        tree = ast.parse("\n".join(lines), str(path))
+        for fn in ast.walk(tree):
+            if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            for owner in ast.walk(fn):
+                for block in ("body", "orelse", "finalbody"):
+                    stmts = getattr(owner, block, None)
+                    if not isinstance(stmts, list):
+                        continue
+                    run_start = None  # the first statement of the run of imports the current one belongs to
+                    for st in stmts:
+                        if not isinstance(st, (ast.Import, ast.ImportFrom)):
+                            run_start = None
+                            continue
+                        run_start = run_start or st
+                        if isinstance(owner, ast.If) and "TYPE_CHECKING" in ast.unparse(owner.test):
+                            continue
+                        if not any(_resolve(n, mods) for n in _imported_names(st, package)):
+                            continue
+                        above = {lines[s.lineno - 2].strip() for s in (st, run_start) if s.lineno >= 2}
+                        if not any(a.startswith(DEFERRED) for a in above):
+                            found.add(f"{path.relative_to(root).as_posix()}:{st.lineno}")
+    return sorted(found)
 
 
 def _loops(arrows) -> set[tuple[str, ...]]:
@@ -174,3 +216,26 @@ def test_checks_catch_a_planted_upward_import_and_loop(tmp_path):
     assert _loops(arrows) == {("datatools.b", "schemas.a")}
     up = {(a, b) for a, b in arrows if LAYERS.index(b.split(".")[0]) > LAYERS.index(a.split(".")[0])}
     assert up == {("schemas.a", "datatools.b")}
+
+
+def test_every_function_level_project_import_says_why_it_waits():
+    found = unexplained_deferred_imports()
+    new = [f for f in found if not f.startswith(KNOWN_UNEXPLAINED_DEFERRED)]
+    assert not new, (f"project imports inside functions without a reason: move each to the top of its file, or put "
+                     f"`{DEFERRED} <why>` on the line above it: {new}")
+    for folder in KNOWN_UNEXPLAINED_DEFERRED:
+        assert any(f.startswith(folder) for f in found), \
+            f"every import under {folder} says why it waits: remove it from KNOWN_UNEXPLAINED_DEFERRED"
+
+
+def test_checks_catch_a_planted_unexplained_deferred_import(tmp_path):
+    for pkg in LAYERS:
+        (tmp_path / pkg).mkdir()
+        (tmp_path / pkg / "__init__.py").write_text("")
+    (tmp_path / "schemas" / "a.py").write_text("X = 1\n")
+    (tmp_path / "datatools" / "b.py").write_text(
+        "def plain():\n    import json\n    from schemas.a import X\n\n"  # a stdlib import opens the run: no reason
+        "def explained():\n    # deferred: planted, with its reason\n    import json\n    from schemas.a import X\n\n"
+        "def typing_only():\n    from typing import TYPE_CHECKING\n    if TYPE_CHECKING:\n        from schemas import a\n\n"
+        "def later():\n    x = 1\n    from schemas import a\n    return x, a\n")
+    assert set(unexplained_deferred_imports(tmp_path)) == {"datatools/b.py:3", "datatools/b.py:17"}

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from datatools.sim.state import LINE_CONTINUOUS, LINE_CONTINUOUS_LINE, LINE_STRIPED, MapGeometry
+from schemas.errors import DrivekitError
 
 ROAD_BIT, BROKEN_BIT, SOLID_BIT = 1, 2, 4
 SUBPIXEL_BITS = 3  # OpenCV draws at 1/8 px so sub-pixel geometry survives the integer coordinates
@@ -164,7 +165,6 @@ class StaticMap:
         w = max(1, int(math.ceil((b[2] - b[0] + 2 * margin_m) * px_per_m)))
         h = max(1, int(math.ceil((b[3] - b[1] + 2 * margin_m) * px_per_m)))
         if w * h > MAX_RASTER_PIXELS * 1.01:
-            from schemas.errors import DrivekitError
             raise DrivekitError(f"map {self.name!r} needs a {w}x{h} raster at {px_per_m} px/m; "
                                 f"use StaticMap.raster_ppm() for a resolution that fits")
         affine = np.array([[px_per_m, 0.0, -px_per_m * x0], [0.0, -px_per_m, px_per_m * y1]])

@@ -17,6 +17,15 @@ from schemas.errors import DrivekitError
 from datatools.collect.plan import EpisodePlan
 from datatools.sim.policy import Observation, Policy, PolicyOutput, sensor_only
 from datatools.store.base import EpisodeMeta, EpisodeOutcome
+from schemas.frame import OBJECT_COLUMNS
+from datatools.sensors import EgoSensors
+from datatools.bev import BevRasterizer
+from datatools.sim.safety_rule import SafetyRule
+from datatools.bev import BevHistory
+from datatools.sensors import SensorSuite
+from datatools.sim.scenarios import make_scenario
+from datatools.sensors.imu import measurements as roach_measurements
+from datatools.bev.route import route_waypoints
 
 COLLECTOR_VERSION = 1
 
@@ -57,7 +66,6 @@ class NullSink(FrameSink):
 
 def objects_table(actors, rows: int) -> np.ndarray:
     """The privileged `objects` field: other road users (ego frame), nearest first, padded with zero rows."""
-    from schemas.frame import OBJECT_COLUMNS
 
     out = np.zeros((rows, len(OBJECT_COLUMNS)), np.float32)
     n = len(actors)
@@ -80,8 +88,6 @@ class BevOnlySensors:
     ray casting are skipped (fast privileged-only data for teacher training)."""
 
     def __init__(self, schema_config: FrameSchemaConfig, seed: int):
-        from datatools.sensors import EgoSensors
-
         self.ego = EgoSensors(seed=np.random.SeedSequence(seed).spawn(3)[2])  # SensorSuite's ego stream
         self.max_points = schema_config.lidar_max_points
 
@@ -96,15 +102,12 @@ class EpisodeRunner:
     """Drives one episode at a time in one simulator process; owns the BEV rasteriser and sensors."""
 
     def __init__(self, cfg: CollectConfig, policy: Policy, expert: Policy | None = None):
-        from datatools.bev import BevRasterizer
-
         self.cfg = cfg
         self.schema = FrameSchema(cfg.schema)
         self.policy = policy
         self.expert = expert
         self.rule = None
         if cfg.use_rule:
-            from datatools.sim.safety_rule import SafetyRule
             self.rule = SafetyRule()
         self.rasterizer = BevRasterizer(self.schema.layout)
         self.needs_sensors = bool(getattr(policy, "needs_sensors", not policy.privileged))
@@ -112,9 +115,6 @@ class EpisodeRunner:
 
     def run(self, plan: EpisodePlan, sink: FrameSink, worker: int = 0,
             on_frame: Callable[[], None] | None = None) -> EpisodeOutcome:
-        from datatools.bev import BevHistory
-        from datatools.sensors import SensorSuite
-        from datatools.sim.scenarios import make_scenario
 
         cfg = self.cfg
         sim = make_scenario(plan.scenario, plan.seed)
@@ -185,8 +185,6 @@ class EpisodeRunner:
 
     def _observe(self, scene, history, sensors, prev_triple, need_sensors: bool) -> Observation:
         bev = self.rasterizer.rasterize(scene, history)
-        from datatools.sensors.imu import measurements as roach_measurements
-        from datatools.bev.route import route_waypoints
 
         meas = roach_measurements(prev_triple, scene)
         sens = sensors.read(scene, prev_triple) if (sensors is not None and need_sensors) else {}

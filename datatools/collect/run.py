@@ -20,9 +20,12 @@ from typing import Callable
 
 from schemas import SHARDS_DIR, MANIFEST_NAME, EPISODES_NAME
 from schemas.errors import DrivekitError
-from datatools.collect.collector import CollectConfig, EpisodeRunner, COLLECTOR_VERSION
+from datatools.collect.collector import COLLECTOR_VERSION, CollectConfig, EpisodeRunner, NullSink
 from datatools.collect.plan import EpisodePlan, split_by_family
 from datatools.store.lock import holds_root_lock
+from datatools.store.location import DatasetLocation
+from datatools.store.writer import DatasetWriter, finalize_dataset
+from datatools.store.formats import parse_shard_id
 
 log = logging.getLogger(__name__)
 
@@ -49,8 +52,6 @@ class CollectSummary:
 
 def episodes_present(root: str) -> set[str]:
     """Episode ids held by committed shards (temp shards do not count); rebuilds the index first."""
-    from datatools.store.writer import finalize_dataset
-    from datatools.store.location import DatasetLocation
 
     loc = DatasetLocation(root)
     if not loc.exists(MANIFEST_NAME):
@@ -93,7 +94,6 @@ def _record_run(loc, m, previous, extra: dict, summary, resume: bool) -> None:
 
 def discard_temp_shards(root: str) -> int:
     """Remove the temp shards of a killed run (their episodes are driven again)."""
-    from datatools.store.location import DatasetLocation
 
     loc = DatasetLocation(root)
     names = loc.temp_shards()
@@ -115,15 +115,11 @@ def _worker_task(task_idx: int, plans: list[EpisodePlan], cfg: CollectConfig, ro
         sys.modules["torch"].set_num_threads(1)
     from contextlib import nullcontext
 
-    from datatools.collect.collector import NullSink
-    from datatools.store.writer import DatasetWriter
-
     policy = policy_factory()
     expert = expert_factory() if expert_factory is not None else None
     runner = EpisodeRunner(cfg, policy, expert)
     results = {"done": 0, "failed": 0, "frames": 0, "outcomes": {}, "failures": [], "episodes": []}
     if root is not None and retried:
-        from datatools.store.location import DatasetLocation
 
         for name in DatasetLocation(root).discard_temp_shards(task_idx):
             log.info("discarded %s: the partial shard of an earlier attempt of this task", name)
@@ -173,8 +169,6 @@ def collect(root: str, plans: list[EpisodePlan], cfg: CollectConfig, policy_fact
             backend: str = "local", encoder: str | None = None, append: bool = False) -> CollectSummary:
     """Drive `plans` and write them into the dataset at `root`; with `resume`, finish a killed run.
     encoder: "process" | "thread" | None (auto: a child process per worker while there is a core to spare)."""
-    from datatools.store.writer import finalize_dataset
-    from datatools.store.location import DatasetLocation
 
     t0 = time.perf_counter()
     root = str(root)
@@ -306,9 +300,6 @@ def _drive_ray(tasks, summary, t0, cfg, root, fmt, policy_factory, expert_factor
 
 
 def _next_worker_index(root: str) -> int:
-    from datatools.store.formats import parse_shard_id
-    from datatools.store.location import DatasetLocation
-
     workers = [p[0] for n in DatasetLocation(root).committed_shards() if (p := parse_shard_id(n))]
     return max(workers) + 1 if workers else 0
 

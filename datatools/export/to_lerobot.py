@@ -29,6 +29,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from . import ExportError
+from datatools.store import open_dataset
 
 CODEBASE_VERSION = "v3.0"
 CHUNK_SIZE = 1000  # files per chunk folder, as LeRobot
@@ -145,7 +146,6 @@ def _write_video(path: Path, frames: np.ndarray, fps: int) -> None:
 def export_lerobot(root, dst, *, repo_id: str = "drivekit/export", episodes: list[str] | None = None,
                    overwrite: bool = False, block: int = 64) -> dict:
     """Write the dataset at `root` (or the listed episodes) as a LeRobot v3.0 dataset at `dst`."""
-    from datatools.store import open_dataset
 
     dst = Path(dst)
     if dst.exists() and any(dst.iterdir()):

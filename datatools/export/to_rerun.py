@@ -27,6 +27,9 @@ import numpy as np
 from schemas.frame import RULE_IDS
 
 from . import ExportError, require
+from datatools.bev.colour import bev_colour
+from datatools.store import open_dataset
+from schemas.frame import OBJECT_COLUMNS
 
 BLOCK = 32
 ACTION_NAMES = ("throttle", "steer", "brake")
@@ -47,8 +50,6 @@ def export_rerun(root, out, *, episodes: list[str] | None = None, overwrite: boo
     """Write the dataset at `root` (or the listed episodes) as one Rerun recording at `out`.
     Returns counts: episodes, frames, and the number of entities logged per kind."""
     rr = require("rerun", "rerun")
-    from datatools.bev.colour import bev_colour
-    from datatools.store import open_dataset
 
     out = Path(out)
     if out.exists() and not overwrite:
@@ -152,8 +153,6 @@ def _log_frame(rr, rec, p: str, f: dict, cams, has: set, schema, bev_colour) -> 
 
 
 def _log_objects(rr, rec, p: str, objs: np.ndarray) -> None:
-    from schemas.frame import OBJECT_COLUMNS
-
     c = {n: i for i, n in enumerate(OBJECT_COLUMNS)}
     live = objs[objs[:, c["valid"]] > 0]
     if not len(live):

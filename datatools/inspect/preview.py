@@ -10,6 +10,8 @@ import numpy as np
 
 from schemas import FrameSchema, FrameSchemaConfig
 from datatools.inspect.render import banner_strip, bev_colour, frame_lines, text_panel
+from datatools.collect import CollectConfig, EpisodeRunner, EpisodePlan
+from datatools.sim.expert import RuleBasedExpert
 
 PANEL = 192  # px per panel row
 OUTCOME_SECONDS = 2.0  # the last frames of a video that state the episode's outcome
@@ -79,9 +81,6 @@ def preview_episode(scenario: str, seed: int, out, *, png: bool = False, max_ste
     (+ the safety rule) drives; `policy` and `cfg` (a CollectConfig, e.g. closed-loop evaluation's) drive
     any agent exactly as the collector would (a sensor-only agent still sees only its sensors)."""
     from dataclasses import replace
-
-    from datatools.collect import CollectConfig, EpisodeRunner, EpisodePlan
-    from datatools.sim.expert import RuleBasedExpert
 
     if cfg is None:
         cfg = CollectConfig(max_steps=max_steps, schema=(schema_config or FrameSchemaConfig()).with_(taps=()))

@@ -12,6 +12,7 @@ import numpy as np
 from schemas import COMMANDS, RULE_IDS, FrameSchema, SchemaError
 from schemas.errors import DrivekitError, disk_full, is_disk_full, short_reason
 from datatools.bev.colour import BEV_COLOURS, bev_colour  # noqa: F401 (the palette, shared with viewers)
+from datatools.store.reader import DatasetReader, open_dataset
 
 TILE = 192
 CAMERA_HEIGHT = 144
@@ -186,7 +187,6 @@ def export_episode_video(root, episode_id: str, path, fps: float | None = None, 
     `on_frame(done, total)`, if given, after each frame."""
     import imageio.v2 as imageio
 
-    from datatools.store.reader import DatasetReader, open_dataset
     ds = root if isinstance(root, DatasetReader) else open_dataset(root)
     fps = fps or ds.manifest.fps or 2.0
     fields = [f.name for f in ds.schema if not f.name.startswith("teacher.cnn")

@@ -11,6 +11,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from datatools.sim.state import SceneState
+from schemas import FrameSchema
 
 
 @dataclass
@@ -46,7 +47,6 @@ class Policy(Protocol):
 
 def sensor_only(obs: Observation) -> Observation:
     """The observation a sensor-only agent may see: no BEV, no scene state, no privileged sensor field."""
-    from schemas import FrameSchema
 
     privileged = {f.name for f in FrameSchema().fields.values() if f.privileged}
     sensors = {k: v for k, v in obs.sensors.items()

@@ -35,6 +35,7 @@ from ..runs import RunFolder, plot_curves, read_metrics
 from .config import TeacherTrainConfig
 from .policy import TeacherPolicy
 from .train import train_teacher
+from distill.evaluate import evaluate_policy
 
 
 class MixturePolicy:
@@ -108,7 +109,6 @@ def evaluate_teacher(checkpoint: str, benchmark: str, split: str = "eval", *, ep
                      use_rule: bool = True, workers: int = 1, out_dir=None, progress: bool = True,
                      subset_dir: Path | None = None) -> dict:
     """Closed-loop summary of a teacher checkpoint (distill.evaluate); `episodes`: an even spread of the split."""
-    from distill.evaluate import evaluate_policy
 
     bench = benchmark
     if episodes is not None:

@@ -11,13 +11,13 @@ from schemas.taps import ALL_TAPS
 
 from ..runs import StepProgress
 from .policy import TeacherPolicy
+from datatools.store.featurize import default_featurized_root, featurize_dataset
+from datatools.store.location import DatasetLocation
 
 
 def featurize(root, teacher_path: str | os.PathLike, out=None, *, taps: tuple[str, ...] = ALL_TAPS,
               batch: int = 64, progress: bool = True, num_threads: int | None = None):
     """Write a copy of `root` whose teacher fields come from `teacher_path` (default: a new root beside it)."""
-    from datatools.store.featurize import default_featurized_root, featurize_dataset
-    from datatools.store.location import DatasetLocation
 
     manifest = DatasetLocation(root).read_manifest()
     teacher = TeacherPolicy(teacher_path, expected_layout=manifest.frame_schema.layout, taps=taps,
