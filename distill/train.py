@@ -12,11 +12,12 @@ Per batch (paper Sec. 3, losses in distill/losses.py):
     torchrun --nproc-per-node 2 -m cli.main distill train CONFIG ...      DDP (gloo on CPU): each rank trains on
                                                                           its share of the batches
 
-The output folder holds last.pt (everything a resume needs: model, optimizer, scheduler, step, RNG states,
-config, teacher sha256, frame schema), best.pt (lowest validation loss; weights only, no optimizer state),
-config.yaml, metrics.jsonl (one
-record per step, plus validation records), curves/<term>.png and, with TensorBoard installed, tensorboard/
-(`tensorboard --logdir <out>/tensorboard`). Checkpoints are written atomically.
+The output folder is a run folder of distill/runs.py, the layout teacher BC writes too: last.pt (everything a
+resume needs: model, optimizer, scheduler, step, RNG states, config, teacher sha256, frame schema), best.pt
+(lowest validation loss; weights only, no optimizer state), config.yaml (the recipe and, under `run:`, the
+command's knobs), metrics.jsonl (one record per step, plus validation records), curves/<term>.png, summary.json
+and, with TensorBoard installed, tensorboard/ (`tensorboard --logdir <out>/tensorboard`). Checkpoints are
+written atomically.
 The schedule follows the configured epochs (or `optim.schedule_steps`); --max-steps only stops early, so a run
 stopped by --max-steps and resumed takes exactly the steps of an uninterrupted one.
 """
@@ -30,7 +31,6 @@ import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler

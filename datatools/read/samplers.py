@@ -13,13 +13,21 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 import numpy as np
 from torch.utils.data import Sampler
 
-if TYPE_CHECKING:  # the samplers only read a dataset's index; DriveDataset builds its loader from them
-    from .dataset import DriveDataset
+
+class IndexedFrames(Protocol):
+    """What a sampler reads of a dataset (DriveDataset has it): its sample count, the storage row of each sample
+    (`anchors`: indices into `ds`, the opened dataset with `shard_of`, `row`, `shard_names` and `block_rows(i)`).
+    Stated here so that the samplers need not import the torch dataset that builds its loader from them."""
+
+    ds: Any
+    anchors: np.ndarray
+
+    def __len__(self) -> int: ...
 
 
 class EpochBatchSampler(Sampler[list[int]]):
@@ -60,7 +68,7 @@ class ChunkBatchSampler(EpochBatchSampler):
                       least 1); more mixing costs more decoding per sample
     """
 
-    def __init__(self, dataset: DriveDataset, batch_size: int, shuffle: bool = True, seed: int = 0,
+    def __init__(self, dataset: IndexedFrames, batch_size: int, shuffle: bool = True, seed: int = 0,
                  drop_last: bool = False, blocks_per_batch: int | None = None, num_replicas: int = 1, rank: int = 0):
         super().__init__(batch_size, shuffle, seed, drop_last, num_replicas, rank)
         self.dataset = dataset
@@ -106,7 +114,7 @@ class UniformBatchSampler(EpochBatchSampler):
     """Uniform random batches (a fresh permutation of every index per epoch, cut into batches). Each batch is
     sorted into storage order, which changes how it is read, not which samples it holds."""
 
-    def __init__(self, dataset: DriveDataset, batch_size: int, shuffle: bool = True, seed: int = 0,
+    def __init__(self, dataset: IndexedFrames, batch_size: int, shuffle: bool = True, seed: int = 0,
                  drop_last: bool = False, num_replicas: int = 1, rank: int = 0):
         super().__init__(batch_size, shuffle, seed, drop_last, num_replicas, rank)
         self.n = len(dataset)
