@@ -35,6 +35,7 @@ from torch.utils.data import DataLoader
 from datatools.read import DriveDataset
 from datatools.read.samplers import ChunkBatchSampler
 from datatools.store import open_dataset
+from schemas.actions import beta_mode
 from schemas.errors import DrivekitError, NonFiniteValueError, SchemaError, TeacherMismatchError
 from schemas.manifest import atomic_write_bytes
 
