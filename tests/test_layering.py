@@ -26,13 +26,10 @@ DATATOOLS_ORDER = ["sim", "bev", "sensors", "store", "read", "collect", "inspect
 KNOWN_UPWARD_DATATOOLS: dict = {
 }
 # import loops between modules (counting imports inside functions), each as a sorted tuple of modules
-KNOWN_LOOPS = {
-    ("datatools.store.dataset", "datatools.store.writer_process"),
-    ("datatools.store.mcap_salvage", "datatools.store.mcap_shard"),
-}
-# folders whose function-level project imports may still go without a `# deferred:` reason (being restructured on
-# another branch); the list may only shrink, like the ones above
-KNOWN_UNEXPLAINED_DEFERRED = ("datatools/store/",)
+KNOWN_LOOPS: set = set()
+# folders whose function-level project imports may still go without a `# deferred:` reason; the list may only
+# shrink, like the ones above (empty: every such import says why it waits)
+KNOWN_UNEXPLAINED_DEFERRED: tuple[str, ...] = ()
 DEFERRED = "# deferred:"
 
 
@@ -170,7 +167,7 @@ def _upward(arrows, order, depth):
 def test_import_scan_sees_a_known_arrow_inside_a_function():
     # the scan itself must find imports inside functions, or every check below would pass vacuously
     arrows = import_arrows()
-    assert ("datatools.store.dataset", "datatools.store.writer_process") in arrows  # imported inside a method
+    assert ("datatools.store.mcap.channels", "datatools.bev.colour") in arrows  # imported inside a method
     assert ("cli.main", "schemas.manifest") in arrows  # imported inside a function too
     assert ("cli.main", "cli.dataset_cmds") in arrows  # `from cli import dataset_cmds` names a module
 

@@ -7,6 +7,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from schemas import FrameSchema
+from schemas.frame import IMAGE_CODECS  # noqa: F401  (re-exported: the store's modules import it from here)
 
 
 @dataclass
@@ -155,9 +156,6 @@ class ShardReader(Protocol):
     def __enter__(self) -> "ShardReader": ...
 
     def __exit__(self, *exc) -> None: ...
-
-
-IMAGE_CODECS = ("jpeg", "png")  # the field codecs stored as encoded image bytes
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,8 @@ from schemas.bev import BevLayout
 from schemas.errors import DrivekitError, SchemaError, TeacherMismatchError, short_reason
 from schemas.manifest import DatasetManifest, atomic_write_bytes
 
+from datatools.store.location import DatasetLocation  # a local folder or an fsspec URL (s3://...)
+
 from ..runs import RunFolder
 from .model import RoachConfig, RoachNet
 
@@ -139,8 +141,6 @@ def check_teacher_matches(path: str | os.PathLike, dataset: DatasetManifest | st
     if isinstance(dataset, DatasetManifest):
         manifest, where, root = dataset, "the dataset", "ROOT"
     else:
-        from datatools.store.location import DatasetLocation  # a local folder or an fsspec URL (s3://...)
-
         manifest, where, root = DatasetLocation(dataset).read_manifest(), f"the dataset at {dataset}", str(dataset)
     sha = checkpoint_sha256(path)
     if not manifest.teacher_sha256:
