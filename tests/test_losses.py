@@ -229,20 +229,23 @@ def test_bad_override_target_is_refused(tmp_path, value):
 
 
 # ---------------------------------------------------------------- gaps the mutation run (scripts/mutation.sh) found
-def test_beta_mode_torch_matches_schemas_beta_mode_on_every_branch_and_boundary():
+def test_beta_mode_on_tensors_matches_beta_mode_on_arrays_on_every_branch_and_boundary():
     import numpy as np
 
-    from distill.losses import beta_mode_torch
-    from schemas.actions import beta_mode
+    from schemas.actions import beta_mode  # the one beta_mode: numpy arrays and torch tensors alike
 
     # both > 1 (the mode; 1.2/1.2 has alpha + beta - 2 < 1), alpha exactly 1, beta exactly 1, one side in (1, 2],
     # both <= 1 (the mean)
     pairs = [(3.0, 2.0), (1.5, 3.0), (1.2, 1.2), (2.5, 1.5), (1.0, 3.0), (0.5, 1.5), (3.0, 1.0), (1.5, 0.5),
              (0.5, 0.8), (1.0, 1.0)]
-    a = torch.tensor([p[0] for p in pairs])
+    a = torch.tensor([p[0] for p in pairs], requires_grad=True)
     b = torch.tensor([p[1] for p in pairs])
-    expected = beta_mode(a.numpy(), b.numpy())
-    assert np.allclose(beta_mode_torch(a, b).numpy(), expected, atol=1e-6)
+    expected = beta_mode(a.detach().numpy(), b.numpy())
+    got = beta_mode(a, b)
+    assert isinstance(got, torch.Tensor) and got.dtype == a.dtype
+    assert np.allclose(got.detach().numpy(), expected, atol=1e-6)
+    got[:4].sum().backward()  # the loss drives the mode branch: its gradient reaches alpha
+    assert a.grad is not None and bool((a.grad[:4] != 0).all())
     # and by hand where the branches meet
     assert expected[:5].tolist() == pytest.approx([2 / 3, 0.5 / 2.5, 0.5, 1.5 / 2, 0.0])
     assert expected[6] == 1.0 and expected[8] == pytest.approx(0.5 / 1.3)
