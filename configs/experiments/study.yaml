@@ -27,11 +27,11 @@ distill_data:
   cameras: {width: 64, height: 48}
   lidar_max_points: 2048
 train:
-  # 480 steps of batch 8 (3840 samples, about 1.5 passes over the 36 episodes' frames). The second run trained
-  # 240 (less than one pass); the study-levers experiment then found the recipe's two suspects (the rule's brake
-  # target, the previous-action input) were not why DriveAdapter stops or leaves the road: both variants drove
-  # worse (results/study-levers). Undertraining is the lever this run tests.
-  max_steps: 480
+  # 240 steps of batch 8 (less than one pass over the 36 episodes' frames). 480 steps lowered DriveAdapter's
+  # validation loss (3.58 -> 3.15) but not its closed-loop DS: +0.9 [-5.6, 7.6] over 45 paired episodes, same
+  # teacher and data (results/study-steps). The study-levers experiment found the rule's brake target and the
+  # previous-action input were not why it fails either (results/study-levers).
+  max_steps: 240
   batch_size: 8
   threads: 1                  # torch intra-op threads per training process
   parallel: 2                 # agents trained at a time (one process each)
