@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TEXT_SUFFIXES = {".py", ".md", ".rst", ".txt", ".yaml", ".yml", ".toml", ".cfg", ".ini", ".sh", ".proto", ".json"}
 SKIP_DIRS = {".git", ".venv", "venv", "__pycache__", ".pytest_cache", "build", "dist", "node_modules"}
 # reports drivekit writes into an output folder: mentioned as names, not cited as documents
-OUTPUT_NAMES = {"openloop.md", "summary.md", "results.md"}
+OUTPUT_NAMES = {"openloop.md", "summary.md", "results.md", "compare.md"}  # compare.md: scripts/compare_eval.py
 
 CITATION = re.compile(
     r"(?<![\w/.:-])"                       # start of a path token (not inside a word, a path or a URL)
@@ -106,7 +106,7 @@ def test_the_scan_reads_the_project_and_its_citations():
 
 def test_output_names_are_written_by_drivekit():
     # OUTPUT_NAMES may only hold names the code writes, so the exception cannot hide a real citation
-    code = "\n".join(p.read_text() for pkg in ("distill", "cli", "datatools") for p in (ROOT / pkg).rglob("*.py"))
+    code = "\n".join(p.read_text() for pkg in ("distill", "cli", "datatools", "scripts") for p in (ROOT / pkg).rglob("*.py"))
     for name in OUTPUT_NAMES:
         assert f'"{name}"' in code, f"{name} is in OUTPUT_NAMES but no code writes it"
 
