@@ -876,9 +876,10 @@ def test_a_foreign_shard_under_an_existing_name_is_reported_and_quarantined(trai
     shutil.copytree(foreign, target) if foreign.is_dir() else shutil.copy(foreign, target)
 
     r = invoke("validate", root)
-    rec = record("tables", f"foreign {fmt} shard under an existing name: validate", r)
-    assert r["rc"] != 0 and not rec["traceback"], r["output"]
     lines = [ln for ln in r["output"].splitlines() if victim in ln]
+    # validate's answer is its report: one line of it names the foreign shard (as the other damage cases count it)
+    rec = record("tables", f"foreign {fmt} shard under an existing name: validate", {**r, "error_lines": lines})
+    assert r["rc"] != 0 and not rec["traceback"], r["output"]
     assert len(lines) == 1 and "another dataset" in lines[0], r["output"]
 
     for args, what in (((("show", root, "--frame", 0, "-o", tmp_path / "f.png")), "show"), (("info", root), "info")):
