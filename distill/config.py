@@ -21,6 +21,7 @@ TARGETS = ("bev", "cnn2", "cnn4", "cnn6", "latent", "action")
 # The paper's CNN-i counts Roach's convs from 1; our taps count from 0 (cnn0..cnn5).
 TARGET_TAP = {"cnn2": "cnn1", "cnn4": "cnn3", "cnn6": "cnn5", "latent": "latent"}
 ADAPTERS = ("all", "early", "late", "none")
+ADAPTER_INITS = ("default", "identity")
 CAMERA_LIFTS = ("ipm", "lss")
 
 
@@ -77,6 +78,10 @@ class AdapterConfig:
     raw_stack_channels: tuple = (32, 32, 64, 64, 128, 128)
     raw_proj_dim: int = 1024  # projection of the flattened last raw feature, fed to the 1D adapters
     head_hidden: int = 256  # hidden size of the student's own heads (latent / action targets)
+    # how a new adapter starts: "default" (torch's initialisation: at step 0 an adapter's output is a random
+    # projection of [H_i; F_i]) | "identity" (its output is H_i exactly, so at step 0 DriveAdapter drives as the
+    # student + frozen teacher; the residual branch's last BatchNorm starts at 0, the output projection at [I, 0])
+    init: str = "default"
 
 
 @dataclass
@@ -118,6 +123,7 @@ class DistillConfig:
         one_of("student.camera_lift", self.student.camera_lift, CAMERA_LIFTS)
         one_of("optim.schedule", self.optim.schedule, ("cosine", "constant"))
         one_of("sampler", self.sampler, ("chunk", "uniform"))
+        one_of("adapter.init", self.adapter.init, ADAPTER_INITS)
         if len(self.adapter.raw_stack_channels) != len(CONV_TAPS):
             raise ConfigError(f"config {self.name!r}: adapter.raw_stack_channels needs {len(CONV_TAPS)} entries")
         if not (self.student.use_lidar or self.student.use_cameras):

@@ -209,3 +209,39 @@ def test_previous_action_input_off_makes_the_model_blind_to_the_last_action(batc
     torch.testing.assert_close(prev_changed, same, rtol=0, atol=0)
     assert not torch.allclose(speed_changed, same)  # the rest of the measurements is still read
     assert not torch.allclose(outputs[True][1], outputs[True][0])  # the default reads the previous action
+
+
+@pytest.mark.parametrize("raw_bev_feature", [True, False])
+def test_identity_init_starts_as_the_frozen_teacher_and_still_learns(batch, raw_bev_feature):
+    teacher = fresh_teacher()
+    ident = AdapterConfig(**{**SMALL.__dict__, "init": "identity"})
+    model = DriveAdapter(teacher, RAW, DistillConfig(adapter=ident, raw_bev_feature=raw_bev_feature))
+    ref = teacher(batch["bev"], batch["meas"], return_taps=True)
+    for mode in ("train", "eval"):  # BatchNorm reads batch statistics in one, running ones in the other
+        model.train(mode == "train")
+        with torch.no_grad():
+            out = run(model, batch)
+        torch.testing.assert_close(out["alpha"], ref["alpha"], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(out["beta"], ref["beta"], rtol=1e-5, atol=1e-6)
+        for tap in ("cnn0", "cnn3", "cnn5", "latent", "policy_head"):
+            torch.testing.assert_close(out["taps"][tap], ref["taps"][tap], rtol=1e-5, atol=1e-6)
+    # torch's default initialisation does not start at the teacher
+    default = DriveAdapter(fresh_teacher(), RAW, config(raw_bev_feature=raw_bev_feature)).eval()
+    with torch.no_grad():
+        assert not torch.allclose(run(default, batch)["alpha"], ref["alpha"], rtol=1e-3, atol=1e-4)
+    # one step of the action loss moves the adapters off the identity (the zeroed parts get gradient)
+    model.train()
+    opt = torch.optim.SGD(model.trainable_parameters(), lr=0.1)
+    loss = run(model, batch)["alpha"].sum() + run(model, batch)["beta"].sum()
+    loss.backward()
+    assert model.adapters["cnn2"].bn2.weight.grad.abs().sum() > 0
+    assert model.adapters["latent"].fc2.weight.grad[:, 256:].abs().sum() > 0
+    opt.step()
+    with torch.no_grad():
+        assert not torch.allclose(run(model.eval(), batch)["alpha"], ref["alpha"], rtol=1e-3, atol=1e-4)
+
+
+def test_adapter_init_refuses_an_unknown_value():
+    from distill.config import ConfigError
+    with pytest.raises(ConfigError, match="adapter.init"):
+        DistillConfig(adapter=AdapterConfig(init="zeros")).validate()

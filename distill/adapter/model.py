@@ -83,13 +83,14 @@ class DriveAdapter(nn.Module):
             last_hw = shapes[CONV_TAPS[-1]][1] * shapes[CONV_TAPS[-1]][2]
             self.raw_pyramid = RawFeaturePyramid(raw_channels + 1, raw_ch, raw_ch[-1] * last_hw, proj)
         self.adapters = nn.ModuleDict()
+        identity = config.adapter.init == "identity"
         for tap in self.adapted:
             if tap in CONV_TAPS:
                 c = shapes[tap][0]
                 extra = raw_ch[CONV_TAPS.index(tap)] if self.use_raw_in_adapters else 0
-                self.adapters[tap] = Adapter2d(c + extra, c)
+                self.adapters[tap] = Adapter2d(c + extra, c, identity)
             else:
-                self.adapters[tap] = Adapter1d(HIDDEN + (proj if self.use_raw_in_adapters else 0), HIDDEN)
+                self.adapters[tap] = Adapter1d(HIDDEN + (proj if self.use_raw_in_adapters else 0), HIDDEN, identity)
         self.target_head = None
         if target_tap in CONV_TAPS:
             i = CONV_TAPS.index(target_tap)

@@ -32,7 +32,7 @@ class SqueezeExcitation(nn.Module):
 
 
 class Adapter2d(nn.Module):
-    def __init__(self, in_channels: int, out_channels: int):
+    def __init__(self, in_channels: int, out_channels: int, identity_init: bool = False):
         super().__init__()
         mid = max(1, in_channels // 4)
         self.conv1 = nn.Conv2d(in_channels, mid, 3, padding=1)
@@ -41,6 +41,14 @@ class Adapter2d(nn.Module):
         self.bn2 = nn.BatchNorm2d(in_channels)
         self.se = SqueezeExcitation(in_channels)
         self.out_conv = nn.Conv2d(in_channels, out_channels, 1)
+        if identity_init:
+            # the residual branch starts at 0 (its last BN scale), the projection keeps the first out_channels
+            # inputs (H_i, post-ReLU, so the closing ReLU passes it unchanged): the adapter starts as H_i -> H_i
+            nn.init.zeros_(self.bn2.weight)
+            with torch.no_grad():
+                self.out_conv.weight.zero_()
+                self.out_conv.weight[:, :, 0, 0] = torch.eye(out_channels, in_channels)
+                self.out_conv.bias.zero_()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.bn2(self.conv2(torch.relu(self.bn1(self.conv1(x)))))
@@ -49,10 +57,19 @@ class Adapter2d(nn.Module):
 
 
 class Adapter1d(nn.Module):
-    def __init__(self, in_dim: int, out_dim: int = 256):
+    def __init__(self, in_dim: int, out_dim: int = 256, identity_init: bool = False):
         super().__init__()
         self.fc1 = nn.Linear(in_dim, 2 * in_dim)
         self.fc2 = nn.Linear(2 * in_dim, out_dim)
+        if identity_init:
+            # the first out_dim hidden units copy H (post-ReLU), the output reads only them; the other units keep
+            # torch's initialisation and start to count once fc2's zero columns learn
+            with torch.no_grad():
+                self.fc1.weight[:out_dim] = torch.eye(out_dim, in_dim)
+                self.fc1.bias[:out_dim] = 0
+                self.fc2.weight.zero_()
+                self.fc2.weight[:, :out_dim] = torch.eye(out_dim)
+                self.fc2.bias.zero_()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.relu(self.fc2(torch.relu(self.fc1(x))))
