@@ -126,6 +126,12 @@ class ShardReader(Protocol):
         """Stored bytes per field; None when the format cannot tell them apart."""
         ...
 
+    @property
+    def identity(self) -> dict:
+        """What the writer stamped into the shard to say whose it is (datatools.store.identity: the dataset's
+        `dataset_id` and its frame schema's `schema_sha256`, as strings); {} for a shard written without one."""
+        ...
+
     def chunk_tasks(self, names, rows) -> list[Callable[[], object]]:
         """Callables that fetch and decode what reading `rows` of `names` needs, for values.run_tasks to run
         concurrently across shards before read_fields; empty when there is nothing to fetch ahead."""

@@ -38,13 +38,16 @@ def dataset_identity(manifest) -> dict[str, str]:
     return out
 
 
-def shard_identity(reader) -> dict[str, str]:
-    """The identity a shard reader found in its shard; {} for a shard written without one."""
-    meta = getattr(reader, "meta", None)  # a Zarr shard's group attributes
-    found = meta.get("dataset") if isinstance(meta, dict) else getattr(reader, "shard_meta", None)  # MCAP
+def identity_fields(found) -> dict[str, str]:
+    """The identity keys of a shard's stamped record (Zarr group attribute or MCAP metadata); {} for none."""
     if not isinstance(found, dict):
         return {}
     return {k: found[k] for k in IDENTITY_KEYS if isinstance(found.get(k), str)}
+
+
+def shard_identity(reader) -> dict[str, str]:
+    """The identity a shard reader found in its shard (ShardReader.identity); {} for a shard written without one."""
+    return reader.identity
 
 
 def identity_mismatch(manifest, reader) -> str | None:

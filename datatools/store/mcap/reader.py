@@ -21,6 +21,7 @@ from schemas.errors import CorruptShardError, DatasetNotFoundError, DrivekitErro
 from schemas.frame import FrameSchema
 from schemas.manifest import SHARD_VERSION
 from ..base import IMAGE_CODECS, EncodedImage, EpisodeRecord
+from ..identity import identity_fields
 from ..values import BLOCK_ROWS, place_values
 from .channels import FRAME_TOPIC, ChannelPlan, ImageTopic
 from .scan import (EPISODE_META, EPISODES_META, RECORDS_ATTACHMENT, SHARD_META, chunk_bytes, iter_chunk_messages,
@@ -101,7 +102,7 @@ class McapShardReader:
         if SHARD_META not in metas or EPISODES_META not in metas:
             raise CorruptShardError(f"{self.name}: no {SHARD_META}/{EPISODES_META} metadata (not a drivekit shard)")
         shard = metas[SHARD_META][0]
-        self.shard_meta = shard  # (the dataset identity: datatools.store.identity)
+        self.shard_meta = shard
         if shard.get("shard_version") != str(SHARD_VERSION):
             raise UnknownVersionError(f"{self.name}: shard version {shard.get('shard_version')!r} is not known "
                                       f"(this drivekit reads {SHARD_VERSION})")
@@ -283,6 +284,11 @@ class McapShardReader:
     def block_rows(self) -> int:
         """Rows a batch reads together: messages of consecutive frames share chunks."""
         return BLOCK_ROWS
+
+    @property
+    def identity(self) -> dict:
+        """The dataset id and schema hash of the `drivekit.shard` metadata record ({} when not stamped)."""
+        return identity_fields(self.shard_meta)
 
     @property
     def stats(self) -> None:

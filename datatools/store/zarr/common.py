@@ -22,6 +22,7 @@ from schemas import CorruptShardError, FrameSchema, SchemaError, UnknownVersionE
 
 from ..base import EncodedImage, EpisodeMeta, EpisodeRecord
 from ..formats import tmp_name
+from ..identity import identity_fields
 
 FORMAT = "zarr"
 ATTR_KEY = "drivekit"
@@ -148,6 +149,11 @@ class ReaderCommon:
     @property
     def num_frames(self) -> int:
         return self._num_frames
+
+    @property
+    def identity(self) -> dict:
+        """The `drivekit.dataset` group attribute's dataset id and schema hash ({} when not stamped)."""
+        return identity_fields(self.meta.get("dataset"))
 
     def _rows(self, rows) -> np.ndarray:
         if rows is None:
