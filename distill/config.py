@@ -50,6 +50,10 @@ class LossConfig:
     seg_weight: float = 1.0
     seg_bce_weight: float = 1.0
     seg_dice_weight: float = 1.0
+    # which classes the dice term averages over, per sample: "all" of the layout's seg classes, or only those
+    # "present" in that sample's ground truth (a class never drawn, e.g. highway-env's pedestrians and traffic
+    # lights, then no longer dilutes the small vehicle classes' gradient; BCE still sees every class)
+    seg_dice_classes: str = "all"
 
 
 @dataclass
@@ -124,6 +128,7 @@ class DistillConfig:
         one_of("optim.schedule", self.optim.schedule, ("cosine", "constant"))
         one_of("sampler", self.sampler, ("chunk", "uniform"))
         one_of("adapter.init", self.adapter.init, ADAPTER_INITS)
+        one_of("loss.seg_dice_classes", self.loss.seg_dice_classes, ("all", "present"))
         if len(self.adapter.raw_stack_channels) != len(CONV_TAPS):
             raise ConfigError(f"config {self.name!r}: adapter.raw_stack_channels needs {len(CONV_TAPS)} entries")
         if not (self.student.use_lidar or self.student.use_cameras):

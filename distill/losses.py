@@ -84,18 +84,24 @@ def action_kl_loss(alpha_p: torch.Tensor, beta_p: torch.Tensor, alpha_t: torch.T
 
 
 def bev_seg_loss(logits: torch.Tensor, target: torch.Tensor, bce_weight: float = 1.0, dice_weight: float = 1.0,
-                 eps: float = 1.0) -> torch.Tensor:
+                 eps: float = 1.0, dice_classes: str = "all") -> torch.Tensor:
     """Per-class BCE (mean over pixels) + dice (1 - (2 |P T| + eps) / (|P| + |T| + eps) per class and sample).
 
     logits, target: (B, K, H, W); target binary (bool or 0/1). eps = 1 keeps an empty class with an empty
-    prediction at zero dice loss (highway-env never draws pedestrians or traffic lights).
+    prediction at zero dice loss (highway-env never draws pedestrians or traffic lights). dice_classes
+    "present": the dice term of each sample averages over the classes its target holds (none: 0).
     """
     t = target.float()
     bce = F.binary_cross_entropy_with_logits(logits, t, reduction="none").mean((2, 3))  # (B, K)
     p = logits.sigmoid()
     inter = (p * t).sum((2, 3))
-    dice = 1 - (2 * inter + eps) / (p.sum((2, 3)) + t.sum((2, 3)) + eps)
-    return bce_weight * bce.mean() + dice_weight * dice.mean()
+    dice = 1 - (2 * inter + eps) / (p.sum((2, 3)) + t.sum((2, 3)) + eps)  # (B, K)
+    if dice_classes == "present":
+        present = (t.sum((2, 3)) > 0).float()
+        dice_term = ((dice * present).sum(1) / present.sum(1).clamp(min=1)).mean()
+    else:
+        dice_term = dice.mean()
+    return bce_weight * bce.mean() + dice_weight * dice_term
 
 
 def distill_loss(out: dict, batch: dict, config) -> dict[str, torch.Tensor]:
@@ -116,7 +122,7 @@ def distill_loss(out: dict, batch: dict, config) -> dict[str, torch.Tensor]:
                                          override, None, lc.action_weight, lc.override_accel_beta)
     if config.seg_loss and "seg_target" in batch and out.get("seg_logits") is not None:
         terms["seg"] = lc.seg_weight * bev_seg_loss(out["seg_logits"], batch["seg_target"], lc.seg_bce_weight,
-                                                    lc.seg_dice_weight)
+                                                    lc.seg_dice_weight, dice_classes=lc.seg_dice_classes)
     if not terms:
         ref = out["alpha"]
         terms["total"] = ref.sum() * 0.0

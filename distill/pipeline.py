@@ -303,7 +303,7 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
 def _train_agent(name: str, zarr_root: str, teacher: str, run_dir: str, tr: dict, scale: float,
                  progress: bool) -> str:
     """Train one study agent: its recipe (configs/distill/NAME.yaml) with the experiment's study-size overrides
-    (`train.student`, `train.adapter`); writes `done` beside the checkpoints when finished."""
+    (`train.student`, `train.adapter`, `train.loss`); writes `done` beside the checkpoints when finished."""
 
     cfg_a = DistillConfig.from_yaml(configs_dir() / "distill" / f"{name}.yaml")
     if tr.get("student"):
@@ -311,6 +311,8 @@ def _train_agent(name: str, zarr_root: str, teacher: str, run_dir: str, tr: dict
     if tr.get("adapter"):
         ad = {k: tuple(v) if isinstance(v, list) else v for k, v in tr["adapter"].items()}
         cfg_a = replace(cfg_a, adapter=replace(cfg_a.adapter, **ad))
+    if tr.get("loss"):
+        cfg_a = replace(cfg_a, loss=replace(cfg_a.loss, **tr["loss"]))
     if tr.get("sampler"):
         cfg_a = replace(cfg_a, sampler=tr["sampler"])
     steps = _scaled(tr["max_steps"], scale)

@@ -30,6 +30,10 @@ def test_tiny_study_end_to_end(tmp_path):
     assert ckpt["step"] > 0 and ckpt["teacher_sha256"] == z.manifest.teacher_sha256
     assert ckpt["teacher_sha256"] == checkpoint_sha256(out / "teacher" / "teacher.pt")
     assert model_from_checkpoint(ckpt).student is not None
+    import yaml
+
+    saved = yaml.safe_load((run / "config.yaml").read_text())  # the experiment's train.loss override was applied
+    assert saved["loss"]["seg_dice_classes"] == "present" and saved["loss"]["seg_weight"] == 1.0
     steps = [rec["step"] for rec in read_metrics(run / "metrics.jsonl") if rec["split"] == "train"]
     assert steps == list(range(1, ckpt["step"] + 1))
     # the pictures are pictures: a video of several distinct frames, a frame grid that is not blank

@@ -335,3 +335,45 @@ def test_distill_loss_with_every_term_off_is_a_zero_that_keeps_the_graph():
     assert list(terms) == ["total"] and terms["total"].item() == 0.0
     terms["total"].backward()
     assert (out["alpha"].grad == 0).all()
+
+
+def test_dice_over_present_classes_ignores_classes_the_target_never_holds():
+    # class 0: a small object in sample 0 only; class 1: never drawn (as highway-env's pedestrians)
+    target = torch.zeros(2, 2, 4, 4, dtype=torch.bool)
+    target[0, 0, 1:3, 1:3] = True
+    logits = torch.full((2, 2, 4, 4), -12.0)
+    logits[0, 0, 1:3, 1:3] = 12.0  # class 0 predicted exactly
+    dice_only = dict(bce_weight=0.0, dice_weight=1.0)
+    assert bev_seg_loss(logits, target, **dice_only, dice_classes="present").item() == pytest.approx(0.0, abs=1e-4)
+    missed = logits.clone()
+    missed[0, 0] = -12.0  # the object missed: its sample's dice over present classes is 1 - 1/5
+    per_sample = [1 - 1 / (4 + 1), 0.0]  # sample 1 holds no class: 0
+    assert bev_seg_loss(missed, target, **dice_only, dice_classes="present").item() == pytest.approx(
+        sum(per_sample) / 2, rel=1e-3)
+    # "all" averages the same miss over both classes of both samples: four times weaker
+    assert bev_seg_loss(missed, target, **dice_only).item() == pytest.approx(per_sample[0] / 4, rel=1e-3)
+    # what the absent class predicts moves only BCE, never the present-class dice
+    noisy = missed.clone()
+    noisy[:, 1] = 3.0
+    assert bev_seg_loss(noisy, target, **dice_only, dice_classes="present").item() == pytest.approx(
+        sum(per_sample) / 2, rel=1e-3)
+    assert bev_seg_loss(noisy, target, **dice_only).item() > bev_seg_loss(missed, target, **dice_only).item()
+
+
+def test_distill_loss_passes_the_dice_class_choice_and_refuses_unknown_ones():
+    import dataclasses
+
+    from distill.config import ConfigError
+    from distill.losses import distill_loss
+
+    cfg = _recipe()
+    present = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, seg_dice_classes="present"))
+    out, batch = _out_and_batch()
+    target = torch.zeros(4, 2, 3, 3, dtype=torch.bool)
+    target[:, 0, 1, 1] = True
+    logits = torch.zeros(4, 2, 3, 3)
+    terms = distill_loss(dict(out, seg_logits=logits), dict(batch, seg_target=target), present)
+    assert terms["seg"].item() == pytest.approx(bev_seg_loss(logits, target, dice_classes="present").item(), rel=1e-6)
+    assert terms["seg"].item() != pytest.approx(bev_seg_loss(logits, target).item(), rel=1e-3)
+    with pytest.raises(ConfigError, match="seg_dice_classes"):
+        dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, seg_dice_classes="some")).validate()

@@ -41,6 +41,12 @@ train:
   # the run's own steps.
   optim: {lr: 1.0e-3, warmup_steps: 20}
   student: {use_cameras: true, bev_res_m: 0.8, raw_channels: 16}
+  # the dice term averages over the classes each sample's ground truth holds (the recipe's default averages over
+  # all 23 seg classes, 12 of which highway-env never draws). After 240 steps the student + frozen teacher's
+  # student saw no vehicle and no lane marking (IoU 0.00, road 0.66) with the default, and vehicles (t-1) at IoU
+  # 0.16, lane markings at 0.16-0.20, road 0.70 with this (`drivekit distill eval-open`, 3 validation episodes;
+  # two collections of this profile, each with its own teacher)
+  loss: {seg_dice_classes: present}
   adapter: {raw_stack_channels: [16, 16, 32, 32, 64, 64], raw_proj_dim: 256}
 agents:                       # configs/distill/<name>.yaml
   - bc_student

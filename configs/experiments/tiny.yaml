@@ -20,6 +20,7 @@ train:
   max_steps: 3
   batch_size: 4
   student: {use_cameras: true}
+  loss: {seg_dice_classes: present}
 agents: [driveadapter]
 eval:
   split: eval
