@@ -10,7 +10,6 @@ import re
 import shlex
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -18,7 +17,8 @@ from typer.testing import CliRunner
 from cli.main import app
 from schemas.errors import EXIT_CODES, DatasetNotFoundError, NotFoundError
 
-ROOT = Path(__file__).resolve().parent.parent
+from helpers import ROOT
+
 runner = CliRunner()
 
 

@@ -5,17 +5,16 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import cv2
 import pytest
 from typer.testing import CliRunner
 
 from cli.main import app
-from store_helpers import MCAP_AVAILABLE
+from helpers import ROOT
+from helpers.store import MCAP_AVAILABLE
 
 runner = CliRunner()
-ROOT = Path(__file__).resolve().parent.parent
 
 
 def run(*args, code=0):

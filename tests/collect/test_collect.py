@@ -16,6 +16,8 @@ from datatools.collect.baselines import ConstantPolicy
 from datatools.sim.expert import RuleBasedExpert
 from datatools.store import open_dataset, validate_dataset
 
+from helpers import ROOT
+
 SMALL = FrameSchemaConfig(cameras=(CameraConfig("front", width=64, height=48, x=1.5),
                                    CameraConfig("back", width=64, height=48, x=-1.6, yaw_deg=180.0)),
                           lidar_max_points=512, taps=())
@@ -89,7 +91,7 @@ def test_sigkill_then_resume_gives_exactly_the_planned_episodes(tmp_path):
     cmd = [sys.executable, "-m", "cli.main", "collect", "--out", str(root), "--benchmark", "smoke",
            "--split", "train", "--episodes", "4", "--max-steps", "40", "--store-every", "2",
            "--shard-frames", "1", "--lidar-points", "512", "--quiet", "--workers", "1"]
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     shards = root / "shards"
     deadline = time.time() + 120

@@ -18,7 +18,7 @@ from distill.train import train
 from schemas import configs_dir
 from schemas.errors import FrameValueError
 
-from distill_helpers import SMALL, shared_collection, tiny_config
+from helpers.training import SMALL, tiny_config
 
 FAST = dict(workers=0, threads=1, progress=False, val_fraction=0.0)
 RECIPES = sorted(p.stem for p in (configs_dir() / "distill").glob("*.yaml"))
@@ -62,11 +62,6 @@ class Recorder(ConstantPolicy):
     def act(self, obs):
         self.observations.append(obs)
         return super().act(obs)
-
-
-@pytest.fixture(scope="module")
-def collection(tmp_path_factory):
-    return shared_collection(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

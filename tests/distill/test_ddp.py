@@ -15,18 +15,19 @@ from distill.model import build_distill_model
 from distill.teacher import load_teacher
 from distill.train import weights_sha256
 
-from distill_helpers import shared_collection, tiny_config, write_tiny_yaml
+from helpers import SCRIPTS
+from helpers.training import tiny_config, write_tiny_yaml
 
 
-def test_two_process_ddp_ends_with_identical_weights_on_both_ranks(tmp_path_factory, tmp_path):
-    c = shared_collection(tmp_path_factory)
+def test_two_process_ddp_ends_with_identical_weights_on_both_ranks(collection, tmp_path):
+    c = collection
     cfg = write_tiny_yaml(tmp_path / "tiny.yaml", epochs=2)
     out = tmp_path / "run"
     record = tmp_path / "record"
     record.mkdir()
-    # the real CLI, with each rank's loaders recording the rows they read (tests/ddp_recording_cli.py)
+    # the real CLI, with each rank's loaders recording the rows they read (tests/scripts/ddp_recording_cli.py)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-           str(Path(__file__).with_name("ddp_recording_cli.py")), "distill", "train", str(cfg), "--data", str(c.root),
+           str(SCRIPTS / "ddp_recording_cli.py"), "distill", "train", str(cfg), "--data", str(c.root),
            "--teacher", str(c.teacher),
            "--out", str(out), "--max-steps", "3", "--workers", "0", "--threads", "1", "--quiet",
            "--val-fraction", "0.4"]
@@ -66,17 +67,17 @@ def test_two_process_ddp_ends_with_identical_weights_on_both_ranks(tmp_path_fact
     assert {e for rec in ranks for b in rec["val"] for e, _ in b} == set(summary["val_episodes"])
 
 
-def test_a_ddp_run_stopped_and_resumed_ends_bit_identical_to_an_uninterrupted_one(tmp_path_factory, tmp_path):
+def test_a_ddp_run_stopped_and_resumed_ends_bit_identical_to_an_uninterrupted_one(collection, tmp_path):
     """2 ranks (gloo, CPU): 4 steps straight, against 2 steps then --resume to 4 (the cut falls mid-epoch: 3 steps
     an epoch). The weights of both ranks, every step's losses and the learning rate agree bit for bit."""
-    c = shared_collection(tmp_path_factory)
+    c = collection
     cfg = write_tiny_yaml(tmp_path / "tiny.yaml", epochs=2)
 
     def run(out: Path, steps: int, *extra: str) -> dict:
         record = tmp_path / f"record-{out.name}-{steps}"
         record.mkdir()
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-               str(Path(__file__).with_name("ddp_recording_cli.py")), "distill", "train", str(cfg), "--data",
+               str(SCRIPTS / "ddp_recording_cli.py"), "distill", "train", str(cfg), "--data",
                str(c.root), "--teacher", str(c.teacher), "--out", str(out), "--max-steps", str(steps),
                "--workers", "0", "--threads", "1", "--quiet", "--val-fraction", "0.4", *extra]
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=900,

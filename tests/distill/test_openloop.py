@@ -18,7 +18,7 @@ from distill.teacher.featurize import featurize
 from distill.train import train, trained_taps
 from schemas.errors import TeacherMismatchError
 
-from distill_helpers import random_teacher, shared_collection, tiny_config
+from helpers.training import random_teacher, tiny_config
 
 FAST = dict(workers=0, threads=1, progress=False)
 
@@ -29,11 +29,6 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def collection(tmp_path_factory):
-    return shared_collection(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

@@ -16,15 +16,10 @@ from distill.teacher import load_teacher
 from distill.train import TrainError, cosine_lr_factor, split_episodes, train, weights_sha256
 from schemas.errors import TeacherMismatchError
 
-from distill_helpers import random_teacher, shared_collection, tiny_config, write_tiny_yaml
-from loader_recording import recording_loader
+from helpers.training import random_teacher, tiny_config, write_tiny_yaml
+from helpers.loader_recording import recording_loader
 
 FAST = dict(workers=1, threads=1, progress=False)
-
-
-@pytest.fixture(scope="module")
-def collection(tmp_path_factory):
-    return shared_collection(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,6 @@
 """Record which dataset rows distill.train.train()'s loaders read: its DataLoader is wrapped so that each
 loader's batch sampler reports every batch, as [(episode_id, global row), ...], before the loader reads it.
-Used in-process (tests/test_train.py, with monkeypatch) and under torchrun (tests/ddp_recording_cli.py)."""
+Used in-process (tests/distill/test_train.py, with monkeypatch) and under torchrun (tests/scripts/ddp_recording_cli.py)."""
 
 
 class RecordedBatches:

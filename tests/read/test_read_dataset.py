@@ -11,7 +11,7 @@ from torch.utils.data import DataLoader
 from datatools.read import ChunkBatchSampler, DriveDataset, UniformBatchSampler
 from datatools.store import EpisodeOutcome, open_dataset
 from schemas import SchemaError
-from store_helpers import assert_field_equal, episodes, small_schema, write
+from helpers.store import assert_field_equal, episodes, small_schema, write
 
 FIELDS = ["episode_id", "step", "bev.masks", "teacher.cnn3", "lidar.points", "camera.front.image", "rule_override"]
 

@@ -6,12 +6,14 @@ from pathlib import Path
 
 from datatools.store import open_dataset, validate_dataset
 
+from helpers import ROOT
+
 
 def test_tiny_study_end_to_end(tmp_path):
     out = tmp_path / "tiny"
     r = subprocess.run([sys.executable, "-m", "cli.main", "study", "--experiment", "tiny", "--out", str(out), "--quiet"],
                        capture_output=True, text=True, timeout=900,
-                       cwd=Path(__file__).resolve().parents[1])
+                       cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     # every artefact the demo promises exists and is real
     assert (out / "teacher" / "teacher.pt").stat().st_size > 1_000_000  # 1.46 M float32 parameters
@@ -77,7 +79,7 @@ def test_tiny_study_end_to_end(tmp_path):
     # a rerun into the same folder says what it reuses; --json gives the summary alone on stdout
     again = subprocess.run([sys.executable, "-m", "cli.main", "study", "--experiment", "tiny", "--out", str(out),
                             "--quiet", "--json"], capture_output=True, text=True, timeout=900,
-                           cwd=Path(__file__).resolve().parents[1])
+                           cwd=ROOT)
     assert again.returncode == 0, again.stderr[-3000:]
     summary = json.loads(again.stdout)
     assert summary["out"] == str(out) and [row["agent"] for row in summary["rows"]] == ["Teacher + Rule", "DriveAdapter"]

@@ -22,9 +22,9 @@ from typer.testing import CliRunner
 from cli.main import app
 from datatools.store import open_dataset
 from schemas.errors import RootLockedError
-from store_helpers import episodes, small_schema, write
+from helpers import ROOT
+from helpers.store import episodes, small_schema, write
 
-ROOT = Path(__file__).resolve().parent.parent
 runner = CliRunner()
 RESULTS: list[dict] = []
 
@@ -484,12 +484,7 @@ def test_repair_quarantines_a_shard_of_another_schema(fresh, tmp_path):
 
 
 # --------------------------------------------------------------------------- NaN through `distill train` (7)
-@pytest.fixture(scope="module")
-def collection(tmp_path_factory):
-    from distill_helpers import shared_collection
-    return shared_collection(tmp_path_factory)
-
-
+# `collection`: tests/conftest.py
 def _poison(root: Path, field: str, episode: str, frame: int) -> None:
     """Write NaN into one stored frame of `field`, straight into the zarr array (as a bad copy would)."""
     import zarr
@@ -501,7 +496,7 @@ def _poison(root: Path, field: str, episode: str, frame: int) -> None:
 
 
 def _nan_run(collection, tmp_path, poisoned: str, *extra) -> tuple[dict, Path]:
-    from distill_helpers import write_tiny_yaml
+    from helpers.training import write_tiny_yaml
     from distill.train import split_episodes
     root = tmp_path / "ds"
     shutil.copytree(collection.root, root)

@@ -14,7 +14,8 @@ import ast
 from collections import defaultdict
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from helpers import ROOT
+
 LAYERS = ["schemas", "datatools", "distill", "cli"]  # each may import only those to its left
 
 # (importing module, imported module): why it is still there. Remove the entry with the import.

@@ -14,9 +14,9 @@ import os
 import re
 import subprocess
 import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from helpers import ROOT
+
 BLOCKS = ("## Using it", "## For scripts")
 CHEAP = ("source .venv/bin/activate", "drivekit info", "drivekit validate", "drivekit convert", "drivekit show",
          "drivekit video", "drivekit episodes", "drivekit --version")

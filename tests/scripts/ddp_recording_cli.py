@@ -1,6 +1,6 @@
 """`drivekit` under torchrun, recording which dataset rows each rank's loaders read inside distill.train.train().
 
-Run as `python -m torch.distributed.run ... tests/ddp_recording_cli.py distill train ...` with DDP_RECORD_DIR set:
+Run as `python -m torch.distributed.run ... tests/scripts/ddp_recording_cli.py distill train ...` with DDP_RECORD_DIR set:
 every rank writes DDP_RECORD_DIR/rank<R>.json = {"train": [[episode_id, row], ...] per batch, "val": ...}.
 Only the loaders' batch samplers are wrapped; the training itself is the real CLI.
 """
@@ -10,11 +10,13 @@ import os
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# run as a file, outside pytest: the checkout's packages and tests/ (for tests/helpers/) go on sys.path here
+ROOT = Path(__file__).resolve().parents[2]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 import distill.train as train_mod  # noqa: E402
 
-from loader_recording import recording_loader  # noqa: E402  (this file's folder is on sys.path)
+from helpers.loader_recording import recording_loader  # noqa: E402
 
 RECORD = {"train": [], "val": []}
 

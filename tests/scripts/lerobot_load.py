@@ -1,6 +1,6 @@
 """Run in LeRobot's own environment: load a local LeRobot dataset with LeRobotDataset and dump every item.
 
-    python tests/lerobot_load.py ROOT REPO_ID OUT.npz [VIDEO_BACKEND]
+    python tests/scripts/lerobot_load.py ROOT REPO_ID OUT.npz [VIDEO_BACKEND]
 
 Writes one stacked array per key (images as uint8 HWC), plus the metadata LeRobot derived, as JSON.
 VIDEO_BACKEND is LeRobot's (default torchcodec, which decodes with the system FFmpeg)."""

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -19,9 +18,10 @@ from datatools.store.migrate import migrate_dataset
 from datatools.store.zarr import ZarrShardReaderV1, ZarrShardReaderV2
 from datatools.store.zarr.v2_layout import EMPTY, SMALL_OUTER_ROWS, parse_index
 from schemas import COMMANDS, FrameSchema, read_manifest
-from store_helpers import assert_field_equal, episodes, small_schema, write
+from helpers import ROOT
+from helpers.store import assert_field_equal, episodes, small_schema, write
 
-FIXTURE = Path(__file__).parent / "fixtures" / "v1_tiny"
+FIXTURE = ROOT / "tests" / "fixtures" / "v1_tiny"
 OUTCOMES3 = [EpisodeOutcome("success", 1.0, 5), EpisodeOutcome("collision", 0.4, 12, collision_step=6),
              EpisodeOutcome("timeout", 0.7, 7, last_moving_step=2)]
 

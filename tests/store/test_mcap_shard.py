@@ -10,7 +10,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -25,6 +24,9 @@ from datatools.store.mcap import (McapShardWriter, RowIndexError, ShardStateErro
 from schemas import CameraConfig, CorruptShardError, FrameSchema, FrameSchemaConfig, FrameValueError, SchemaError
 from schemas.proto import TENSOR_FIELDS
 from schemas.synthetic import synthetic_episode
+
+from helpers import ROOT
+
 
 class JsonDecoderFactory(McapDecoderFactory):
     def decoder_for(self, message_encoding, schema):
@@ -365,7 +367,7 @@ def test_bev_grid_pose_puts_each_cell_where_it_is_around_the_ego(small_schema, s
 
 
 def test_tensor_proto_file_matches_the_runtime_message():
-    text = (Path(__file__).parents[1] / "schemas" / "proto" / "tensor.proto").read_text()
+    text = (ROOT / "schemas" / "proto" / "tensor.proto").read_text()
     declared = re.findall(r"^\s*(repeated\s+)?(\w+)\s+(\w+)\s*=\s*(\d+);", text, re.M)
     types = {9: "string", 13: "uint32", 12: "bytes"}
     assert [(bool(rep), typ, name, int(num)) for rep, typ, name, num in declared] == \

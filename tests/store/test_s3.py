@@ -16,14 +16,14 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
+
+from helpers import ROOT
 
 pytest.importorskip("s3fs")
 moto_server = pytest.importorskip("moto.server")
 
-ROOT = Path(__file__).resolve().parents[1]
 BUCKET = "drivekit-test"
 EPISODES = 2
 

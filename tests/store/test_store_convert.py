@@ -7,7 +7,7 @@ import pytest
 from datatools.store import convert_dataset, open_dataset, validate_dataset
 from datatools.store.zarr import ZarrShardReader
 from schemas import SchemaError
-from store_helpers import MCAP_AVAILABLE, episodes, small_schema, write
+from helpers.store import MCAP_AVAILABLE, episodes, small_schema, write
 
 needs_mcap = pytest.mark.skipif(not MCAP_AVAILABLE, reason="no MCAP module yet")
 

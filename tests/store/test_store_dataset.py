@@ -7,7 +7,6 @@ import subprocess
 import sys
 import textwrap
 import time
-from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -15,9 +14,9 @@ import pytest
 
 from datatools.store import DatasetWriter, EpisodeMeta, EpisodeOutcome, finalize_dataset, open_dataset
 from schemas import (DatasetNotFoundError, FrameValueError, SchemaError, TeacherMismatchError, UnknownVersionError)
-from store_helpers import FORMATS, MCAP_AVAILABLE, assert_field_equal, episodes, small_schema, write
+from helpers import ROOT
+from helpers.store import FORMATS, MCAP_AVAILABLE, assert_field_equal, episodes, small_schema, write
 
-ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.mark.parametrize("fmt", FORMATS)
@@ -209,7 +208,7 @@ def test_stale_index_is_rebuilt_in_memory(tmp_path):
 KILLED_WRITER = textwrap.dedent("""
     import sys, time
     sys.path[:0] = [{root!r}, {tests!r}]
-    from store_helpers import episodes, small_schema
+    from helpers.store import episodes, small_schema
     from datatools.store import DatasetWriter, EpisodeMeta, EpisodeOutcome
     schema = small_schema()
     eps = episodes(schema, 4, 6)
@@ -280,7 +279,7 @@ def test_killed_writer_leaves_only_a_temp_shard_that_repair_salvages(tmp_path, m
 DISK_FULL = textwrap.dedent("""
     import json, sys
     sys.path[:0] = [{root!r}, {tests!r}]
-    from store_helpers import episodes, small_schema
+    from helpers.store import episodes, small_schema
     from datatools.store import DatasetWriter, EpisodeMeta, EpisodeOutcome, open_dataset, validate_dataset
     from schemas import StorageFullError
     schema = small_schema()

@@ -9,7 +9,7 @@ from datatools.store import (EpisodeOutcome, QueryError, filter_table, finalize_
                              trim_mask, trimmed_index)
 from datatools.store.synth import synthetic_outcome
 from schemas import EPISODES_SCHEMA
-from store_helpers import episodes, small_schema, write
+from helpers.store import episodes, small_schema, write
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from datatools.store.zarr import ZarrShardReader, ZarrShardReaderV1, ZarrShardRe
 from datatools.store.zarr.v1_writer import chunk_rows as v1_chunk_rows
 from datatools.store.zarr.v2_layout import EMPTY, SMALL_OUTER_ROWS, chunk_key, parse_index
 from schemas import CorruptShardError, FrameValueError, SchemaError, UnknownVersionError
-from store_helpers import FORMATS, assert_field_equal, episodes, small_schema
+from helpers.store import FORMATS, assert_field_equal, episodes, small_schema
 
 
 def write_shard(shards_dir, schema, eps, fmt="zarr", commit=True, **opts):

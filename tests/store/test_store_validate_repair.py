@@ -10,7 +10,7 @@ import zarr
 
 from datatools.store import finalize_dataset, open_dataset, repair_dataset, validate_dataset
 from datatools.store.zarr import ZarrShardReader
-from store_helpers import assert_field_equal, episodes, small_schema, write
+from helpers.store import assert_field_equal, episodes, small_schema, write
 
 
 @pytest.fixture()

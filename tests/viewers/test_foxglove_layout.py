@@ -11,7 +11,7 @@ from cli.main import app
 from datatools.store.mcap.channels import ChannelPlan
 from datatools.store.mcap.layout import SHIPPED_LAYOUT, dumps, foxglove_layout, layout_topics
 from schemas import FrameSchema
-from tests.store_helpers import episodes, small_schema, write
+from helpers.store import episodes, small_schema, write
 
 
 def _leaves(node):

@@ -26,7 +26,8 @@ from datatools.store.mcap.scan import chunk_bytes, iter_chunk_messages
 from typer.testing import CliRunner
 
 from cli.main import app
-from tests.view_helpers import collect_drive
+from helpers import ROOT, SCRIPTS
+from helpers.view import collect_drive
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +127,7 @@ def test_colour_bev_route_and_point_cloud_pose(drive):
 def test_episodes_of_one_shard_follow_each_other_in_time_with_or_without_a_clock(tmp_path):
     from datatools.store.base import EpisodeMeta, EpisodeOutcome
     from datatools.store.mcap import McapShardWriter, open_mcap_shard
-    from tests.store_helpers import assert_field_equal, episodes, small_schema
+    from helpers.store import assert_field_equal, episodes, small_schema
 
     schema = small_schema()
     eps = episodes(schema, 4, 3)
@@ -256,7 +257,7 @@ def test_objects_field_matches_the_bev_and_shows_as_cubes(drive):
 def lerobot_python() -> str | None:
     """LeRobot lives in its own environment (its own torch, torchvision, torchcodec):
     DRIVEKIT_LEROBOT_PYTHON, or the .venv-lerobot that scripts/setup_lerobot.sh makes."""
-    py = os.environ.get("DRIVEKIT_LEROBOT_PYTHON") or str(Path(__file__).resolve().parents[1] / ".venv-lerobot/bin/python")
+    py = os.environ.get("DRIVEKIT_LEROBOT_PYTHON") or str(ROOT / ".venv-lerobot/bin/python")
     return py if Path(py).exists() else None
 
 
@@ -275,7 +276,7 @@ def test_lerobot_export_loads_with_lerobots_own_dataset_class(drive, tmp_path):
     out = tmp_path / "items.npz"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf"),
            "PYTHONPATH": ""}
-    p = subprocess.run([py, str(Path(__file__).with_name("lerobot_load.py")), str(dst), "drivekit/test", str(out)],
+    p = subprocess.run([py, str(SCRIPTS / "lerobot_load.py"), str(dst), "drivekit/test", str(out)],
                        capture_output=True, text=True, timeout=900, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
     got = np.load(out)
