@@ -28,14 +28,14 @@ JOBS=${JOBS:-2}
 mkdir -p "$OUT" "$SUMMARY"
 
 # the module, and the test files that import it (fast ones; slow-marked tests never run). Tests that reach
-# the module only in a subprocess (tests/test_ddp.py's torchrun ranks) are left out: mutmut switches mutants
+# the module only in a subprocess (tests/distill/test_ddp.py's torchrun ranks) are left out: mutmut switches mutants
 # and records coverage inside its own process, so there they would test the unmutated code
 declare -A MODULE TESTS
-MODULE[losses]=distill/losses.py;             TESTS[losses]="tests/test_losses.py"
-MODULE[rule]=datatools/sim/safety_rule.py;    TESTS[rule]="tests/test_rule.py"
-MODULE[samplers]=datatools/read/samplers.py;  TESTS[samplers]="tests/test_read_dataset.py"
-MODULE[train]=distill/train.py;               TESTS[train]="tests/test_train.py"
-MODULE[taps]=distill/teacher/policy.py;       TESTS[taps]="tests/test_featurize.py tests/test_teacher_model.py"
+MODULE[losses]=distill/losses.py;             TESTS[losses]="tests/distill/test_losses.py"
+MODULE[rule]=datatools/sim/safety_rule.py;    TESTS[rule]="tests/sim/test_rule.py"
+MODULE[samplers]=datatools/read/samplers.py;  TESTS[samplers]="tests/read/test_read_dataset.py"
+MODULE[train]=distill/train.py;               TESTS[train]="tests/distill/test_train.py"
+MODULE[taps]=distill/teacher/policy.py;       TESTS[taps]="tests/distill/test_featurize.py tests/distill/test_teacher_model.py"
 names=("$@")
 [ ${#names[@]} -eq 0 ] && names=(losses rule samplers train taps)
 for name in "${names[@]}"; do

@@ -1,4 +1,4 @@
-"""The README's Reliability table, counted from tests/test_faults.py's own measurements.
+"""The README's Reliability table, counted from tests/repo/test_faults.py's own measurements.
 
     python scripts/reliability_table.py            # run the fault module, print the table, update README.md
     python scripts/reliability_table.py --from F   # count an earlier run's results file instead
@@ -24,7 +24,7 @@ START, END = "<!-- reliability-table:start -->", "<!-- reliability-table:end -->
 def run_module(out: Path) -> int:
     env = {**os.environ, "DRIVEKIT_FAULTS_REPORT": str(out), "MPLBACKEND": "Agg",
            "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
-    return subprocess.call([sys.executable, "-m", "pytest", str(ROOT / "tests" / "test_faults.py"), "-q",
+    return subprocess.call([sys.executable, "-m", "pytest", str(ROOT / "tests" / "repo" / "test_faults.py"), "-q",
                             "-p", "no:cacheprovider"], env=env, cwd=ROOT)
 
 

@@ -1,4 +1,4 @@
-# The smallest run of the whole pipeline: what the end-to-end test drives (tests/test_demo.py).
+# The smallest run of the whole pipeline: what the end-to-end test drives (tests/repo/test_demo.py).
 name: tiny
 benchmark: smoke
 workers: 2
