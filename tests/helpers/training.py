@@ -1,7 +1,8 @@
 """Shared by the training, agent and DDP tests: a small real collection driven by a random teacher, tiny recipes.
 
 The collection is real: highway-env episodes through the collector (sensors, BEV, the safety rule, teacher taps)
-into Zarr shards. It is written once per pytest session (under the session's base temp folder) and reused.
+into Zarr shards. It is written once per pytest session (under the session's base temp folder) and reused;
+tests take it as the `collection` fixture of tests/conftest.py.
 """
 from __future__ import annotations
 
