@@ -1,0 +1,218 @@
+"""distill.train on a small real collection (highway-env, random teacher, safety rule, teacher taps in Zarr)."""
+import json
+
+import yaml
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from distill.checkpoint import load_checkpoint, model_from_checkpoint
+from distill.config import DistillConfig
+from distill.runs import read_metrics
+from distill.teacher import load_teacher
+from distill.train import TrainError, cosine_lr_factor, split_episodes, train, weights_sha256
+from schemas.errors import TeacherMismatchError
+
+from helpers.training import random_teacher, tiny_config, write_tiny_yaml
+from helpers.loader_recording import recording_loader
+
+FAST = dict(workers=1, threads=1, progress=False)
+
+
+@pytest.fixture(scope="module")
+def trained(collection, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "run"
+    summary = train(tiny_config(epochs=20), collection.root, collection.teacher, out, max_steps=12,
+                    val_fraction=0.0, **FAST)
+    return out, summary
+
+
+def test_a_short_real_run_lowers_the_loss_and_writes_its_records(trained, collection):
+    out, s = trained
+    assert s.step == 12 and s.train_samples == collection.frames  # episodes ended off the road: nothing trimmed
+    train_recs = [r for r in read_metrics(out / "metrics.jsonl") if r["split"] == "train"]
+    assert [r["step"] for r in train_recs] == list(range(1, 13))
+    total = np.array([r["loss/total"] for r in train_recs])
+    assert total[-4:].mean() < 0.8 * total[:4].mean(), total
+    # every term of the recipe is logged, and they add up to the total
+    for r in train_recs:
+        assert r["loss/align"] + r["loss/action"] + r["loss/seg"] == pytest.approx(r["loss/total"], rel=1e-5)
+    # cosine decay from the configured lr over epochs * steps_per_epoch, gradient norms recorded
+    lrs = np.array([r["lr"] for r in train_recs])
+    assert lrs[0] == pytest.approx(1e-3) and (np.diff(lrs) < 0).all()
+    assert lrs[-1] == pytest.approx(1e-3 * cosine_lr_factor(11, 20 * s.steps_per_epoch))
+    assert all(np.isfinite(r["grad_norm"]) and r["grad_norm"] > 0 for r in train_recs)
+    for term in ("total", "align", "action", "seg"):
+        png = iio.imread(out / "curves" / f"{term}.png")
+        assert png.ndim == 3 and png.shape[0] > 100
+    assert 0.0 <= s.data_wait_share < 1.0 and s.samples_per_s > 0
+    # the run's config: the recipe, loadable as one, and the command's knobs that change the run
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert saved["run"]["val_fraction"] == 0.0 and saved["run"]["workers"] == 1 and saved["run"]["trimmed"] is True
+    assert DistillConfig.from_yaml(out / "config.yaml").to_dict() == tiny_config(epochs=20).to_dict()
+    # the same scalars in TensorBoard's event files
+    tb = _tensorboard_scalars(out / "tensorboard", "train/loss/total")
+    assert [e.step for e in tb] == list(range(1, 13))
+    assert [e.value for e in tb] == pytest.approx(list(total), rel=1e-6)
+
+
+def test_schedule_steps_sets_the_run_length_and_the_cosine_reaches_zero_at_its_end(collection, tmp_path):
+    # the study's short runs: a recipe of 60 epochs, a 6-step schedule with 2 warmup steps
+    cfg = tiny_config(epochs=60, optim={"lr": 1e-3, "warmup_steps": 2, "schedule_steps": 6})
+    s = train(cfg, collection.root, collection.teacher, tmp_path / "run", val_fraction=0.0, **FAST)
+    lrs = [r["lr"] for r in read_metrics(tmp_path / "run" / "metrics.jsonl") if r["split"] == "train"]
+    assert s.step == 6 and len(lrs) == 6
+    assert lrs == pytest.approx([1e-3 * cosine_lr_factor(i, 6, 2) for i in range(6)])
+    assert lrs[0] == pytest.approx(5e-4) and lrs[1] == pytest.approx(1e-3) and lrs[-1] < 0.2 * lrs[1]
+    assert cosine_lr_factor(6, 6, 2) == pytest.approx(0.0)  # the step after the last one would have lr 0
+    # the teacher's recipe ends its cosine at a tenth of the peak (optim.final_lr_fraction), with the same function
+    assert cosine_lr_factor(6, 6, 2, final=0.1) == pytest.approx(0.1)
+    assert cosine_lr_factor(4, 6, 2, final=0.1) == pytest.approx(0.1 + 0.9 * cosine_lr_factor(4, 6, 2))
+
+
+def _tensorboard_scalars(logdir, tag):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    ea = EventAccumulator(str(logdir))
+    ea.Reload()
+    return ea.Scalars(tag)
+
+
+def test_the_checkpoint_holds_the_run_and_the_untouched_teacher(trained, collection):
+    out, s = trained
+    ckpt = load_checkpoint(out / "last.pt")
+    assert ckpt["step"] == 12 and ckpt["teacher_sha256"] == load_teacher(collection.teacher).sha256
+    assert {"optimizer", "scheduler", "rng", "config", "frame_schema"} <= set(ckpt)
+    model = model_from_checkpoint(ckpt)
+    assert weights_sha256(model) == s.rank_weight_sha256[0]
+    frozen = load_teacher(collection.teacher).model.state_dict()
+    for k, v in model.teacher.state_dict().items():
+        torch.testing.assert_close(v, frozen[k], rtol=0, atol=0)  # frozen: the action loss only flowed through it
+    assert ckpt["model"]["student.fuse.0.0.weight"].shape[0] == 8  # the tiny recipe was trained, not a default
+
+
+def test_an_existing_run_is_not_overwritten_and_resume_checks_the_config(trained, collection):
+    out, _ = trained
+    before = (out / "last.pt").read_bytes()
+    with pytest.raises(TrainError, match="--resume"):
+        train(tiny_config(epochs=20), collection.root, collection.teacher, out, max_steps=1, **FAST)
+    with pytest.raises(TrainError, match="another config.*epochs"):
+        train(tiny_config(epochs=3), collection.root, collection.teacher, out, resume=True, **FAST)
+    assert (out / "last.pt").read_bytes() == before
+
+
+def test_resume_takes_the_same_next_step_as_an_uninterrupted_run(collection, tmp_path):
+    cfg = tiny_config(epochs=4, batch_size=2)
+    kw = dict(val_fraction=0.4, **FAST)
+    full = train(cfg, collection.root, collection.teacher, tmp_path / "full", max_steps=4, **kw)
+    assert full.val_episodes and 3 % full.steps_per_epoch != 0  # the resumed step starts mid-epoch
+    train(cfg, collection.root, collection.teacher, tmp_path / "cut", max_steps=3, **kw)
+    resumed = train(cfg, collection.root, collection.teacher, tmp_path / "cut", max_steps=4, resume=True, **kw)
+    a = [r for r in read_metrics(tmp_path / "full" / "metrics.jsonl") if r["split"] == "train"]
+    b = [r for r in read_metrics(tmp_path / "cut" / "metrics.jsonl") if r["split"] == "train"]
+    assert [r["step"] for r in b] == [1, 2, 3, 4]
+    for key in ("loss/total", "loss/align", "loss/action", "loss/seg", "lr", "grad_norm"):
+        assert a[3][key] == b[3][key], key  # bit-identical step 4
+    assert resumed.rank_weight_sha256 == full.rank_weight_sha256
+    best, last = tmp_path / "cut" / "best.pt", tmp_path / "cut" / "last.pt"
+    # the optimizer state (Adam: two moments per weight) lives in last.pt only
+    best_ckpt = load_checkpoint(best)
+    assert "optimizer" not in best_ckpt and "scheduler" not in best_ckpt and "model" in best_ckpt
+    assert "optimizer" in load_checkpoint(last)
+    assert best.stat().st_size < last.stat().st_size
+    model_from_checkpoint(best_ckpt)  # best.pt alone still builds the agent
+    val = [r for r in read_metrics(tmp_path / "cut" / "metrics.jsonl") if r["split"] == "val"]
+    assert val and all(np.isfinite(r["loss/total"]) for r in val)
+    assert [e.step for e in _tensorboard_scalars(tmp_path / "cut" / "tensorboard", "train/loss/total")] == [1, 2, 3, 4]
+
+
+def test_a_teacher_other_than_the_datasets_is_refused_with_the_featurize_command(collection, tmp_path):
+    other = tmp_path / "other.pt"
+    random_teacher(other, seed=1)
+    with pytest.raises(TeacherMismatchError) as e:
+        train(tiny_config(), collection.root, other, tmp_path / "run", max_steps=1, **FAST)
+    msg = str(e.value)
+    assert "\n" not in msg and f"drivekit featurize {collection.root} --teacher {other}" in msg
+    assert not (tmp_path / "run").exists()
+
+    from cli.main import app
+
+    cfg = write_tiny_yaml(tmp_path / "tiny.yaml")
+    r = CliRunner().invoke(app, ["distill", "train", str(cfg), "--data", str(collection.root), "--teacher",
+                                 str(other), "--out", str(tmp_path / "run"), "--max-steps", "1"])
+    assert r.exit_code == 5 and "drivekit featurize" in r.output and "Traceback" not in r.output
+
+
+def test_validation_split_is_by_episode_deterministic_and_stable():
+    ids = [f"ep-{i:03d}" for i in range(200)]
+    tr, va = split_episodes(ids, 0.1)
+    assert (tr, va) == split_episodes(list(reversed(ids)), 0.1)
+    assert not set(tr) & set(va) and set(tr) | set(va) == set(ids)
+    assert 5 <= len(va) <= 40
+    _, va_more = split_episodes(ids + [f"new-{i}" for i in range(50)], 0.1)
+    assert set(va) <= set(va_more)  # growing a dataset never moves a validation episode into training
+    assert [len(x) for x in split_episodes(["a", "b"], 0.1)] == [1, 1]
+    assert split_episodes(["a", "b"], 0.0) == (["a", "b"], [])
+
+
+def test_cli_trains_and_prints_a_summary(collection, tmp_path):
+    from cli.main import app
+
+    cfg = write_tiny_yaml(tmp_path / "tiny.yaml", name="tiny_cli")
+    r = CliRunner().invoke(app, ["distill", "train", str(cfg), "--data", str(collection.root), "--teacher",
+                                 str(collection.teacher), "--out", str(tmp_path / "run"), "--max-steps", "2",
+                                 "--workers", "0", "--threads", "1", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert "trained 2 steps" in r.output
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["step"] == 2 and load_checkpoint(tmp_path / "run")["config"]["name"] == "tiny_cli"
+
+
+def test_training_never_reads_a_validation_episode_and_the_split_covers_every_episode(collection, tmp_path,
+                                                                                    monkeypatch):
+    """Record the episode of every frame each loader of train() reads (through the loaders' own batch samplers)."""
+    import distill.train as train_mod
+
+    batches = {"train": [], "val": []}
+    monkeypatch.setattr(train_mod, "DataLoader", recording_loader(train_mod, batches))
+    cfg = tiny_config(epochs=2, batch_size=8)
+    out = tmp_path / "run"
+    s = train(cfg, collection.root, collection.teacher, out, val_fraction=0.4, eval_every=1, workers=0, threads=1,
+              progress=False)
+    read = {k: [pair for b in v for pair in b] for k, v in batches.items()}
+    all_eps = sorted(set(open_dataset_episode_ids(collection.root)))
+    assert (s.train_episodes, s.val_episodes) == split_episodes(all_eps, 0.4)
+    assert s.val_episodes and s.train_episodes
+    assert not set(s.train_episodes) & set(s.val_episodes)
+    assert sorted(s.train_episodes + s.val_episodes) == all_eps
+    # two whole epochs: the training loader read every training frame once per epoch, only training episodes'
+    assert s.step == 2 * s.steps_per_epoch
+    assert len(read["train"]) == 2 * s.train_samples and len(set(read["train"])) == s.train_samples
+    assert sorted(read["train"][:s.train_samples]) == sorted(read["train"][s.train_samples:])
+    assert {e for e, _ in read["train"]} == set(s.train_episodes)
+    # validation read its episodes, and none of training's: no frame read by both
+    assert read["val"] and {e for e, _ in read["val"]} == set(s.val_episodes)
+    assert not {r for _, r in read["train"]} & {r for _, r in read["val"]}
+    ckpt = load_checkpoint(out / "last.pt")
+    assert ckpt["dataset"]["train_episodes"] == s.train_episodes and ckpt["dataset"]["val_episodes"] == s.val_episodes
+
+    # best.pt is the step of the lowest validation loss in metrics.jsonl (validated after every step)
+    val = [r for r in read_metrics(out / "metrics.jsonl") if r["split"] == "val"]
+    assert [r["step"] for r in val] == list(range(1, s.step + 1))
+    losses = [r["loss/total"] for r in val]
+    lowest = val[int(np.argmin(losses))]
+    assert int(np.argmin(losses)) != int(np.argmax(losses))  # the run tells lowest from highest apart
+    best = load_checkpoint(out / "best.pt")
+    assert best["step"] == lowest["step"] and best["best_val"] == pytest.approx(lowest["loss/total"], rel=1e-6)
+    assert s.best_val == pytest.approx(min(losses), rel=1e-6) and ckpt["step"] == s.step
+    assert load_checkpoint(out)["step"] == lowest["step"]  # a run folder resolves to best.pt
+    if lowest["step"] != s.step:  # best.pt kept that step's weights, not the last ones
+        assert weights_sha256(model_from_checkpoint(best)) != s.rank_weight_sha256[0]
+
+
+def open_dataset_episode_ids(root) -> list[str]:
+    from datatools.store import open_dataset
+
+    return open_dataset(root).episodes["episode_id"].to_pylist()

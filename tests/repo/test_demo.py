@@ -1,0 +1,93 @@
+"""End to end: the whole pipeline at its smallest size, through the CLI like the README's first command."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from datatools.store import open_dataset, validate_dataset
+
+from helpers import ROOT
+
+
+def test_tiny_study_end_to_end(tmp_path):
+    out = tmp_path / "tiny"
+    r = subprocess.run([sys.executable, "-m", "cli.main", "study", "--experiment", "tiny", "--out", str(out), "--quiet"],
+                       capture_output=True, text=True, timeout=900,
+                       cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    # every artefact the demo promises exists and is real
+    assert (out / "teacher" / "teacher.pt").stat().st_size > 1_000_000  # 1.46 M float32 parameters
+    zarr_root, mcap_root = out / "data" / "distill-zarr", out / "data" / "distill-mcap"
+    assert validate_dataset(zarr_root).ok and validate_dataset(mcap_root).ok
+    z, m = open_dataset(zarr_root), open_dataset(mcap_root)
+    assert z.manifest.teacher_sha256 and z.manifest.teacher_sha256 == m.manifest.teacher_sha256
+    assert len(z) == len(m) > 0 and "teacher.cnn5" in z.schema
+    # the run's checkpoint: a loadable model, trained on this teacher's features, its steps all logged
+    from distill.checkpoint import load_checkpoint, model_from_checkpoint
+    from distill.runs import read_metrics
+    from distill.teacher import checkpoint_sha256
+
+    run = out / "runs" / "driveadapter"
+    ckpt = load_checkpoint(run / "last.pt")
+    assert ckpt["step"] > 0 and ckpt["teacher_sha256"] == z.manifest.teacher_sha256
+    assert ckpt["teacher_sha256"] == checkpoint_sha256(out / "teacher" / "teacher.pt")
+    assert model_from_checkpoint(ckpt).student is not None
+    import yaml
+
+    saved = yaml.safe_load((run / "config.yaml").read_text())  # the experiment's train.loss override was applied
+    assert saved["loss"]["seg_dice_classes"] == "present" and saved["loss"]["seg_weight"] == 1.0
+    steps = [rec["step"] for rec in read_metrics(run / "metrics.jsonl") if rec["split"] == "train"]
+    assert steps == list(range(1, ckpt["step"] + 1))
+    # the pictures are pictures: a video of several distinct frames, a frame grid that is not blank
+    import imageio.v2 as imageio
+    import numpy as np
+
+    preview = imageio.get_reader(str(out / "preview.mp4"))
+    first, last = preview.get_data(0), preview.get_data(preview.count_frames() - 1)
+    assert preview.count_frames() > 1 and first.ndim == 3 and first.shape[2] == 3 and first.std() > 0
+    assert not np.array_equal(first, last)  # the episode moves
+    grid = imageio.imread(out / "frame.png")
+    assert grid.ndim == 3 and grid.shape[0] > 50 and grid.shape[1] > 50 and grid.std() > 0
+    rows = json.loads((out / "results.json").read_text())
+    assert [row["agent"] for row in rows] == ["Teacher + Rule", "DriveAdapter"]
+    assert all(row["summary"]["episodes"] == 2 for row in rows)
+    # the trained agent's first eval episode as a video, driven again the same way as in the evaluation
+    assert rows[0]["videos"] == [] and len(rows[1]["videos"]) == 1
+    video = Path(rows[1]["videos"][0])
+    assert video.parent == out / "eval" / "driveadapter" / "videos" and str(video) in r.stdout
+    meta = json.loads((video.parent / "videos.json").read_text())[0]
+    assert meta["same_as_eval"], meta
+    assert imageio.get_reader(str(video)).count_frames() == meta["frames"] > 1
+    md = (out / "results.md").read_text()
+    assert "| DriveAdapter |" in md and str(out / "results.md") in r.stdout
+
+    # the figures with intervals: every field, intervals around their means, the ratio to teacher + rule
+    s = json.loads((out / "study" / "summary.json").read_text())
+    for key in ("git_sha", "wall_time_s", "machine", "stage_seconds", "episodes_per_agent", "agents",
+                "paired_deltas_vs_driveadapter", "bootstrap"):
+        assert key in s, key
+    assert set(s["stage_seconds"]) == {"teacher", "distill_data", "train", "eval"}
+    assert set(s["agents"]) == {"teacher+rule", "driveadapter"}
+    for a in s["agents"].values():
+        assert a["episodes"] == 2
+        for m in ("driving_score", "route_completion", "infraction_score"):
+            lo, hi = a[m]["ci95"]
+            assert lo <= a[m]["mean"] <= hi, (m, a[m])
+        assert a["successes"] + a["collisions"] + a["off_road"] + a["timeouts"] + a["stuck"] == a["episodes"]
+    ds = {k: a["driving_score"]["mean"] for k, a in s["agents"].items()}
+    assert abs(s["driveadapter_vs_teacher_rule_ds"] - ds["driveadapter"] / ds["teacher+rule"]) < 1e-9
+    assert (out / "study" / "ds.png").stat().st_size > 0 and "[" in (out / "study" / "results.md").read_text()
+
+    before = (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns
+    assert "capped at 30 policy steps" in r.stdout and "at most 30 steps each" in md
+    # a rerun into the same folder says what it reuses; --json gives the summary alone on stdout
+    again = subprocess.run([sys.executable, "-m", "cli.main", "study", "--experiment", "tiny", "--out", str(out),
+                            "--quiet", "--json"], capture_output=True, text=True, timeout=900,
+                           cwd=ROOT)
+    assert again.returncode == 0, again.stderr[-3000:]
+    summary = json.loads(again.stdout)
+    assert summary["out"] == str(out) and [row["agent"] for row in summary["rows"]] == ["Teacher + Rule", "DriveAdapter"]
+    kinds = [x.split(" ")[0] for x in summary["reused"]]
+    assert kinds == ["teacher", "distillation", "MCAP", "trained", "closed-loop", "closed-loop"], summary["reused"]
+    assert (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns == before  # nothing trained again
+    assert json.loads((out / "study" / "summary.json").read_text())["agents"] == s["agents"]
