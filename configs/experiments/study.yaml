@@ -45,7 +45,9 @@ train:
   # all 23 seg classes, 12 of which highway-env never draws). After 240 steps the student + frozen teacher's
   # student saw no vehicle and no lane marking (IoU 0.00, road 0.66) with the default, and vehicles (t-1) at IoU
   # 0.16, lane markings at 0.16-0.20, road 0.70 with this (`drivekit distill eval-open`, 3 validation episodes;
-  # two collections of this profile, each with its own teacher)
+  # two collections of this profile, each with its own teacher). Closed loop on one teacher's data, 45 paired
+  # episodes, the frozen teacher on each student's BEV: +3.4 [-9.1, 15.7] DS, inside noise (24 collisions and 0
+  # stuck with it, 17 and 15 without)
   loss: {seg_dice_classes: present}
   adapter: {raw_stack_channels: [16, 16, 32, 32, 64, 64], raw_proj_dim: 256}
 agents:                       # configs/distill/<name>.yaml

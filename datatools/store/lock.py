@@ -121,6 +121,22 @@ def root_lock(root, command: str):
         break
     else:
         raise RootLockedError(f"{loc.url}: could not take the write lock ({p})")
+    def release() -> None:
+        holder = _read(p)
+        if holder is not None and holder.get("token") == token:
+            os.unlink(p)
+        if created_root:
+            with contextlib.suppress(OSError):
+                root_path.rmdir()  # nothing was written: leave no empty root behind
+
+    with _holding(key, token, release):
+        yield
+
+
+@contextlib.contextmanager
+def _holding(key: str, token: str, release):
+    """While the block runs this process holds the lock `key` (re-entrant; its workers inherit `token` through
+    the environment); then `release()` removes the lock file if it is still ours."""
     _HELD[key] = 1
     os.environ[_env_key(key)] = token
     try:
@@ -128,12 +144,7 @@ def root_lock(root, command: str):
     finally:
         _HELD.pop(key, None)
         os.environ.pop(_env_key(key), None)
-        holder = _read(p)
-        if holder is not None and holder.get("token") == token:
-            os.unlink(p)
-        if created_root:
-            with contextlib.suppress(OSError):
-                root_path.rmdir()  # nothing was written: leave no empty root behind
+        release()
 
 
 class _NoExclusiveCreate(Exception):
@@ -213,16 +224,13 @@ def _remote_lock(loc: DatasetLocation, command: str):
             break
     else:
         raise RootLockedError(f"{loc.url}: could not take the write lock ({where})")
-    _HELD[key] = 1
-    os.environ[_env_key(key)] = token
-    try:
-        yield
-    finally:
-        _HELD.pop(key, None)
-        os.environ.pop(_env_key(key), None)
+    def release() -> None:
         holder = read()
         if holder is not None and holder.get("token") == token:
             loc.fs.rm(key)
+
+    with _holding(key, token, release):
+        yield
 
 
 def holds_root_lock(command: str, root_arg: int | str = 0):
