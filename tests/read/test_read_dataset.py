@@ -101,6 +101,26 @@ def test_chunk_batch_sampler_covers_every_sample_once_and_groups_chunks(root):
     assert sorted(i for h in halves for b in h for i in b) == list(range(len(dd)))
 
 
+def test_chunk_batch_sampler_without_shuffle_reads_in_storage_order_and_cuts_exact_batches(root):
+    root, _ = root
+    dd = DriveDataset(root, fields=FIELDS)
+    n = len(dd)
+    ds = dd.ds
+    storage = sorted(range(n), key=lambda i: (int(ds.shard_of[dd.anchors[i]]), int(ds.row[dd.anchors[i]])))
+    plain = ChunkBatchSampler(dd, batch_size=5, shuffle=False, blocks_per_batch=1, seed=3)
+    batches = list(plain)
+    assert [i for b in batches for i in b] == storage  # one block at a time, in storage order
+    assert [len(b) for b in batches] == [5] * (n // 5) + ([n % 5] if n % 5 else [])
+    assert list(ChunkBatchSampler(dd, 5, shuffle=False, blocks_per_batch=1, seed=7)) == batches  # seed unused
+    assert list(ChunkBatchSampler(dd, 5, shuffle=True, blocks_per_batch=1, seed=7)) != batches
+    full = list(ChunkBatchSampler(dd, 5, shuffle=True, drop_last=True, seed=3))
+    assert len(full) == n // 5 and all(len(b) == 5 for b in full)
+    ones = list(ChunkBatchSampler(dd, 1, shuffle=False))  # batch_size 1 is a valid size
+    assert ones == [[i] for i in storage]
+    with pytest.raises(ValueError, match="batch_size must be >= 1"):
+        ChunkBatchSampler(dd, 0)
+
+
 def test_uniform_batch_sampler_draws_across_blocks_and_covers_every_sample_once(root):
     root, _ = root
     dd = DriveDataset(root, fields=FIELDS)
