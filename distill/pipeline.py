@@ -10,6 +10,8 @@ from __future__ import annotations
 import functools
 import json
 import math
+import os
+import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -215,7 +217,7 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         # one process per agent (a fresh torch each, `threads` intra-op threads), `parallel` at a time
-        with ProcessPoolExecutor(parallel, mp_context=mp.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(parallel, mp_context=mp.get_context("spawn"), initializer=exit_with_parent) as pool:
             futures = {pool.submit(_train_agent, **{**job, "progress": False}): job["name"] for job in jobs}
             for n_done, f in enumerate(as_completed(futures), 1):
                 f.result()
@@ -298,6 +300,24 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     return StudyResult(str(out), str(teacher), datasets, runs, str(out / "results.md"), str(out / "results.json"),
                        preview, time.perf_counter() - t_start, [r.to_dict() for r in results], study=study_files,
                        reused=reused)
+
+
+def exit_with_parent(poll_s: float = 0.5) -> None:
+    """Make this process (a study's training worker) end when the process that started it is gone.
+
+    A study killed without cleanup (SIGKILL, or SIGTERM's default) leaves its pool's workers orphaned. They would
+    go on training into OUT/runs/ and mark their run done, and a resumed study would take that run, trained
+    with whatever code the killed study had, as finished. A daemon thread watches the parent pid and leaves
+    the process (exit 1) once the worker has been handed to another parent."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def _train_agent(name: str, zarr_root: str, teacher: str, run_dir: str, tr: dict, scale: float,

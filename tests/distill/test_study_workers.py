@@ -1,0 +1,70 @@
+"""A killed study takes its training workers with it (distill.pipeline.exit_with_parent), with a real SIGKILL."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+from helpers import ROOT
+
+PARENT = textwrap.dedent('''
+    import multiprocessing as mp, os, sys, time
+    from concurrent.futures import ProcessPoolExecutor
+    from pathlib import Path
+    from distill.pipeline import exit_with_parent
+
+    def work(path):
+        Path(path + ".tmp").write_text(str(os.getpid()))
+        os.replace(path + ".tmp", path)
+        time.sleep(120)
+
+    if __name__ == "__main__":
+        init = exit_with_parent if sys.argv[2] == "watch" else None
+        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=init) as pool:
+            pool.submit(work, sys.argv[1])
+            time.sleep(120)
+''')
+
+
+def _running(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"  # a zombie has exited: it only waits to be reaped
+
+
+def _worker_after_parent_killed(tmp_path: Path, mode: str) -> tuple[int, bool]:
+    script, pidfile = tmp_path / "parent.py", tmp_path / f"worker-{mode}.pid"
+    script.write_text(PARENT)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    parent = subprocess.Popen([sys.executable, str(script), str(pidfile), mode], cwd=ROOT, env=env)
+    try:
+        deadline = time.time() + 120
+        while not pidfile.exists():
+            assert time.time() < deadline and parent.poll() is None, "the worker never started"
+            time.sleep(0.1)
+        worker = int(pidfile.read_text())
+    finally:
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+    deadline = time.time() + 10
+    while _running(worker) and time.time() < deadline:
+        time.sleep(0.1)
+    return worker, _running(worker)
+
+
+def test_a_killed_study_takes_its_training_workers_with_it(tmp_path):
+    worker, alive = _worker_after_parent_killed(tmp_path, "watch")
+    assert not alive, f"worker {worker} still runs 10 s after its study was killed"
+    # without the watch the same worker lives on (what the study did before): the test can tell them apart
+    worker, alive = _worker_after_parent_killed(tmp_path, "plain")
+    try:
+        assert alive, "an unwatched worker died with its parent: this test would not see the defect"
+    finally:
+        if alive:
+            os.kill(worker, signal.SIGKILL)
