@@ -33,7 +33,7 @@ from distill.teacher.dagger import run_dagger
 from distill.teacher.policy import TeacherPolicy
 from distill.train import train
 from schemas import ALL_TAPS, FrameSchemaConfig, default_cameras
-from schemas.config_loader import ConfigError, build, load_yaml_with_base
+from schemas.config_loader import ConfigError, build, load_yaml_with_base, merge
 from schemas.errors import DrivekitError
 from schemas.paths import configs_dir
 
@@ -60,8 +60,9 @@ ROW_NAMES = {
 @dataclass
 class ExperimentConfig:
     """configs/experiments/<name>.yaml: what the study runs. Each section is handed to the stage that reads it
-    (teacher: the DAgger sizes; distill_data: the distillation collection; train: every agent's recipe overrides
-    and run knobs; eval: the closed-loop evaluation; preview: one video)."""
+    (teacher: any teacher recipe field, over configs/teacher/default.yaml; distill_data: the distillation
+    collection; train: every agent's recipe overrides and run knobs; eval: the closed-loop evaluation; preview:
+    one video)."""
 
     name: str
     benchmark: str = "default"
@@ -116,6 +117,16 @@ class StudyResult:
     reused: list = field(default_factory=list)  # what a rerun into the same folder found done and kept
 
 
+def study_teacher_config(exp: dict) -> TeacherTrainConfig:
+    """The teacher recipe a study trains: configs/teacher/default.yaml, the experiment's BEV layout, then every key
+    of its `teacher:` section (any TeacherTrainConfig field; an unknown key is refused). A section without
+    `dagger_rounds` trains no DAgger round (BC only)."""
+    section = {"dagger_rounds": 0, **exp["teacher"]}
+    base = TeacherTrainConfig.from_yaml().to_dict()
+    d = merge(base, {"bev_layout": exp.get("bev_layout", base["bev_layout"]), **section})
+    return TeacherTrainConfig.from_dict(d, f"experiment {exp.get('name', '?')!r}, teacher section")
+
+
 def distill_schema(exp: dict) -> FrameSchemaConfig:
     d = exp["distill_data"]
     cams = d.get("cameras") or {}
@@ -145,23 +156,18 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
         t_stage = time.perf_counter()
 
     # 1-2. teacher: expert data, BC, DAgger rounds --------------------------------------------------------------
-    tcfg_d = exp["teacher"]
     teacher_dir = out / "teacher"
     teacher = teacher_dir / "teacher.pt"
     reused = []
     if teacher.exists():
         reused.append(f"teacher {teacher}")
     else:
-        tcfg = TeacherTrainConfig.from_yaml()
-        tcfg = replace(tcfg, bev_layout=exp.get("bev_layout", tcfg.bev_layout),
-                       max_episode_steps=tcfg_d.get("max_episode_steps"),
-                       store_every=int(tcfg_d.get("store_every", tcfg.store_every)), epochs=int(tcfg_d["epochs"]),
-                       dagger_epochs=tcfg_d.get("dagger_epochs", tcfg.dagger_epochs))
-        log(f"[1/5] teacher: expert data, behaviour cloning and {tcfg_d.get('dagger_rounds', 0)} DAgger round(s)")
+        tcfg = study_teacher_config(exp)
+        log(f"[1/5] teacher: expert data, behaviour cloning and {tcfg.dagger_rounds} DAgger round(s)")
         # epochs: round 0 from scratch; each DAgger round warm-starts for dagger_epochs (the teacher recipe)
-        run_dagger(teacher_dir, tcfg, rounds=int(tcfg_d.get("dagger_rounds", 0)),
-                   episodes_per_round=_scaled(tcfg_d.get("dagger_episodes", 0), scale),
-                   expert_episodes=_scaled(tcfg_d["expert_episodes"], scale), epochs=None,
+        run_dagger(teacher_dir, tcfg, rounds=tcfg.dagger_rounds,
+                   episodes_per_round=_scaled(tcfg.dagger_episodes, scale),
+                   expert_episodes=_scaled(tcfg.expert_episodes, scale), epochs=None,
                    benchmark=bench, workers=workers, eval_episodes=None, progress=progress, log=log)
     log(f"teacher: {teacher}")
     stage_done("teacher")
