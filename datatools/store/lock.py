@@ -79,11 +79,8 @@ def root_lock(root, command: str):
     p = root_path / LOCK_NAME
     key = str(p.resolve() if p.parent.exists() else p.absolute())
     if _HELD.get(key):
-        _HELD[key] += 1
-        try:
+        with _nested(key):
             yield
-        finally:
-            _HELD[key] -= 1
         return
     created_root = not root_path.exists()
     root_path.mkdir(parents=True, exist_ok=True)
@@ -95,8 +92,7 @@ def root_lock(root, command: str):
         if holder is not None and holder.get("token") == inherited:
             yield  # a worker of the holder
             return
-    me = {"pid": os.getpid(), "host": socket.gethostname(), "command": command, "token": token,
-          "started": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")}
+    me = _me(command, token)
     for _ in range(3):
         try:
             fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
@@ -134,6 +130,16 @@ def root_lock(root, command: str):
 
 
 @contextlib.contextmanager
+def _nested(key: str):
+    """A `with root_lock` inside one that holds the same lock: count the depth, take nothing."""
+    _HELD[key] += 1
+    try:
+        yield
+    finally:
+        _HELD[key] -= 1
+
+
+@contextlib.contextmanager
 def _holding(key: str, token: str, release):
     """While the block runs this process holds the lock `key` (re-entrant; its workers inherit `token` through
     the environment); then `release()` removes the lock file if it is still ours."""
@@ -162,11 +168,8 @@ def _remote_lock(loc: DatasetLocation, command: str):
     key = loc.join(LOCK_NAME)
     where = f"{loc.url.rstrip('/')}/{LOCK_NAME}"
     if _HELD.get(key):
-        _HELD[key] += 1
-        try:
+        with _nested(key):
             yield
-        finally:
-            _HELD[key] -= 1
         return
 
     def read() -> dict | None:
