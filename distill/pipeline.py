@@ -326,25 +326,27 @@ def exit_with_parent(poll_s: float = 0.5) -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
+STUDY_RECIPE_SECTIONS = ("student", "adapter", "loss", "sampler", "optim")  # train.<section> overrides the recipe's
+
+
+def study_agent_config(name: str, tr: dict, steps: int) -> DistillConfig:
+    """An agent's recipe (configs/distill/NAME.yaml) with the experiment's `train.student`, `train.adapter`,
+    `train.loss`, `train.sampler` and `train.optim` merged in field by field and built like any recipe (an
+    unknown key or a mistyped value is refused). The cosine spans the run's own `steps`: the recipe's 60 epochs
+    would leave the lr at its peak throughout."""
+    recipe = DistillConfig.from_yaml(configs_dir() / "distill" / f"{name}.yaml").to_dict()
+    over = {k: tr[k] for k in STUDY_RECIPE_SECTIONS if tr.get(k)}
+    over["optim"] = {"schedule_steps": steps, **over.get("optim", {})}
+    cfg = DistillConfig.from_dict(merge(recipe, over), f"experiment train section, agent {name}")
+    cfg.validate()
+    return cfg
+
+
 def _train_agent(name: str, zarr_root: str, teacher: str, run_dir: str, tr: dict, scale: float,
                  progress: bool) -> str:
-    """Train one study agent: its recipe (configs/distill/NAME.yaml) with the experiment's study-size overrides
-    (`train.student`, `train.adapter`, `train.loss`); writes `done` beside the checkpoints when finished."""
-
-    cfg_a = DistillConfig.from_yaml(configs_dir() / "distill" / f"{name}.yaml")
-    if tr.get("student"):
-        cfg_a = replace(cfg_a, student=replace(cfg_a.student, **tr["student"]))
-    if tr.get("adapter"):
-        ad = {k: tuple(v) if isinstance(v, list) else v for k, v in tr["adapter"].items()}
-        cfg_a = replace(cfg_a, adapter=replace(cfg_a.adapter, **ad))
-    if tr.get("loss"):
-        cfg_a = replace(cfg_a, loss=replace(cfg_a.loss, **tr["loss"]))
-    if tr.get("sampler"):
-        cfg_a = replace(cfg_a, sampler=tr["sampler"])
+    """Train one study agent (study_agent_config); writes `done` beside the checkpoints when finished."""
     steps = _scaled(tr["max_steps"], scale)
-    # the schedule spans the run's own steps (the recipe's 60 epochs would leave the lr at its peak throughout)
-    cfg_a = replace(cfg_a, optim=replace(cfg_a.optim, **{"schedule_steps": steps, **tr.get("optim", {})}))
-    cfg_a.validate()
+    cfg_a = study_agent_config(name, tr, steps)
     train(cfg_a, zarr_root, teacher, run_dir, max_steps=steps,
           batch_size=int(tr.get("batch_size", cfg_a.batch_size)), resume=True, progress=progress,
           workers=int(tr.get("loader_workers", 1)), threads=tr.get("threads"), device=tr.get("device", "cpu"))

@@ -31,3 +31,33 @@ def test_a_section_without_dagger_rounds_trains_bc_only():
 def test_a_bad_teacher_section_is_refused_with_the_key(section, needle):
     with pytest.raises(ConfigError, match=needle):
         study_teacher_config({"name": "x", "teacher": section})
+
+
+def test_train_section_merges_into_every_agents_recipe_field_by_field():
+    from distill.config import DistillConfig
+    from distill.pipeline import study_agent_config
+
+    exp = load_experiment("study")
+    tr = exp["train"]
+    for name in exp["agents"]:
+        recipe = DistillConfig.from_yaml(name)
+        cfg = study_agent_config(name, tr, steps=tr["max_steps"])
+        assert cfg.optim.schedule_steps == tr["max_steps"] and cfg.optim.lr == tr["optim"]["lr"]
+        assert cfg.optim.weight_decay == recipe.optim.weight_decay
+        for section in ("student", "adapter", "loss"):
+            for key, value in tr[section].items():
+                got = getattr(getattr(cfg, section), key)
+                assert got == (tuple(value) if isinstance(value, list) else value), (name, section, key)
+        # what the section leaves alone is the recipe's: the agent's own switches survive the merge
+        assert (cfg.target, cfg.adapters, cfg.mask, cfg.feature_alignment, cfg.loss.tap_weights) == \
+            (recipe.target, recipe.adapters, recipe.mask, recipe.feature_alignment, recipe.loss.tap_weights)
+        assert cfg.student.camera_lift == recipe.student.camera_lift
+
+
+def test_a_bad_train_section_is_refused_with_the_key():
+    from distill.pipeline import study_agent_config
+
+    with pytest.raises(ConfigError, match="bev_res"):
+        study_agent_config("driveadapter", {"student": {"bev_res": 0.8}}, steps=10)
+    with pytest.raises(ConfigError, match="raw_proj_dim"):
+        study_agent_config("driveadapter", {"adapter": {"raw_proj_dim": "wide"}}, steps=10)
