@@ -153,7 +153,11 @@ def register_study(app: typer.Typer) -> None:
               quiet: bool = typer.Option(False, help="no progress bars"),
               json_out: bool = typer.Option(False, "--json", help=JSON_HELP)) -> None:
         """The paper's Tables 1, 4 and 5 on our benchmark: every agent trained and evaluated closed loop, with
-        95% bootstrap intervals and paired deltas (OUT/study/summary.json, results.md, ds.png)."""
+        95% bootstrap intervals and paired deltas (OUT/study/summary.json, results.md, ds.png).
+
+        Run again into the same OUT, it continues where it stopped: it keeps the teacher, the distillation data,
+        the trained agents and the evaluated rows this experiment would make, and refuses (exit 2) any that
+        another experiment, scale or teacher made."""
         _run_study(experiment, out, scale, workers, quiet, json_out, results)
 
 

@@ -24,6 +24,7 @@ from datatools.store import open_dataset
 from datatools.store.convert import convert_dataset
 from datatools.store.location import DatasetLocation
 from distill.agents import agent_factory  # the same agent specs as `drivekit eval`
+from distill.checkpoint import load_checkpoint
 from distill.config import DistillConfig
 from distill.evaluate import EvalResult, evaluate_policy, markdown_table
 from distill.study_summary import build_summary, load_episode_scores, write_results
@@ -102,6 +103,20 @@ def _scaled(n, scale: float) -> int:
     return max(1, int(math.ceil(n * scale))) if n else 0
 
 
+class StudyResumeError(DrivekitError):
+    """OUT holds a teacher, distillation data or a trained agent that another experiment made: a resumed study
+    reuses only what this one would make (a changed section would otherwise be silently ignored)."""
+
+    exit_code = 2
+
+
+def _refuse_stale(what: Path, saved: dict, wanted: dict) -> None:
+    diff = sorted(k for k in set(saved) | set(wanted) if saved.get(k) != wanted.get(k))
+    if diff:
+        raise StudyResumeError(f"{what} was made by another experiment than this one (differs in {', '.join(diff)}); "
+                               f"remove it or choose another --out")
+
+
 @dataclass
 class StudyResult:
     out: str
@@ -142,7 +157,10 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     exp = load_experiment(experiment) if isinstance(experiment, str) else experiment
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "experiment.json").write_text(json.dumps({**exp, "scale": scale}, indent=2))
+    # the scale an earlier run into OUT made its teacher at (experiment.json is rewritten once the teacher is
+    # known to be this experiment's)
+    first_scale = json.loads((out / "experiment.json").read_text()).get("scale", scale) \
+        if (out / "experiment.json").is_file() else scale
     workers = int(workers or exp.get("workers", 1))
     bench = exp["benchmark"]
     # seconds per stage, summed over resumed runs (a stage skipped on resume adds ~0)
@@ -159,10 +177,16 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     teacher_dir = out / "teacher"
     teacher = teacher_dir / "teacher.pt"
     reused = []
+    tcfg = study_teacher_config(exp)
     if teacher.exists():
+        if not (teacher_dir / "config.yaml").is_file():
+            raise StudyResumeError(f"{teacher_dir} holds no config.yaml, so which recipe made it is unknown; "
+                                   "remove it or choose another --out")
+        saved = TeacherTrainConfig.from_yaml(teacher_dir / "config.yaml").to_dict()
+        _refuse_stale(teacher_dir, {**saved, "scale": first_scale}, {**tcfg.to_dict(), "scale": scale})
         reused.append(f"teacher {teacher}")
-    else:
-        tcfg = study_teacher_config(exp)
+    (out / "experiment.json").write_text(json.dumps({**exp, "scale": scale}, indent=2))
+    if not teacher.exists():
         log(f"[1/5] teacher: expert data, behaviour cloning and {tcfg.dagger_rounds} DAgger round(s)")
         # epochs: round 0 from scratch; each DAgger round warm-starts for dagger_epochs (the teacher recipe)
         run_dagger(teacher_dir, tcfg, rounds=tcfg.dagger_rounds,
@@ -182,6 +206,8 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     sha = checkpoint_sha256(teacher)
     cfg = CollectConfig(store_every=int(d.get("store_every", 5)), max_steps=d.get("max_steps"), schema=distill_schema(exp))
     if DatasetLocation(zarr_root).exists("dataset.json") and _complete(zarr_root, len(plans)):
+        made_by = open_dataset(zarr_root).manifest.teacher_sha256
+        _refuse_stale(zarr_root, {"teacher_sha256": made_by}, {"teacher_sha256": sha})
         reused.append(f"distillation data {zarr_root}")
     else:
         log(f"[2/5] distillation data: {len(plans)} episodes, teacher + rule, into {zarr_root}")
@@ -206,6 +232,10 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     todo = []
     for name in exp["agents"]:
         if (out / "runs" / name / "last.pt").exists() and (out / "runs" / name / "done").exists():
+            ckpt = load_checkpoint(out / "runs" / name / "last.pt")
+            _refuse_stale(out / "runs" / name, {**ckpt["config"], "teacher_sha256": ckpt["teacher_sha256"]},
+                          {**study_agent_config(name, tr, _scaled(tr["max_steps"], scale)).to_dict(),
+                           "teacher_sha256": sha})
             reused.append(f"trained agent {runs[name]}")
         else:
             todo.append(name)
@@ -331,11 +361,11 @@ STUDY_RECIPE_SECTIONS = ("student", "adapter", "loss", "sampler", "optim")  # tr
 
 def study_agent_config(name: str, tr: dict, steps: int) -> DistillConfig:
     """An agent's recipe (configs/distill/NAME.yaml) with the experiment's `train.student`, `train.adapter`,
-    `train.loss`, `train.sampler` and `train.optim` merged in field by field and built like any recipe (an
+    `train.loss`, `train.sampler`, `train.optim` and `train.batch_size` merged in field by field and built like any recipe (an
     unknown key or a mistyped value is refused). The cosine spans the run's own `steps`: the recipe's 60 epochs
     would leave the lr at its peak throughout."""
     recipe = DistillConfig.from_yaml(configs_dir() / "distill" / f"{name}.yaml").to_dict()
-    over = {k: tr[k] for k in STUDY_RECIPE_SECTIONS if tr.get(k)}
+    over = {k: tr[k] for k in STUDY_RECIPE_SECTIONS + ("batch_size",) if tr.get(k)}
     over["optim"] = {"schedule_steps": steps, **over.get("optim", {})}
     cfg = DistillConfig.from_dict(merge(recipe, over), f"experiment train section, agent {name}")
     cfg.validate()
@@ -348,7 +378,7 @@ def _train_agent(name: str, zarr_root: str, teacher: str, run_dir: str, tr: dict
     steps = _scaled(tr["max_steps"], scale)
     cfg_a = study_agent_config(name, tr, steps)
     train(cfg_a, zarr_root, teacher, run_dir, max_steps=steps,
-          batch_size=int(tr.get("batch_size", cfg_a.batch_size)), resume=True, progress=progress,
+          batch_size=cfg_a.batch_size, resume=True, progress=progress,
           workers=int(tr.get("loader_workers", 1)), threads=tr.get("threads"), device=tr.get("device", "cpu"))
     (Path(run_dir) / "done").write_text("trained\n")
     return run_dir

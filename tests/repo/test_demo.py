@@ -91,3 +91,25 @@ def test_tiny_study_end_to_end(tmp_path):
     assert kinds == ["teacher", "distillation", "MCAP", "trained", "closed-loop", "closed-loop"], summary["reused"]
     assert (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns == before  # nothing trained again
     assert json.loads((out / "study" / "summary.json").read_text())["agents"] == s["agents"]
+
+    # a rerun of another experiment into the same folder reuses nothing it would not make: one line, exit 2,
+    # naming the artefact and what differs, before any work
+    def variant(name: str, text: str) -> str:
+        p = tmp_path / f"{name}.yaml"
+        p.write_text(f"base: {ROOT / 'configs' / 'experiments' / 'tiny.yaml'}\n{text}")
+        return str(p)
+
+    teacher_mtime = (out / "teacher" / "teacher.pt").stat().st_mtime_ns
+    for args, where, key in [
+            (["--experiment", variant("epochs", "teacher: {epochs: 2}")], "teacher", "epochs"),
+            (["--experiment", "tiny", "--scale", "2"], "teacher", "scale"),
+            (["--experiment", variant("loss", "train: {loss: {seg_dice_classes: all}}")], "runs/driveadapter", "loss")]:
+        r = subprocess.run([sys.executable, "-m", "cli.main", "study", *args, "--out", str(out), "--quiet"],
+                           capture_output=True, text=True, timeout=900, cwd=ROOT)
+        assert r.returncode == 2, (args, r.stdout[-2000:], r.stderr[-2000:])
+        lines = [x for x in r.stderr.splitlines() if x.strip()]
+        assert len(lines) == 1 and f"{out / where} was made by another experiment" in lines[0] and key in lines[0], \
+            (args, r.stderr)
+    assert (out / "teacher" / "teacher.pt").stat().st_mtime_ns == teacher_mtime
+    assert (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns == before
+    assert json.loads((out / "experiment.json").read_text())["scale"] == 1.0
