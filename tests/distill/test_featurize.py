@@ -91,7 +91,13 @@ def test_expert_data_without_taps_gains_them(tmp_path, teacher_run):
     _, _, (a, sha_a), _ = teacher_run
     _collect(tmp_path / "expert", RuleBasedExpert(), ())
     assert not any(n.startswith("teacher.cnn") for n in open_dataset(tmp_path / "expert").schema.names)
-    featurize(tmp_path / "expert", a, tmp_path / "feat", progress=False)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        featurize(tmp_path / "expert", a, tmp_path / "feat", progress=False, num_threads=1)
+        assert torch.get_num_threads() == 2  # the caller's thread count comes back
+    finally:
+        torch.set_num_threads(before)
     ds = open_dataset(tmp_path / "feat")
     assert {f"teacher.{t}" for t in ALL_TAPS} <= set(ds.schema.names)
     got = ds.read_fields(["teacher.cnn5", "bev.masks", "measurements"], [0])

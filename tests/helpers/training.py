@@ -63,11 +63,15 @@ def collect_small(root: Path, teacher: Path, episodes=EPISODES) -> int:
     from distill.teacher import checkpoint_sha256
 
     cfg = CollectConfig(schema=SMALL, max_steps=60)
-    runner = EpisodeRunner(cfg, TeacherPolicy(teacher, num_threads=1))
-    with DatasetWriter(root, runner.schema, format="zarr", teacher_sha256=checkpoint_sha256(teacher),
-                       fps=10.0 / cfg.store_every, collector=cfg.to_dict(), finalize_on_close=False) as w:
-        for plan in plan_episodes(episodes):
-            runner.run(plan, w)
+    threads = torch.get_num_threads()  # TeacherPolicy(num_threads=1) sets it process-wide: give it back after
+    try:
+        runner = EpisodeRunner(cfg, TeacherPolicy(teacher, num_threads=1))
+        with DatasetWriter(root, runner.schema, format="zarr", teacher_sha256=checkpoint_sha256(teacher),
+                           fps=10.0 / cfg.store_every, collector=cfg.to_dict(), finalize_on_close=False) as w:
+            for plan in plan_episodes(episodes):
+                runner.run(plan, w)
+    finally:
+        torch.set_num_threads(threads)
     finalize_dataset(root)
     return int(read_manifest(root).counts["frames"])
 
