@@ -114,6 +114,15 @@ class WriterCommon:
         self.jpeg_quality = jpeg_quality or schema.config.jpeg_quality
         self.png_compression = png_compression
 
+    def _start_empty(self) -> None:
+        """No episode yet: the bookkeeping that _begin, commit and abort read; the temp shard marked incomplete."""
+        self._records: list[EpisodeRecord] = []
+        self._open: EpisodeMeta | None = None
+        self._ep_start = 0
+        self._n = 0
+        self._done = False
+        self._write_attrs(complete=False)
+
     @property
     def num_frames(self) -> int:
         return self._n
@@ -171,6 +180,18 @@ class ReaderCommon:
     def read_encoded(self, name: str, rows=None) -> list[EncodedImage]:
         return self.read_field(name, rows, encoded=True)
 
+    ITER_BLOCK: int | None = None  # frames per read of iter_frames (None: block_rows)
+
+    def iter_frames(self, *, encoded: bool = False, block: int | None = None):
+        """Frames in row order, read block by block (one concurrent read per block)."""
+        block = block or self.ITER_BLOCK or self.block_rows
+        names = self.schema.names
+        for start in range(0, self._num_frames, block):
+            rows = np.arange(start, min(start + block, self._num_frames))
+            vals = self.read_fields(names, rows, encoded=encoded)
+            for i in range(len(rows)):
+                yield {k: v[i] for k, v in vals.items()}
+
     def read_frame(self, row: int, *, encoded: bool = False) -> dict:
         vals = self.read_fields(self.schema.names, [row], encoded=encoded)
         return {k: v[0] for k, v in vals.items()}
@@ -201,3 +222,18 @@ class ReaderCommon:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def commit_salvaged(writer, copy_into_writer) -> "ShardInfo | None":
+    """Salvage's last step, the same for every shard version: `copy_into_writer()` copies what is intact into
+    `writer`; then the new shard is committed, or aborted (and None returned) if nothing was copied. On any error
+    the temp shard is removed and the error raised."""
+    try:
+        copy_into_writer()
+        if not writer.episodes:
+            writer.abort()
+            return None
+        return writer.commit()
+    except BaseException:
+        writer.abort()
+        raise

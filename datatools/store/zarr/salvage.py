@@ -7,6 +7,7 @@ from schemas import CorruptShardError, FrameSchema, SchemaError, UnknownVersionE
 
 from ..base import EpisodeOutcome, EpisodeRecord, ShardInfo
 from ..transfer import copy_episode
+from .common import commit_salvaged
 from .shard import shard_version_of
 from .v1_reader import salvage_v1_shard
 from .v2_reader import ZarrShardReaderV2
@@ -35,20 +36,16 @@ def salvage_zarr_shard(path, shards_dir, new_shard_id: str, schema: FrameSchema 
         raise SchemaError(f"{path}: shard fields differ from the dataset schema")
     bad, _ = reader.damaged_rows()
     writer = ZarrShardWriterV2(shards_dir, new_shard_id, reader.schema)
-    try:
+
+    def copy_intact_runs() -> None:
         for rec in reader.episodes:
             for sub in _intact_runs(rec, bad):
                 try:
                     _copy_run(reader, rec, sub, writer)
                 except CorruptShardError:
                     continue
-        if not writer.episodes:
-            writer.abort()
-            return None
-        return writer.commit()
-    except BaseException:
-        writer.abort()
-        raise
+
+    return commit_salvaged(writer, copy_intact_runs)
 
 
 def _intact_runs(rec: EpisodeRecord, bad: dict[int, str]) -> list[tuple[int, int]]:

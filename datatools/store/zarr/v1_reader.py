@@ -22,7 +22,8 @@ from ..base import IMAGE_CODECS, EncodedImage, EpisodeRecord, ShardInfo
 from ..images import decode_image
 from ..transfer import copy_episode
 from ..values import BLOCK_ROWS, alloc_output, check_field_list, consecutive, copy_into, run_tasks
-from .common import ATTR_KEY, CACHE_BYTES_PER_FIELD, ReaderCommon, dir_nbytes, extensions_ok, gather
+from .common import (ATTR_KEY, CACHE_BYTES_PER_FIELD, ReaderCommon, commit_salvaged, dir_nbytes, extensions_ok,
+                     gather)
 from .v1_writer import ZarrShardWriterV1, frame_nbytes, stored_shape
 
 
@@ -226,16 +227,6 @@ class ZarrShardReaderV1(ReaderCommon):
         else:
             copy_into(dst, pos, vals)
 
-    def iter_frames(self, *, encoded: bool = False, block: int | None = None):
-        """Frames in row order, read block by block (one concurrent read per block)."""
-        block = block or self.block_rows
-        names = self.schema.names
-        for start in range(0, self._num_frames, block):
-            rows = np.arange(start, min(start + block, self._num_frames))
-            vals = self.read_fields(names, rows, encoded=encoded)
-            for i in range(len(rows)):
-                yield {k: v[i] for k, v in vals.items()}
-
     # ---------------------------------------------------------------- checks
     def holds_unfinished_frames(self) -> bool:
         """Whether any field has data written after the last complete episode (a temp shard whose writer
@@ -302,16 +293,12 @@ def salvage_v1_shard(path, shards_dir, new_shard_id: str, schema: FrameSchema | 
     if schema is not None and [f.to_dict() for f in schema] != [f.to_dict() for f in reader.schema]:
         raise SchemaError(f"{path}: shard fields differ from the dataset schema")
     writer = ZarrShardWriterV1(shards_dir, new_shard_id, reader.schema)
-    try:
+
+    def copy_intact() -> None:
         for rec in reader.episodes:
             try:
                 copy_episode(reader, rec, writer, reader.schema)
             except CorruptShardError:
                 continue  # this episode has a damaged chunk: it stays in the quarantined original
-        if not writer.episodes:
-            writer.abort()
-            return None
-        return writer.commit()
-    except BaseException:
-        writer.abort()
-        raise
+
+    return commit_salvaged(writer, copy_intact)

@@ -142,12 +142,7 @@ class ZarrShardWriterV1(WriterCommon):
                     attributes={ATTR_KEY: self._field_attrs(spec)}, config={"write_empty_chunks": True},
                     **field_codecs(spec)) for spec in specs)
             self._cols = {spec.name: _Column(spec, zarr.Array(a)) for spec, a in zip(specs, arrays)}
-            self._records: list[EpisodeRecord] = []
-            self._open: EpisodeMeta | None = None
-            self._ep_start = 0
-            self._n = 0
-            self._done = False
-            self._write_attrs(complete=False)
+            self._start_empty()
         except BaseException:  # e.g. the disk filled up while creating the arrays
             shutil.rmtree(self.path, ignore_errors=True)
             raise

@@ -30,6 +30,8 @@ MAX_OPEN_FILES = 256  # outer chunk files the readers of a process keep open (se
 class ZarrShardReaderV2(ReaderCommon):
     """Reads a committed v2 shard (or, for salvage, the complete episodes of a temp one)."""
 
+    ITER_BLOCK = 64  # iter_frames reads 64 frames at a time, whatever the shard's block_rows
+
     def __init__(self, path, schema: FrameSchema | None = None, *, allow_incomplete: bool = False,
                  cache_bytes_per_field: int = CACHE_BYTES_PER_FIELD, meta: dict | None = None):
         p = Path(path)
@@ -247,15 +249,6 @@ class ZarrShardReaderV2(ReaderCommon):
             for a in arrays:
                 self._evict(a)
         return out
-
-    def iter_frames(self, *, encoded: bool = False, block: int | None = None):
-        block = block or 64
-        names = self.schema.names
-        for start in range(0, self._num_frames, block):
-            rows = np.arange(start, min(start + block, self._num_frames))
-            vals = self.read_fields(names, rows, encoded=encoded)
-            for i in range(len(rows)):
-                yield {k: v[i] for k, v in vals.items()}
 
     # ---------------------------------------------------------------- checks
     def damaged_rows(self) -> tuple[dict[int, str], list[str]]:

@@ -96,12 +96,7 @@ class ZarrShardWriterV2(WriterCommon):
             self._cat_committed: dict[str, int] = {}
             self._stats = ShardStats(schema) if stats else None
             self._ep_stats = None
-            self._records: list[EpisodeRecord] = []
-            self._open: EpisodeMeta | None = None
-            self._ep_start = 0
-            self._n = 0
-            self._done = False
-            self._write_attrs(complete=False)
+            self._start_empty()
         except BaseException:  # e.g. the disk filled up while creating the arrays
             shutil.rmtree(self.path, ignore_errors=True)
             raise
