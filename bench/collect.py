@@ -31,6 +31,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchutil import parse_args_with_quick  # noqa: E402
+
 
 def _cfg(steps: int, taps=()):
     from datatools.collect import CollectConfig
@@ -151,13 +153,7 @@ def main(argv=None) -> None:
     ap.add_argument("--memory-steps", type=int, default=20)
     ap.add_argument("--skip", nargs="*", default=[], help="any of: overhead scaling memory expert distill")
     ap.add_argument("--json", default=None, help="write every figure to this JSON file (for scripts/bench_tables.py)")
-    ap.add_argument("--quick", action="store_true", help="toy sizes for a smoke run: " +
-                    ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items()))
-    a = ap.parse_args(argv)
-    if a.quick:  # toy sizes for what the command line leaves at its default
-        for k, v in QUICK.items():
-            if getattr(a, k) == ap.get_default(k):
-                setattr(a, k, v)
+    a = parse_args_with_quick(ap, QUICK, argv)
     t_start = time.perf_counter()
     res: dict = {"command": " ".join(["python bench/collect.py"] + list(sys.argv[1:] if argv is None else argv)),
                  "load_before": os.getloadavg()[0], "episodes": a.episodes, "steps": a.steps}

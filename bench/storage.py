@@ -54,6 +54,8 @@ from datatools.store.zarr.v1_writer import CHUNK_BYTES  # noqa: E402
 from schemas import FrameSchema  # noqa: E402
 from schemas.synthetic import synthetic_episode  # noqa: E402
 
+from benchutil import parse_args_with_quick  # noqa: E402
+
 COLLECTOR_FPS = 20.0
 
 
@@ -394,13 +396,7 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="work folder (default: a temp folder, removed afterwards)")
     ap.add_argument("--only-scale", action="store_true", help="print the scale table only")
     ap.add_argument("--json", default=None, help="write every figure to this JSON file (for scripts/bench_tables.py)")
-    ap.add_argument("--quick", action="store_true",
-                    help="toy sizes for a smoke run: " + ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items()))
-    a = ap.parse_args(argv)
-    if a.quick:  # toy sizes for what the command line leaves at its default
-        for k, v in QUICK.items():
-            if getattr(a, k) == ap.get_default(k):
-                setattr(a, k, v)
+    a = parse_args_with_quick(ap, QUICK, argv)
 
     t_start = time.perf_counter()
     work = Path(a.out or tempfile.mkdtemp(prefix="drivekit-bench-"))
