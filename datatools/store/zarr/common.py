@@ -20,7 +20,7 @@ from zarr.core.sync import sync
 
 from schemas import CorruptShardError, FrameSchema, SchemaError, UnknownVersionError
 
-from ..base import EncodedImage, EpisodeMeta, EpisodeRecord
+from ..base import EncodedImage, EpisodeMeta, EpisodeOutcome, EpisodeRecord
 from ..formats import tmp_name
 from ..identity import identity_fields
 
@@ -142,6 +142,15 @@ class WriterCommon:
             raise SchemaError(f"episode {meta.episode_id!r} is already in shard {self.shard_id}")
         self._open = meta
         self._ep_start = self._n
+
+    def _record_episode(self, outcome: EpisodeOutcome) -> EpisodeRecord:
+        """The open episode's frames are flushed: record it, and mark the temp shard with it."""
+        rec = EpisodeRecord(self._open, outcome, self._ep_start, self._n - self._ep_start)
+        self._records.append(rec)
+        self._open = None
+        self._ep_start = self._n
+        self._write_attrs(complete=False)
+        return rec
 
     def abort(self) -> None:
         """Discard the whole temp shard."""

@@ -203,12 +203,7 @@ class ZarrShardWriterV1(WriterCommon):
         if self._open is None:
             raise SchemaError("end_episode called with no open episode")
         gather(col.flush() for col in self._cols.values() if col.flushed < len(col.buf))
-        rec = EpisodeRecord(self._open, outcome, self._ep_start, self._n - self._ep_start)
-        self._records.append(rec)
-        self._open = None
-        self._ep_start = self._n
-        self._write_attrs(complete=False)
-        return rec
+        return self._record_episode(outcome)
 
     def abort_episode(self) -> None:
         """Drop the open episode's frames; the shard is as it was after the last end_episode."""

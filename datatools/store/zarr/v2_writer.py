@@ -186,15 +186,10 @@ class ZarrShardWriterV2(WriterCommon):
             raise SchemaError("end_episode called with no open episode")
         for col in self._cols.values():
             col.flush()
-        rec = EpisodeRecord(self._open, outcome, self._ep_start, self._n - self._ep_start)
-        self._records.append(rec)
         self._cat_committed = {k: len(v) for k, v in self._categories.items()}
         if self._ep_stats is not None:
             self._stats = self._ep_stats
-        self._open = None
-        self._ep_start = self._n
-        self._write_attrs(complete=False)
-        return rec
+        return self._record_episode(outcome)
 
     def abort_episode(self) -> None:
         """Drop the open episode's frames; the shard is as it was after the last end_episode."""
