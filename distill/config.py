@@ -108,6 +108,11 @@ class DistillConfig:
     # own last brake can learn to keep braking)
     previous_action_input: bool = True
     sampler: str = "chunk"  # training batches: "chunk" (ChunkBatchSampler, a few chunk blocks each) | "uniform"
+    # which losses train the student: "all" (the paper: alignment and action losses reach it through the adapters,
+    # straight through its predicted BEV and through its raw feature F) | "seg" (only its segmentation loss: the
+    # predicted BEV and F enter the adapters detached, so the student learns perception alone, as the student +
+    # frozen teacher's does, and the adapters learn on top of it)
+    student_gradient: str = "all"
     teacher_checkpoint: str | None = None
     optim: OptimConfig = field(default_factory=OptimConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -129,6 +134,10 @@ class DistillConfig:
         one_of("sampler", self.sampler, ("chunk", "uniform"))
         one_of("adapter.init", self.adapter.init, ADAPTER_INITS)
         one_of("loss.seg_dice_classes", self.loss.seg_dice_classes, ("all", "present"))
+        one_of("student_gradient", self.student_gradient, ("all", "seg"))
+        if self.student_gradient == "seg" and not (self.target == "bev" and self.seg_loss):
+            raise ConfigError(f"config {self.name!r}: student_gradient: seg trains the student by its segmentation "
+                              f"loss alone; it needs target: bev and seg_loss: true")
         if len(self.adapter.raw_stack_channels) != len(CONV_TAPS):
             raise ConfigError(f"config {self.name!r}: adapter.raw_stack_channels needs {len(CONV_TAPS)} entries")
         if not (self.student.use_lidar or self.student.use_cameras):

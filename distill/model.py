@@ -2,7 +2,7 @@
 
     seg, F      = Student(sensors)
     H_0         = merge(seg) with the drawn route        (target bev only; straight-through hard masks)
-    alpha, beta = DriveAdapter(H_0, measurements, F, route)
+    alpha, beta = DriveAdapter(H_0, measurements, F, route)  (H_0 and F detached with student_gradient: seg)
 
 `build_distill_model(config, teacher, schema)` builds any recipe of configs/distill/*.yaml.
 """
@@ -43,7 +43,10 @@ class DistillModel(nn.Module):
         if meas.ndim == 3:
             meas = meas[:, -1]
         bev = seg_to_teacher_bev(s["seg_logits"], route, self.layout) if self.config.target == "bev" else None
-        out = self.drive(bev, meas, s["raw_feature"], route)
+        raw = s["raw_feature"]
+        if self.config.student_gradient == "seg":  # the adapters' losses stop here: the student learns perception
+            bev, raw = bev.detach(), raw.detach()
+        out = self.drive(bev, meas, raw, route)
         out["seg_logits"] = s["seg_logits"]
         out["teacher_input"] = bev
         return out

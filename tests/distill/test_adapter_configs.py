@@ -172,3 +172,35 @@ def test_a_recipe_on_a_base_overrides_only_what_it_names(tmp_path):
     cfg = DistillConfig.from_yaml(tmp_path / "f.yaml")
     assert cfg.optim.lr == 3e-4 and cfg.optim.grad_clip == 35.0 and cfg.adapters == "all"
     assert DistillConfig.from_dict(cfg.to_dict()) == cfg
+
+
+@pytest.mark.parametrize("mode", ["all", "seg"])
+def test_student_gradient_says_which_losses_train_the_student(mode, schema, batch):
+    """student_gradient: seg -> the alignment and action losses train the adapters and never reach the student;
+    all (the paper) -> they reach it, through its predicted BEV and its raw feature."""
+    cfg = DistillConfig.from_yaml("driveadapter")
+    cfg = replace(cfg, student_gradient=mode,
+                  student=replace(cfg.student, lidar_channels=4, camera_channels=4, raw_channels=4),
+                  adapter=replace(cfg.adapter, raw_stack_channels=(4, 4, 4, 4, 8, 8), raw_proj_dim=32, head_hidden=32))
+    torch.manual_seed(0)
+    model = build_distill_model(cfg, RoachNet(schema.layout), schema).train()
+    data, current = batch
+    inputs = {k: data[k] for k in model.student.fields}
+    inputs.update(measurements=current["measurements"], route_mask=current["route_mask"])
+    terms = distill_loss(model(inputs), current, cfg)
+    (terms["align"] + terms["action"]).backward()  # every term but the segmentation loss
+    student = [p.grad for p in model.student.parameters()]
+    adapters = [p.grad for n, p in model.drive.named_parameters() if p.requires_grad]
+    assert any(g is not None and g.abs().sum() > 0 for g in adapters)
+    reached = any(g is not None and g.abs().sum() > 0 for g in student)
+    assert reached == (mode == "all")
+    model.zero_grad(set_to_none=True)
+    distill_loss(model(inputs), current, cfg)["seg"].backward()  # the segmentation loss trains it either way
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.student.parameters())
+
+
+def test_student_gradient_seg_needs_a_segmenting_student():
+    with pytest.raises(ConfigError, match="student_gradient"):
+        replace(DistillConfig.from_yaml("bc_student"), student_gradient="seg")
+    with pytest.raises(ConfigError, match="student_gradient"):
+        replace(DistillConfig.from_yaml("driveadapter"), student_gradient="sometimes")
