@@ -84,6 +84,10 @@ class ExperimentConfig:
                 raise ConfigError(f"experiment {self.name!r}: the {section} section is missing or empty")
         if not self.agents:
             raise ConfigError(f"experiment {self.name!r}: agents lists no recipe to train")
+        stray = set(self.train.get("per_agent") or {}) - set(self.agents)
+        if stray:
+            raise ConfigError(f"experiment {self.name!r}: train.per_agent names {', '.join(sorted(stray))}, "
+                              f"not in agents")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -361,11 +365,14 @@ STUDY_RECIPE_SECTIONS = ("student", "adapter", "loss", "sampler", "optim")  # tr
 
 def study_agent_config(name: str, tr: dict, steps: int) -> DistillConfig:
     """An agent's recipe (configs/distill/NAME.yaml) with the experiment's `train.student`, `train.adapter`,
-    `train.loss`, `train.sampler`, `train.optim` and `train.batch_size` merged in field by field and built like any recipe (an
+    `train.loss`, `train.sampler`, `train.optim` and `train.batch_size` merged in field by field, then
+    `train.recipe` (any recipe fields, for every agent), then `train.per_agent.NAME` (for this agent only) and built like any recipe (an
     unknown key or a mistyped value is refused). The cosine spans the run's own `steps`: the recipe's 60 epochs
     would leave the lr at its peak throughout."""
     recipe = DistillConfig.from_yaml(configs_dir() / "distill" / f"{name}.yaml").to_dict()
     over = {k: tr[k] for k in STUDY_RECIPE_SECTIONS + ("batch_size",) if tr.get(k)}
+    over = merge(over, tr.get("recipe") or {})
+    over = merge(over, (tr.get("per_agent") or {}).get(name) or {})
     over["optim"] = {"schedule_steps": steps, **over.get("optim", {})}
     cfg = DistillConfig.from_dict(merge(recipe, over), f"experiment train section, agent {name}")
     cfg.validate()

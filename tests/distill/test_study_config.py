@@ -61,3 +61,26 @@ def test_a_bad_train_section_is_refused_with_the_key():
         study_agent_config("driveadapter", {"student": {"bev_res": 0.8}}, steps=10)
     with pytest.raises(ConfigError, match="raw_proj_dim"):
         study_agent_config("driveadapter", {"adapter": {"raw_proj_dim": "wide"}}, steps=10)
+
+
+def test_train_recipe_reaches_every_agent_and_per_agent_only_its_own():
+    from distill.pipeline import study_agent_config
+
+    tr = {"max_steps": 5, "recipe": {"student_gradient": "seg"},
+          "per_agent": {"bc_student": {"student_gradient": "all", "loss": {"action_weight": 3.0}}}}
+    assert study_agent_config("driveadapter", tr, 5).student_gradient == "seg"
+    assert study_agent_config("wo_mask", tr, 5).loss.action_weight == 2.0
+    bc = study_agent_config("bc_student", tr, 5)
+    assert bc.student_gradient == "all" and bc.loss.action_weight == 3.0
+    # without its per-agent line the BC student (it predicts actions, not a BEV) is refused, naming the field
+    with pytest.raises(ConfigError, match="student_gradient"):
+        study_agent_config("bc_student", {**tr, "per_agent": {}}, 5)
+
+
+def test_per_agent_must_name_agents_of_the_experiment():
+    exp = load_experiment("tiny")
+    from distill.pipeline import ExperimentConfig
+    from schemas.config_loader import build
+
+    with pytest.raises(ConfigError, match="per_agent names nobody"):
+        build(ExperimentConfig, {**exp, "train": {**exp["train"], "per_agent": {"nobody": {}}}}, "x")
