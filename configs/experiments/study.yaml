@@ -54,6 +54,14 @@ train:
   # stuck with it, 17 and 15 without)
   loss: {seg_dice_classes: present}
   adapter: {raw_stack_channels: [16, 16, 32, 32, 64, 64], raw_proj_dim: 256}
+  # only the segmentation loss trains the students (the predicted BEV and the raw feature enter the adapters
+  # detached); the paper's recipe lets the alignment and action losses reach the student too. On the study's
+  # teacher and data (85af988), 45 paired episodes: DriveAdapter 16.0 -> 39.5 DS, +23.5 [14.7, 33.0], off-road in
+  # 10 episodes instead of 39 (results/study-pilots/student-gradient-seg-vs-all). The student + frozen teacher
+  # has no other loss, so this changes nothing for it
+  recipe: {student_gradient: seg}
+  per_agent:
+    bc_student: {student_gradient: all}   # it predicts actions, not a BEV: the action loss is what trains it
 agents:                       # configs/distill/<name>.yaml
   - bc_student
   - student_frozen_teacher
