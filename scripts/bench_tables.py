@@ -24,8 +24,15 @@ def goal(value: float, at_least: float, unit: str = "x") -> str:
     return f">= {at_least:g}{unit}" + ("" if value >= at_least else ": **not met**")
 
 
+def shown_command(command: str) -> str:
+    """The benchmark's command line as a reader would type it: a path after --json or --out is shown by its file
+    name (where one run wrote its figures is that machine's business)."""
+    words = command.split(" ")
+    return " ".join(Path(w).name if i and words[i - 1] in ("--json", "--out") else w for i, w in enumerate(words))
+
+
 def _conditions(res: dict) -> str:
-    return (f"`{res['command']}`: {res['wall_s'] / 60:.0f} min, load average {res['load_before']:.1f} before and "
+    return (f"`{shown_command(res['command'])}`: {res['wall_s'] / 60:.0f} min, load average {res['load_before']:.1f} before and "
             f"{res['load_after']:.1f} after" + (f" on {res['cpus']} CPUs" if "cpus" in res else ""))
 
 

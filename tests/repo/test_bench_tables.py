@@ -104,3 +104,9 @@ def test_collect_quick_prints_the_distillation_row_beside_the_experts(tmp_path):
     assert res["distill"]["overhead"]["null_s"] > res["expert"]["overhead"]["null_s"]  # the teacher's forward costs
     table = bench_tables.collect_table(res)
     assert table.count("| distillation: teacher, every tap, all sensors |") == 4
+
+
+def test_the_rendered_command_shows_output_paths_by_file_name():
+    cmd = "python bench/storage.py --episodes 4 --json /tmp/x/run1/storage.json --scale 10"
+    assert bench_tables.shown_command(cmd) == "python bench/storage.py --episodes 4 --json storage.json --scale 10"
+    assert bench_tables.shown_command("python bench/collect.py") == "python bench/collect.py"
