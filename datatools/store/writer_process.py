@@ -2,7 +2,7 @@
 
 A collector's process then only validates and pickles frames; compression, checksums, I/O and zarr's own
 Python overhead (which holds the GIL, so even a writer thread slows the simulator: bench/collect.py) run on
-another core. The child is `python -m datatools.store.writer_process`, started with two inherited pipes, so
+another core. The child is a fresh `python` running this module's main, started with two inherited pipes, so
 nothing of the caller's __main__ is re-imported (as multiprocessing's spawn would) and it needs no fork of a
 process that runs threads. A frame's arrays are copied into one of a ring of slots in a memfd shared with the
 child (a pipe moves only ~300 MB/s on a small VM: 3 ms per 1 MB frame), and only their layout travels on the
@@ -71,7 +71,9 @@ class EncoderProcess:
         env["PYTHONPATH"] = os.pathsep.join(p for p in (project, env.get("PYTHONPATH")) if p)
         fds = (req_r, rep_w) + ((shm_fd,) if shm_fd >= 0 else ())
         try:
-            self.proc = subprocess.Popen([sys.executable, "-m", "datatools.store.writer_process", str(req_r),
+            # `-c`, not `-m datatools.store.writer_process`: the package imports this module before runpy would
+            # run it as __main__, and Python then warns on stderr once per child
+            self.proc = subprocess.Popen([sys.executable, "-c", CHILD_MAIN, str(req_r),
                                           str(rep_w), str(max_queued), str(shm_fd), str(self._slot_bytes)],
                                          pass_fds=fds, env=env, stdin=subprocess.DEVNULL)
         finally:
@@ -199,6 +201,9 @@ def _reader(conn: Connection, q: queue.Queue) -> None:
         q.put(msg)
         if msg[0] is None:
             return
+
+
+CHILD_MAIN = "import sys; from datatools.store.writer_process import main; sys.exit(main(sys.argv[1:]))"
 
 
 def main(argv: list[str]) -> int:

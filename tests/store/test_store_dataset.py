@@ -113,6 +113,20 @@ def test_existing_dataset_must_match(tmp_path):
     assert [s.split("-")[0] for s in ds.shard_names] == ["w00", "w01"]
 
 
+def test_the_encoder_process_writes_nothing_to_stderr(tmp_path, capfd):
+    """The child inherits the collector's stderr: a clean shard leaves no line there (it once printed runpy's
+    RuntimeWarning, started as `python -m` of a module its package had already imported)."""
+    schema = small_schema()
+    with DatasetWriter(tmp_path / "t", schema, encoder="process") as w:
+        ep = episodes(schema, 1, 3)[0]
+        w.begin_episode(EpisodeMeta(ep[0]["episode_id"], "s", 0))
+        for f in ep:
+            w.write_frame(f)
+        w.end_episode(EpisodeOutcome("success", 1.0, len(ep)))
+    assert len(open_dataset(tmp_path / "t")) == 3
+    assert capfd.readouterr().err == ""
+
+
 @pytest.mark.parametrize("mode", ["thread", "process"])
 def test_background_encoder_matches_and_reports_errors(tmp_path, mode):
     schema = small_schema()
