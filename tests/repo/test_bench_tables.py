@@ -62,7 +62,8 @@ def test_bench_tables_renders_the_figures_between_the_markers(storage_json, tmp_
     assert "old figures" not in text and text.startswith("intro\n") and "after\n" in text and "\nkept\n" in text
     table = text.split("<!-- storage-table:start -->")[1].split("<!-- storage-table:end -->")[0]
     u = res["reads"]["hot"]["uniform"] / res["reads"]["hot"]["folder"]
-    assert f"| {u:.1f}x;" in table and res["command"] in table
+    assert f"| {u:.1f}x;" in table and bench_tables.shown_command(res["command"]) in table
+    assert str(tmp_path.parent) not in table  # no path of the machine that measured it
     assert ("**not met**" in table) == any(
         v < g for v, g in ((u, 3), (res["reads"]["hot"]["chunk"] / res["reads"]["hot"]["folder"], 5),
                            (res["reads"]["cold"]["uniform"] / res["reads"]["cold"]["folder"], 3),
