@@ -54,7 +54,8 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     path = checkpoint_path(path)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as e:
+    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, IndexError,
+            KeyError) as e:  # random bytes can end torch's weights_only unpickler in any of these
         raise DistillCheckpointError(f"{path} is not a readable distillation checkpoint ({short_reason(e)})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise DistillCheckpointError(f"{path} is not a drivekit distillation checkpoint "

@@ -108,7 +108,8 @@ def load_teacher(path: str | os.PathLike, expected_layout: BevLayout | None = No
         raise TeacherMismatchError(_mismatch_message(path, sha, expected_sha256, "the dataset"))
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as e:
+    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, IndexError,
+            KeyError) as e:  # random bytes can end torch's weights_only unpickler in any of these
         raise CheckpointError(f"{path} is not a readable teacher checkpoint ({short_reason(e)})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a drivekit teacher checkpoint (no '{CHECKPOINT_FORMAT}' header)")

@@ -218,3 +218,20 @@ def test_teacher_policy_drives_a_real_highway_env_episode(tmp_path, teacher):
             break
     sim.close()
     assert len(seen) >= 2 and not np.allclose(seen[0], seen[-1])  # the scene moved, and so did the features
+
+
+def test_random_bytes_are_refused_as_a_checkpoint_by_both_loaders(tmp_path):
+    """torch's weights_only unpickler ends random input in IndexError or KeyError about 7% of the time: both
+    loaders turn every such file into their one-line checkpoint error (300 seeded files each)."""
+    import numpy as np
+
+    from distill.checkpoint import DistillCheckpointError, load_checkpoint
+    from distill.teacher.checkpoint import CheckpointError, load_teacher
+
+    p = tmp_path / "c.pt"
+    for seed in range(300):
+        p.write_bytes(np.random.default_rng(seed).bytes(2048))
+        with pytest.raises(CheckpointError):
+            load_teacher(p)
+        with pytest.raises(DistillCheckpointError):
+            load_checkpoint(p)
