@@ -14,7 +14,7 @@ bev_layout: roach15-144
 teacher:                      # the recipe of configs/teacher/default.yaml with more data
   # twice the expert episodes of the first study teacher (72), a third DAgger round and longer training: alone
   # 46.0 -> 65.5 DS, +19.5 [6.4, 32.5] paired over 45 episodes, with the rule 57.4 -> 84.1, +26.7 [15.5, 37.9];
-  # the first one stood still at roundabout exits and intersections in 16 of 45 episodes, this one in none
+  # the first one stood still in roundabouts and intersections in 16 of 45 episodes, this one in none
   # (results/study-pilots/teacher-data-x2-vs-study-teacher*). About 24 min on 2 cores instead of 10.5
   expert_episodes: 144        # 16 per scenario
   dagger_rounds: 3
