@@ -34,7 +34,7 @@ from distill.teacher.dagger import run_dagger
 from distill.teacher.policy import TeacherPolicy
 from distill.train import train
 from schemas import ALL_TAPS, FrameSchemaConfig, default_cameras
-from schemas.config_loader import ConfigError, build, load_yaml_with_base, merge
+from schemas.config_loader import ConfigError, build, differing_keys, load_yaml_with_base, merge
 from schemas.errors import DrivekitError
 from schemas.paths import configs_dir
 
@@ -115,7 +115,7 @@ class StudyResumeError(DrivekitError):
 
 
 def _refuse_stale(what: Path, saved: dict, wanted: dict) -> None:
-    diff = sorted(k for k in set(saved) | set(wanted) if saved.get(k) != wanted.get(k))
+    diff = differing_keys(saved, wanted)
     if diff:
         raise StudyResumeError(f"{what} was made by another experiment than this one (differs in {', '.join(diff)}); "
                                f"remove it or choose another --out")

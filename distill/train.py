@@ -38,6 +38,7 @@ from torch.utils.data import DataLoader, Sampler
 from datatools.read import DriveDataset
 from datatools.read.samplers import BATCH_SAMPLERS, ChunkBatchSampler
 from datatools.store import open_dataset
+from schemas.config_loader import differing_keys
 from schemas.errors import DrivekitError, NonFiniteValueError
 
 from .checkpoint import RESUME_ONLY, load_checkpoint, save_checkpoint
@@ -297,7 +298,7 @@ def resumable_checkpoint(run: RunFolder, config: DistillConfig, teacher_sha: str
                          "choose another --out")
     ckpt = load_checkpoint(run.last)
     if ckpt["config"] != config.to_dict():
-        diff = sorted(k for k in config.to_dict() if ckpt["config"].get(k) != config.to_dict()[k])
+        diff = differing_keys(ckpt["config"], config.to_dict())
         raise TrainError(f"{out} holds a run of another config (differs in {', '.join(diff)}); resume with "
                          "the same config and --epochs, or choose another --out")
     if ckpt["teacher_sha256"] != teacher_sha:

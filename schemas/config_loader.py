@@ -23,6 +23,11 @@ class ConfigError(DrivekitError):
     exit_code = 2
 
 
+def differing_keys(a: dict, b: dict) -> list[str]:
+    """The keys, of either mapping, whose values differ between them (a missing key counts as None), sorted."""
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+
+
 def merge(base: dict, over: dict) -> dict:
     out = dict(base)
     for k, v in over.items():

@@ -50,6 +50,7 @@ from torch.distributions import Beta, kl_divergence
 
 from datatools.read import ChunkBatchSampler, DriveDataset
 from schemas.actions import beta_mode
+from schemas.config_loader import differing_keys
 from schemas.errors import DrivekitError, SchemaError, disk_full, is_disk_full
 
 from ..runs import (MetricsLog, RunFolder, StepProgress, lr_factor, plot_curves, rng_state, save_state,
@@ -239,7 +240,7 @@ def _load_state(path: Path, run_key: dict) -> dict:
     if not isinstance(st, dict) or st.get("format") != STATE_FORMAT:
         raise TrainStateError(f"{path}: not a drivekit teacher training state; delete it or use --no-resume")
     if st["run"] != run_key:
-        diff = sorted(k for k in set(run_key) | set(st["run"]) if st["run"].get(k) != run_key.get(k))
+        diff = differing_keys(st["run"], run_key)
         raise TrainStateError(f"{path}: belongs to a run with other {', '.join(diff)}; pass --no-resume to start "
                               "over or choose another --out")
     return st
