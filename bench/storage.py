@@ -9,7 +9,8 @@ Prints (every ratio is against a baseline measured in the same run):
      camera, float32 .npy BEV and features, JSON measurements); goals: masks >= 200x smaller, features >= 2x,
      total >= 10x
   2. random reads of full training samples with 2 DataLoader workers: uniform random batches (torch
-     RandomSampler, what a user does) first, then DriveDataset.loader (ChunkBatchSampler), for format v2 and
+     RandomSampler, what a user does) first, with torch's default collate and then with drive_collate (the same
+     batches; the batched read is handed over as the batch), then DriveDataset.loader (ChunkBatchSampler), for format v2 and
      v1, vs the folder read the same way and vs naive per-item zarr indexing; goals: uniform >= 3x the folder
      and >= 20x naive, ChunkBatchSampler >= 5x the folder. Hot page cache, then cold: this benchmark's own
      files evicted with posix_fadvise(POSIX_FADV_DONTNEED) before each cold measurement (not
@@ -47,7 +48,7 @@ from torch.utils.data import DataLoader, Dataset as TorchDataset, RandomSampler
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from datatools.read import DriveDataset  # noqa: E402
+from datatools.read import DriveDataset, drive_collate  # noqa: E402
 from datatools.store import DatasetWriter, EpisodeMeta, EpisodeOutcome, format_available, open_dataset  # noqa: E402
 from datatools.store.base import IMAGE_CODECS  # noqa: E402
 from datatools.store.zarr.v1_writer import CHUNK_BYTES  # noqa: E402
@@ -477,6 +478,8 @@ def main(argv=None):
     nz = NaiveZarrDataset(str(work / "zarr"))
     readers = {
         "uniform": lambda: DataLoader(dd, batch_size=a.batch, sampler=RandomSampler(dd), **kw),
+        "uniform_batched": lambda: DataLoader(dd, batch_size=a.batch, sampler=RandomSampler(dd),
+                                              collate_fn=drive_collate, **kw),
         "uniform1": lambda: DataLoader(dd1, batch_size=a.batch, sampler=RandomSampler(dd1), **kw),
         "chunk": lambda: dd.loader(a.batch, num_workers=a.workers, seed=0),
         "chunk1": lambda: dd1.loader(a.batch, num_workers=a.workers, seed=0),
@@ -484,9 +487,11 @@ def main(argv=None):
         "folder": lambda: DataLoader(fd, batch_size=a.batch, sampler=RandomSampler(fd), **kw),
         "naive": lambda: DataLoader(nz, batch_size=a.batch, sampler=RandomSampler(nz), **kw),
     }
-    roots = {"folder": work / "folder", "naive": work / "zarr", "uniform": work / "zarr", "chunk": work / "zarr",
+    roots = {"folder": work / "folder", "naive": work / "zarr", "uniform": work / "zarr",
+             "uniform_batched": work / "zarr", "chunk": work / "zarr",
              "chunk16": work / "zarr", "uniform1": work / "zarr-v1", "chunk1": work / "zarr-v1"}
     labels = {"uniform": "v2 DriveDataset, RandomSampler (uniform), default collate",
+              "uniform_batched": "v2 DriveDataset, RandomSampler (uniform), drive_collate",
               "uniform1": "v1 DriveDataset, RandomSampler (uniform), default collate",
               "chunk": "v2 DriveDataset.loader (ChunkBatchSampler)",
               "chunk1": "v1 DriveDataset.loader (ChunkBatchSampler)",
@@ -526,6 +531,8 @@ def main(argv=None):
     rf = FolderDataset(work / "folder", schema, fields=fields, history=history)
     rr = {"drivekit, RandomSampler (uniform)":
           lambda: DataLoader(rd, batch_size=a.batch, sampler=RandomSampler(rd), **kw),
+          "drivekit, RandomSampler (uniform), drive_collate":
+          lambda: DataLoader(rd, batch_size=a.batch, sampler=RandomSampler(rd), collate_fn=drive_collate, **kw),
           "drivekit, the recipe's sampler (ChunkBatchSampler)": lambda: rd.loader(a.batch, num_workers=a.workers, seed=0),
           "folder, RandomSampler": lambda: DataLoader(rf, batch_size=a.batch, sampler=RandomSampler(rf), **kw)}
     runs = {k: [] for k in rr}

@@ -44,14 +44,21 @@ def storage_table(res: dict) -> str:
             f, nv = rate["folder"], rate["naive"]
             u, c = rate["uniform"] / f, rate["chunk"] / f
             out.append(f"| uniform random full-sample reads (`RandomSampler`, batch {res['batch']}, {res['workers']} workers), "
-                       f"{cache} cache, vs the "
+                       f"torch's default collate, {cache} cache, vs the "
                        f"per-frame folder; vs naive per-item zarr | {u:.1f}x; {rate['uniform'] / nv:.1f}x "
                        f"(v1: {rate['uniform1'] / f:.1f}x; {rate['uniform1'] / nv:.1f}x) | "
                        f"{goal(u, 3)}; {goal(rate['uniform'] / nv, 20)} |")
+            if "uniform_batched" in rate:  # figures measured before this row existed have no such key
+                ub = rate["uniform_batched"] / f
+                out.append(f"| the same uniform batches with `collate_fn=drive_collate` (the batched read is the batch), "
+                           f"{cache} cache, vs the folder; vs naive | {ub:.1f}x; {rate['uniform_batched'] / nv:.1f}x | "
+                           f"{goal(ub, 3)}; {goal(rate['uniform_batched'] / nv, 20)} |")
             out.append(f"| `ChunkBatchSampler` reads vs the folder, {cache} cache | {c:.1f}x (v1: {rate['chunk1'] / f:.1f}x; "
                        f"float16 features: {rate['chunk16'] / f:.1f}x) | {goal(c, 5)} |")
-            out.append(f"| samples/s, {cache} cache: uniform / ChunkBatchSampler / folder / naive | "
-                       f"{rate['uniform']:.0f} / {rate['chunk']:.0f} / {f:.0f} / {nv:.1f} | |")
+            ub_rate = f" / {rate['uniform_batched']:.0f}" if "uniform_batched" in rate else ""
+            out.append(f"| samples/s, {cache} cache: uniform{' / uniform with drive_collate' if ub_rate else ''} / "
+                       f"ChunkBatchSampler / folder / naive | "
+                       f"{rate['uniform']:.0f}{ub_rate} / {rate['chunk']:.0f} / {f:.0f} / {nv:.1f} | |")
         fl = res["floor_ms"]
         hot = res["reads"].get("hot") or next(iter(res["reads"].values()))
         floor_rate = res["workers"] * 1e3 / fl["total"]
@@ -64,8 +71,11 @@ def storage_table(res: dict) -> str:
         fr = rates["folder, RandomSampler"]
         uni = rates["drivekit, RandomSampler (uniform)"] / fr
         chk = rates["drivekit, the recipe's sampler (ChunkBatchSampler)"] / fr
+        ubk = "drivekit, RandomSampler (uniform), drive_collate"
+        ub = f"; {rates[ubk] / fr:.1f}x" if ubk in rates else ""
         out.append(f"| recipe reads ({rc['fields']} DriveAdapter fields, {rc['history']} with [-1, 0] history), hot cache, "
-                   f"vs the folder: uniform; the recipe's `ChunkBatchSampler` | {uni:.1f}x; {chk:.1f}x | |")
+                   f"vs the folder: uniform{'; uniform with drive_collate' if ub else ''}; the recipe's "
+                   f"`ChunkBatchSampler` | {uni:.1f}x{ub}; {chk:.1f}x | |")
         b = res["bytes_per_frame"]
         ratio = {g: v["folder"] / max(v["zarr"], 1) for g, v in b.items()}
         t = b["total (all files)"]

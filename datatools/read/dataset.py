@@ -122,6 +122,7 @@ class DriveDataset(TorchDataset):
         where: dict = {}
         shared: dict = {}  # id of a numpy view -> its shared-memory tensor
         empty = np.empty
+        arena = None
         if get_worker_info() is not None:
             arena = _Arena(self._batch_nbytes(g))
 
@@ -141,15 +142,26 @@ class DriveDataset(TorchDataset):
             _check_finite(self.ds, got, unique)
             windowed = deltas != (0,) or any(n in self.history for n in names)
             inv = inverse.reshape(rows.shape) if windowed else inverse.reshape(-1)
+            in_order = inv.ndim == 1 and bool(np.array_equal(inv, np.arange(len(inv))))
             for n in names:
                 v = got[n]
+                where[n] = inv
                 if isinstance(v, list):
                     vals[n] = v
                 elif id(v) in shared and shared[id(v)][0] is v:
                     vals[n] = shared[id(v)][1]
+                    if not in_order:
+                        # rows asked out of storage order (uniform batches) or windows: put them in the
+                        # batch's order here, in shared memory too, or the gather would make a private
+                        # tensor that torch copies once more into a shared-memory file of its own
+                        t = vals[n]
+                        flat = torch.from_numpy(inv.reshape(-1))
+                        dst = arena.take((flat.numel(),) + tuple(t.shape[1:]), t.dtype)
+                        torch.index_select(t, 0, flat, out=dst)
+                        vals[n] = dst.view(tuple(inv.shape) + tuple(t.shape[1:]))
+                        where[n] = None  # already per sample
                 else:
                     vals[n] = torch.from_numpy(v)
-                where[n] = inv
                 if windowed:
                     vals[n + PAD_SUFFIX] = torch.from_numpy(rows != want)
                     where[n + PAD_SUFFIX] = None
@@ -161,7 +173,7 @@ class DriveDataset(TorchDataset):
         total = 0
         for deltas, names in self._groups.items():
             rows = np.clip(g[:, None] + np.asarray(deltas)[None, :], self._first[g][:, None], self._last[g][:, None])
-            k = len(np.unique(rows))
+            k = len(np.unique(rows)) + rows.size  # the rows read, then (out of order) gathered in batch order
             for n in names:
                 spec = self.ds.schema[n]
                 if spec.dtype != "str":
@@ -174,7 +186,7 @@ class DriveDataset(TorchDataset):
         out = {}
         for k, v in vals.items():
             w = where[k]
-            if w is None:  # pad masks are already per sample
+            if w is None:  # pad masks and values gathered in batch order are per sample already
                 out[k] = v[i]
             elif isinstance(v, list):
                 out[k] = [v[j] for j in w[i]] if np.ndim(w[i]) else v[w[i]]

@@ -237,3 +237,29 @@ def test_uniform_random_reads_return_the_stored_frames_within_the_open_file_cap(
                                         & (ds.frame == int(s["step"])))[0]))
             seen += 1
     assert seen == len(dd)
+
+
+def test_uniform_batches_from_workers_arrive_in_a_few_shared_segments(root):
+    """A uniform batch asks rows out of storage order; the worker puts them in the batch's order inside its
+    shared-memory arena, so the main process maps a segment or two per batch instead of one file per field
+    (the cost that made uniform reads half as fast as chunk batches). The values are the stored frames."""
+    root, eps = root
+    frames = by_key(eps)
+    fields = ["episode_id", "step", "bev.masks", "teacher.cnn3", "lidar.points", "rule_override", "speed"]
+    dd = DriveDataset(root, fields=fields, history={"speed": [-1, 0]})
+    from datatools.read import drive_collate
+    loader = DataLoader(dd, batch_size=8, sampler=torch.utils.data.RandomSampler(dd, generator=torch.Generator().manual_seed(3)),
+                        num_workers=1, collate_fn=drive_collate)
+    seen = 0
+    for batch in loader:
+        tensors = [v for k, v in batch.items() if isinstance(v, torch.Tensor) and not k.endswith("_is_pad")]
+        assert len(tensors) == len(fields) - 1
+        assert len({t.untyped_storage().data_ptr() for t in tensors}) <= 2
+        assert all(t.is_shared() for t in tensors)
+        for k, ep_id in enumerate(batch["episode_id"]):
+            want = frames[(ep_id, int(batch["step"][k]))]
+            assert torch.equal(batch["bev.masks"][k], torch.from_numpy(want["bev.masks"]))
+            assert batch["rule_override"][k].item() == bool(want["rule_override"])
+            assert float(batch["speed"][k][1]) == pytest.approx(float(want["speed"]))
+        seen += len(batch["step"])
+    assert seen == len(dd)
