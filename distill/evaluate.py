@@ -6,6 +6,7 @@ Writes per-episode JSON, summary.json and summary.md into `out_dir`.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,11 +87,14 @@ def record_videos(policy_factory, cfg, plans, scores, out: Path) -> list[dict]:
 
     by_id = {x.episode_id: x for x in scores}
     made = []
-    torch = sys.modules.get("torch")
-    threads = torch.get_num_threads() if torch is not None else None
-    try:
-        if torch is not None:  # as in the evaluation's worker processes: other thread counts round differently
-            torch.set_num_threads(1)
+    # one thread, as in the evaluation's worker processes (other thread counts round differently); torch only
+    # if an agent already loaded it (this module does not import it, so the expert's evaluation never does)
+    threads = contextlib.nullcontext()
+    if "torch" in sys.modules:
+        # deferred: distill.runs imports torch, which this module must not load for the expert's evaluation
+        from distill.runs import torch_threads
+        threads = torch_threads(1)
+    with threads:
         for plan in plans:
             r = preview_episode(plan.scenario, plan.seed, out / f"{plan.episode_id}.mp4", policy=policy_factory(),
                                 cfg=cfg, episode_id=plan.episode_id, every=1)
@@ -101,9 +105,6 @@ def record_videos(policy_factory, cfg, plans, scores, out: Path) -> list[dict]:
                      eval_route_completion=ev.route_completion if ev else None,
                      same_as_eval=bool(ev and ev.outcome == r["outcome"] and diff < 0.01))
             made.append(r)
-    finally:
-        if threads is not None:
-            torch.set_num_threads(threads)
     return made
 
 

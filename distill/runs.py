@@ -17,6 +17,7 @@ they compute:
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -252,6 +253,19 @@ class StepProgress:
 
 
 # ---------------------------------------------------------------------------------------------- states
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """torch's intra-op thread count is n inside the block (None: left as it is) and the caller's after it.
+    torch.set_num_threads is process-wide, so a library call that sets it must give it back."""
+    before = torch.get_num_threads()
+    try:
+        if n is not None:
+            torch.set_num_threads(n)
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def rng_state() -> dict:
     """torch, python and numpy RNG states in types weights_only loading accepts."""
     kind, keys, pos, has_gauss, gauss = np.random.get_state()

@@ -47,7 +47,7 @@ from .inputs import SKIPPED, TrainCollate, batch_to, input_fields, model_inputs,
 from .losses import distill_loss
 from .model import DistillModel, build_distill_model
 from .runs import (MetricsLog, RunFolder, StepProgress, cosine_lr_factor, lr_factor, plot_curves, rng_state,
-                   seed_everything, set_rng_state, split_episodes)
+                   seed_everything, set_rng_state, split_episodes, torch_threads)
 from .teacher.checkpoint import check_teacher_matches, load_teacher
 
 __all__ = ["EpochBatches", "TrainError", "TrainSummary", "cosine_lr_factor", "split_episodes", "train",
@@ -166,16 +166,13 @@ def train(config: DistillConfig, data: str | os.PathLike, teacher: str | os.Path
     rank = dist.get_rank() if world > 1 else 0
     main = rank == 0
     dev = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if device == "cuda" and world > 1 else device)
-    threads_before = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
     try:
-        return _train(config, os.fspath(data), Path(teacher), out, epochs=config.epochs, max_steps=max_steps,
-                      resume=resume, workers=workers, val_fraction=val_fraction, eval_every=eval_every,
-                      checkpoint_every=checkpoint_every, trimmed=trimmed, dev=dev, progress=progress and main,
-                      world=world, rank=rank, nonfinite=nonfinite)
+        with torch_threads(threads):
+            return _train(config, os.fspath(data), Path(teacher), out, epochs=config.epochs, max_steps=max_steps,
+                          resume=resume, workers=workers, val_fraction=val_fraction, eval_every=eval_every,
+                          checkpoint_every=checkpoint_every, trimmed=trimmed, dev=dev, progress=progress and main,
+                          world=world, rank=rank, nonfinite=nonfinite)
     finally:
-        torch.set_num_threads(threads_before)
         if own_group and dist.is_initialized():
             dist.destroy_process_group()
 

@@ -7,11 +7,9 @@ from __future__ import annotations
 
 import os
 
-import torch
-
 from schemas.taps import ALL_TAPS
 
-from ..runs import StepProgress
+from ..runs import StepProgress, torch_threads
 from .policy import TeacherPolicy
 from datatools.store.featurize import default_featurized_root, featurize_dataset
 from datatools.store.location import DatasetLocation
@@ -23,8 +21,7 @@ def featurize(root, teacher_path: str | os.PathLike, out=None, *, taps: tuple[st
     `num_threads` sets torch's intra-op threads while it runs (the caller's count is restored after)."""
 
     manifest = DatasetLocation(root).read_manifest()
-    threads = torch.get_num_threads()
-    try:
+    with torch_threads(None):  # TeacherPolicy(num_threads=) sets the count process-wide: the caller's comes back
         teacher = TeacherPolicy(teacher_path, expected_layout=manifest.frame_schema.layout, taps=taps,
                                 num_threads=num_threads)
         dst = out if out is not None else default_featurized_root(str(root), teacher.sha256)
@@ -32,5 +29,3 @@ def featurize(root, teacher_path: str | os.PathLike, out=None, *, taps: tuple[st
         with StepProgress("featurize", progress, int(manifest.counts.get("frames", 0))) as bar:
             return featurize_dataset(root, dst, teacher.act_batch, teacher.sha256, info, taps=taps, block=batch,
                                      progress=bar.advance)
-    finally:
-        torch.set_num_threads(threads)

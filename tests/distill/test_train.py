@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from distill.checkpoint import load_checkpoint, model_from_checkpoint
 from distill.config import DistillConfig
-from distill.runs import read_metrics
+from distill.runs import read_metrics, torch_threads
 from distill.teacher import load_teacher
 from distill.train import TrainError, cosine_lr_factor, split_episodes, train, weights_sha256
 from schemas.errors import TeacherMismatchError
@@ -216,3 +216,16 @@ def open_dataset_episode_ids(root) -> list[str]:
     from datatools.store import open_dataset
 
     return open_dataset(root).episodes["episode_id"].to_pylist()
+
+
+def test_torch_threads_sets_the_count_inside_and_gives_the_callers_back_after_an_error():
+    before = torch.get_num_threads()
+    other = 1 if before != 1 else 2
+    with pytest.raises(RuntimeError):
+        with torch_threads(other):
+            assert torch.get_num_threads() == other
+            raise RuntimeError("a failing step")
+    assert torch.get_num_threads() == before
+    with torch_threads(None):
+        torch.set_num_threads(other)  # what TeacherPolicy(num_threads=) does inside such a block
+    assert torch.get_num_threads() == before

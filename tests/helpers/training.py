@@ -14,6 +14,7 @@ import torch
 from datatools.collect import CollectConfig, EpisodeRunner, plan_episodes
 from datatools.store.writer import DatasetWriter, finalize_dataset
 from distill.config import DistillConfig, load_yaml_with_base
+from distill.runs import torch_threads
 from distill.teacher import RoachNet, save_teacher
 from distill.teacher.policy import TeacherPolicy
 from schemas import ALL_TAPS, CameraConfig, FrameSchema, FrameSchemaConfig, configs_dir
@@ -63,15 +64,12 @@ def collect_small(root: Path, teacher: Path, episodes=EPISODES) -> int:
     from distill.teacher import checkpoint_sha256
 
     cfg = CollectConfig(schema=SMALL, max_steps=60)
-    threads = torch.get_num_threads()  # TeacherPolicy(num_threads=1) sets it process-wide: give it back after
-    try:
+    with torch_threads(None):  # TeacherPolicy(num_threads=1) sets it process-wide: give it back after
         runner = EpisodeRunner(cfg, TeacherPolicy(teacher, num_threads=1))
         with DatasetWriter(root, runner.schema, format="zarr", teacher_sha256=checkpoint_sha256(teacher),
                            fps=10.0 / cfg.store_every, collector=cfg.to_dict(), finalize_on_close=False) as w:
             for plan in plan_episodes(episodes):
                 runner.run(plan, w)
-    finally:
-        torch.set_num_threads(threads)
     finalize_dataset(root)
     return int(read_manifest(root).counts["frames"])
 
