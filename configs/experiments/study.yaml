@@ -24,7 +24,7 @@ teacher:                      # the recipe of configs/teacher/default.yaml with 
   store_every: 3
   max_episode_steps: 450      # no scenario runs longer (duration_s <= 45 s at 10 Hz)
 distill_data:
-  episodes: 36                # 4 per scenario, driven by teacher + rule
+  episodes: 108               # 12 per scenario, driven by teacher + rule (36 before: 1.2 min of collection)
   max_steps: 450
   store_every: 3
   formats: [zarr]
@@ -35,7 +35,7 @@ train:
   # validation loss (3.58 -> 3.15) but not its closed-loop DS: +0.9 [-5.6, 7.6] over 45 paired episodes, same
   # teacher and data (results/study-steps). The study-levers experiment found the rule's brake target and the
   # previous-action input were not why it fails either (results/study-levers).
-  max_steps: 240
+  max_steps: 1000            # about 1.4 passes over the 108 episodes' frames
   batch_size: 8
   threads: 1                  # torch intra-op threads per training process
   parallel: 2                 # agents trained at a time (one process each)
