@@ -8,7 +8,9 @@
     action      = Beta mode rescaled to [-1, 1]         schemas.actions.beta_to_native
 
 It reads obs.sensors and obs.measurements only: never obs.bev or obs.scene (both are None for a sensor-only
-policy). `use_predicted_bev=False` is the oracle diagnostic of a `target: bev` recipe: the ground-truth BEV
+policy). Camera frames pass through the codec their training data was stored with (JPEG at the schema's quality)
+before the student sees them, so it drives on the pixels it was trained on, artefacts included
+(`stored_codecs=False`: the raw rendered frames). `use_predicted_bev=False` is the oracle diagnostic of a `target: bev` recipe: the ground-truth BEV
 (obs.bev, privileged) replaces the student's prediction in front of the adapted teacher.
 """
 from __future__ import annotations
@@ -20,8 +22,10 @@ import numpy as np
 import torch
 
 from datatools.sim.policy import Observation, PolicyOutput
+from datatools.store.images import decode_image, encode_image
 from schemas.actions import beta_to_native
 from schemas.errors import FrameValueError
+from schemas.frame import IMAGE_CODECS
 
 from .checkpoint import load_checkpoint, model_from_checkpoint
 from .config import ConfigError
@@ -34,9 +38,10 @@ POLICY_HZ = 10.0  # the collector's closed-loop policy rate
 
 class DistillAgent:
     def __init__(self, checkpoint: str | os.PathLike, use_predicted_bev: bool = True, policy_hz: float = POLICY_HZ,
-                 num_threads: int | None = None):
+                 num_threads: int | None = None, stored_codecs: bool = True):
         """`checkpoint`: a run folder (its best.pt, else last.pt) or a checkpoint file. `num_threads` sets torch's
-        intra-op threads (process-wide); 1 suits one evaluation worker per core."""
+        intra-op threads (process-wide); 1 suits one evaluation worker per core. `stored_codecs`: camera frames
+        go through the codec of the training data (see the module docstring)."""
         if num_threads is not None:
             torch.set_num_threads(num_threads)
         ckpt = load_checkpoint(checkpoint)
@@ -55,6 +60,9 @@ class DistillAgent:
                               "needs a `target: bev` recipe")
         self.fields = list(self.model.student.fields)
         check_sensor_only(self.schema, [*self.fields, ROUTE_FIELD])
+        self.codecs = {n: self.schema[n].codec for n in self.fields
+                       if stored_codecs and self.schema[n].codec in IMAGE_CODECS}
+        self.jpeg_quality = int(self.schema.config.jpeg_quality)
         self.windowed = set(self.model.student.history_request())
         fps = float(ckpt.get("dataset", {}).get("fps") or 2.0)
         self.history_steps = max(1, round(policy_hz / fps))  # policy steps between the stored frames [-1, 0]
@@ -84,6 +92,9 @@ class DistillAgent:
             if name not in sensors:
                 raise FrameValueError(f"agent {self.name}: the observation carries no sensor field {name!r}")
             frame[name] = np.asarray(sensors[name], dtype=self.schema[name].np_dtype)
+            if name in self.codecs:  # the pixels training read back from the dataset
+                frame[name] = decode_image(encode_image(frame[name], self.codecs[name], self.jpeg_quality),
+                                           frame[name].shape)
         if ROUTE_FIELD not in sensors:
             raise FrameValueError(f"agent {self.name}: the observation carries no {ROUTE_FIELD!r} (navigation input)")
         frame[ROUTE_FIELD] = np.asarray(sensors[ROUTE_FIELD], np.float32)

@@ -85,8 +85,9 @@ def test_the_agent_drives_a_real_episode_without_privileged_input(run_dir, tmp_p
     assert isinstance(agent, Policy) and agent.privileged is False
     assert agent.history_steps == 5  # 2 Hz stored frames, 10 Hz closed loop: the frame 0.5 s back
     guard = SensorOnlyGuard(agent)
-    # png: the stored camera images are the exact pixels the agent saw
-    cfg = CollectConfig(schema=SMALL.with_(taps=(), camera_codec="png"), max_steps=30)
+    # the training data's codec (JPEG at its quality): the agent saw its cameras through that codec, so the
+    # stored images decode to the exact pixels it saw
+    cfg = CollectConfig(schema=SMALL.with_(taps=()), max_steps=30)
     runner = EpisodeRunner(cfg, guard)
     with DatasetWriter(tmp_path / "drive", runner.schema, format="zarr", fps=2.0, finalize_on_close=False) as w:
         outcome = runner.run(plan_episodes([("highway", 7)])[0], w)
@@ -108,6 +109,21 @@ def test_the_agent_drives_a_real_episode_without_privileged_input(run_dir, tmp_p
     assert len(ds) >= 3
     torch.testing.assert_close(out["alpha"], batch["teacher.alpha"], rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(out["beta"], batch["teacher.beta"], rtol=1e-4, atol=1e-4)
+
+
+def test_the_student_sees_its_cameras_through_the_codec_of_its_training_data(run_dir, observations):
+    from datatools.store.images import decode_image, encode_image
+    obs = sensor_only(observations[-1])
+    stored, raw = DistillAgent(run_dir), DistillAgent(run_dir, stored_codecs=False)
+    cams = [n for n in stored.fields if n.endswith(".image")]
+    assert cams and all(stored.schema[n].codec == "jpeg" for n in cams)
+    q = stored.schema.config.jpeg_quality
+    for name in cams:
+        pixels = np.asarray(obs.sensors[name])
+        seen = stored._sensor_frame(obs)[name]
+        assert np.array_equal(seen, decode_image(encode_image(pixels, "jpeg", q), pixels.shape))
+        assert not np.array_equal(seen, pixels)  # JPEG is lossy: the round trip is what training read
+        assert np.array_equal(raw._sensor_frame(obs)[name], pixels)
 
 
 def test_the_oracle_bev_variant_feeds_the_ground_truth_bev_to_the_teacher(run_dir, observations):
