@@ -35,6 +35,13 @@ def _check_finite(ds: DatasetReader, got: dict, rows: np.ndarray) -> None:
                                       f"(frame {int(ds.frame[row])})")
 
 
+def _in_storage_order(where: np.ndarray, n_read: int) -> bool:
+    """Whether the batch's row positions into the `n_read` rows read are exactly 0..n_read-1 (one row per
+    sample, in storage order): then the read is the batch as it stands, no gather."""
+    return (where.ndim == 1 and len(where) == n_read
+            and (n_read == 0 or (where[0] == 0 and bool(np.all(np.diff(where) == 1)))))
+
+
 class SkippedBatch:
     """What a batch holding NaN/inf reads as under `nonfinite="skip"`: its size and the reason, no values."""
 
@@ -142,7 +149,7 @@ class DriveDataset(TorchDataset):
             _check_finite(self.ds, got, unique)
             windowed = deltas != (0,) or any(n in self.history for n in names)
             inv = inverse.reshape(rows.shape) if windowed else inverse.reshape(-1)
-            in_order = inv.ndim == 1 and bool(np.array_equal(inv, np.arange(len(inv))))
+            in_order = _in_storage_order(inv, len(unique))
             for n in names:
                 v = got[n]
                 where[n] = inv
@@ -205,7 +212,7 @@ class DriveDataset(TorchDataset):
                 out[k] = v
             elif isinstance(v, list):
                 out[k] = [[v[j] for j in row] if np.ndim(row) else v[row] for row in w]
-            elif w.ndim == 1 and len(w) == len(v) and (len(w) == 0 or (w[0] == 0 and bool(np.all(np.diff(w) == 1)))):
+            elif _in_storage_order(w, len(v)):
                 out[k] = v  # rows asked in storage order: the read is the batch, no gather
             else:
                 out[k] = v[torch.from_numpy(np.asarray(w))]
