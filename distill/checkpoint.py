@@ -8,8 +8,6 @@ needs) and best.pt (lowest validation loss: the weights and everything needed to
 from __future__ import annotations
 
 import os
-import pickle
-import zipfile
 from pathlib import Path
 
 import torch
@@ -18,7 +16,7 @@ from schemas.errors import DrivekitError, short_reason
 
 from .config import DistillConfig
 from .model import DistillModel, build_distill_model
-from .runs import RunFolder, save_state
+from .runs import UNREADABLE_STATE_ERRORS, RunFolder, save_state
 from schemas.bev import BevLayout
 from schemas.frame import FrameSchema
 from .teacher.model import RoachConfig, RoachNet
@@ -54,8 +52,7 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     path = checkpoint_path(path)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, IndexError,
-            KeyError) as e:  # random bytes can end torch's weights_only unpickler in any of these
+    except UNREADABLE_STATE_ERRORS as e:
         raise DistillCheckpointError(f"{path} is not a readable distillation checkpoint ({short_reason(e)})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise DistillCheckpointError(f"{path} is not a drivekit distillation checkpoint "

@@ -23,7 +23,9 @@ import io
 import json
 import math
 import os
+import pickle
 import random
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -285,6 +287,12 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed)
     random.seed(seed)
+
+
+# what torch.load(weights_only=True) raises on a file that is not a torch save: random bytes can end its
+# unpickler in any of these (IndexError and KeyError in about 7% of 2 KiB garbage files)
+UNREADABLE_STATE_ERRORS = (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError,
+                           IndexError, KeyError)
 
 
 def save_state(path: str | os.PathLike, payload: dict) -> None:

@@ -11,8 +11,6 @@ import hashlib
 import io
 import json
 import os
-import pickle
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,7 +22,7 @@ from schemas.manifest import DatasetManifest, atomic_write_bytes
 
 from datatools.store.location import DatasetLocation  # a local folder or an fsspec URL (s3://...)
 
-from ..runs import RunFolder
+from ..runs import UNREADABLE_STATE_ERRORS, RunFolder
 from .model import RoachConfig, RoachNet
 
 CHECKPOINT_FORMAT = "drivekit.teacher"
@@ -108,8 +106,7 @@ def load_teacher(path: str | os.PathLike, expected_layout: BevLayout | None = No
         raise TeacherMismatchError(_mismatch_message(path, sha, expected_sha256, "the dataset"))
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, IndexError,
-            KeyError) as e:  # random bytes can end torch's weights_only unpickler in any of these
+    except UNREADABLE_STATE_ERRORS as e:
         raise CheckpointError(f"{path} is not a readable teacher checkpoint ({short_reason(e)})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a drivekit teacher checkpoint (no '{CHECKPOINT_FORMAT}' header)")
