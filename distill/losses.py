@@ -39,8 +39,8 @@ def masked_alignment_loss(adapted: dict, target: dict, override: torch.Tensor,
     for tap, w in weights.items():
         if tap not in adapted or tap not in target or not w:
             continue
-        a, t = adapted[tap], target[tap].to(adapted[tap].dtype)
-        per_sample = F.smooth_l1_loss(a, t, reduction="none").flatten(1).mean(1)
+        # torch promotes mixed dtypes (float16 targets as stored, a float32 student) to the wider one
+        per_sample = F.smooth_l1_loss(adapted[tap], target[tap], reduction="none").flatten(1).mean(1)
         term = float(w) * (per_sample * keep).sum() / denom
         total = term if total is None else total + term
     if total is None:

@@ -377,3 +377,19 @@ def test_distill_loss_passes_the_dice_class_choice_and_refuses_unknown_ones():
     assert terms["seg"].item() != pytest.approx(bev_seg_loss(logits, target).item(), rel=1e-3)
     with pytest.raises(ConfigError, match="seg_dice_classes"):
         dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, seg_dice_classes="some")).validate()
+
+
+def test_alignment_takes_float16_targets_as_stored_at_float32_precision():
+    # teacher features are stored as float16; a float32 student is compared with them without rounding its output
+    # to float16, and the gradient reaches it in its own dtype
+    g = torch.Generator().manual_seed(0)
+    student = torch.randn(3, 5, generator=g, requires_grad=True)
+    stored = torch.randn(3, 5, generator=g).half()
+    keep = torch.tensor([False, True, False])
+    loss = masked_alignment_loss({"latent": student}, {"latent": stored}, keep, {"latent": 1.0})
+    exact = masked_alignment_loss({"latent": student}, {"latent": stored.float()}, keep, {"latent": 1.0})
+    assert loss.dtype == torch.float32 and loss.item() == exact.item()
+    rounded = masked_alignment_loss({"latent": student.half()}, {"latent": stored}, keep, {"latent": 1.0})
+    assert rounded.item() != exact.item()  # the case above really differs from computing in float16
+    loss.backward()
+    assert student.grad.dtype == torch.float32 and student.grad[1].abs().sum() == 0 and student.grad[0].abs().sum() > 0

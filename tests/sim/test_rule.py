@@ -203,10 +203,10 @@ def test_imminent_strip_is_our_width_from_the_bumper_to_half_a_second_ahead():
     assert rule.check(scene_with([(5.5, 0.0, 0.0, 0.0, 2)], speed=2.0))[0] == RULE_IMMINENT
 
 
-def test_walker_segment_runs_from_3_m_behind_to_8_m_ahead_of_a_moving_walker():
+def test_walker_segment_is_8_m_long_from_3_m_behind_a_moving_walker():
     # 2 m past our ray, walking away from it: the part behind the walker still crosses
     assert rule.check(scene_with([(5.0, -2.0, -np.pi / 2, 1.4, 1)], speed=0.0))[0] == RULE_PEDESTRIAN
-    # slow (0.5 m/s) but moving: the full 8 m ahead counts, 5 m to our ray
+    # slow (0.5 m/s) but moving: the full 8 m segment counts, 3 m behind to 5 m ahead, which reaches our ray
     assert rule.check(scene_with([(5.0, 5.0, -np.pi / 2, 0.5, 1)], speed=0.0))[0] == RULE_PEDESTRIAN
     # standing (0.01 m/s) 1 m beside our ray, facing it: its segment shrinks with its speed and stays clear
     assert rule.check(scene_with([(5.0, 1.0, -np.pi / 2, 0.01, 1)], speed=0.0))[0] == RULE_NONE
@@ -233,3 +233,29 @@ def test_segment_crossing_against_an_orientation_test_and_at_its_ends():
         assert _segments_intersect(o, ray, np.array(p2), np.array(d2))
     assert not _segments_intersect(o, ray, np.array([10.5, -1.0]), np.array([0.0, 2.0]))
     assert not _segments_intersect(o, ray, np.array([0.0, 1.0]), np.array([5.0, 0.0]))  # parallel
+
+
+def test_short_and_nearly_parallel_crossings_count():
+    # segments whose cross product is far below 1 (short ones, or long ones at a shallow angle) still cross;
+    # only a determinant near zero (parallel) is treated as no crossing
+    from datatools.sim.safety_rule import _segments_intersect
+
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        p1, d1, p2, d2 = (rng.uniform(-0.4, 0.4, 2) for _ in range(4))
+        assert _segments_intersect(p1, d1, p2, d2) == _crosses(p1, d1, p2, d2)
+    ray, o = np.array([10.0, 0.0]), np.zeros(2)
+    shallow = np.array([8.0, 0.05])  # det = 10 * 0.05 = 0.5: crossing at 2 deg
+    assert _segments_intersect(o, ray, np.array([1.0, -0.025]), shallow)
+    assert _segments_intersect(o, np.array([0.5, 0.0]), np.array([0.25, -0.25]), np.array([0.0, 0.5]))
+
+
+def test_walker_hazard_is_the_segment_against_our_heading_ray_itself():
+    # a walker whose segment ends 0.3 m past our heading ray, 9 m ahead: it crosses the ray (0, 0) -> (10, 0);
+    # a ray tilted by as little as 0.1 rad towards it would pass above the segment's end
+    walker = (9.0, -4.7, np.pi / 2, 1.4, 1)  # segment from y = -7.7 (3 m behind) to y = 0.3 (8 m long)
+    assert rule.check(scene_with([walker], speed=0.0))[0] == RULE_PEDESTRIAN
+    # the same walker 0.4 m further back: its segment ends 0.1 m short of our ray
+    assert rule.check(scene_with([(9.0, -5.1, np.pi / 2, 1.4, 1)], speed=0.0))[0] == RULE_NONE
+    # mirrored on our left, walking towards the ray from above
+    assert rule.check(scene_with([(9.0, 4.7, -np.pi / 2, 1.4, 1)], speed=0.0))[0] == RULE_PEDESTRIAN
