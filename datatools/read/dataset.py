@@ -118,9 +118,10 @@ class DriveDataset(TorchDataset):
     def global_rows(self, indices) -> np.ndarray:
         return self.anchors[np.asarray(indices, dtype=np.int64)]
 
-    def _read(self, indices) -> tuple[dict, dict, int]:
+    def _read(self, indices) -> tuple[dict, dict, int, "_Arena | None"]:
         """Read every needed frame once, in storage order (whole-chunk copies), and say where each sample's
-        frames are: returns (values of the unique rows, per-field row positions per sample, batch size).
+        frames are: returns (values of the unique rows, per-field row positions per sample, batch size, the
+        shared-memory arena or None).
 
         In a DataLoader worker the arrays are read straight into shared memory, so handing the batch to the
         main process copies nothing more (torch would otherwise copy every tensor into shared memory)."""
@@ -149,7 +150,6 @@ class DriveDataset(TorchDataset):
             _check_finite(self.ds, got, unique)
             windowed = deltas != (0,) or any(n in self.history for n in names)
             inv = inverse.reshape(rows.shape) if windowed else inverse.reshape(-1)
-            in_order = _in_storage_order(inv, len(unique))
             for n in names:
                 v = got[n]
                 where[n] = inv
@@ -157,22 +157,12 @@ class DriveDataset(TorchDataset):
                     vals[n] = v
                 elif id(v) in shared and shared[id(v)][0] is v:
                     vals[n] = shared[id(v)][1]
-                    if not in_order:
-                        # rows asked out of storage order (uniform batches) or windows: put them in the
-                        # batch's order here, in shared memory too, or the gather would make a private
-                        # tensor that torch copies once more into a shared-memory file of its own
-                        t = vals[n]
-                        flat = torch.from_numpy(inv.reshape(-1))
-                        dst = arena.take((flat.numel(),) + tuple(t.shape[1:]), t.dtype)
-                        torch.index_select(t, 0, flat, out=dst)
-                        vals[n] = dst.view(tuple(inv.shape) + tuple(t.shape[1:]))
-                        where[n] = None  # already per sample
                 else:
                     vals[n] = torch.from_numpy(v)
                 if windowed:
                     vals[n + PAD_SUFFIX] = torch.from_numpy(rows != want)
                     where[n + PAD_SUFFIX] = None
-        return vals, where, len(g)
+        return vals, where, len(g), arena
 
     def _batch_nbytes(self, g: np.ndarray) -> int:
         """Bytes of the arrays one batched read of global rows `g` returns (history windows included): the
@@ -180,7 +170,7 @@ class DriveDataset(TorchDataset):
         total = 0
         for deltas, names in self._groups.items():
             rows = np.clip(g[:, None] + np.asarray(deltas)[None, :], self._first[g][:, None], self._last[g][:, None])
-            k = len(np.unique(rows)) + rows.size  # the rows read, then (out of order) gathered in batch order
+            k = len(np.unique(rows)) + rows.size  # the rows read, then (drive_collate, out of order) gathered
             for n in names:
                 spec = self.ds.schema[n]
                 if spec.dtype != "str":
@@ -204,7 +194,10 @@ class DriveDataset(TorchDataset):
         return out
 
     @staticmethod
-    def _collated(vals: dict, where: dict) -> dict:
+    def _collated(vals: dict, where: dict, arena: "_Arena | None" = None) -> dict:
+        """The batch in the order asked. Rows asked out of storage order (uniform batches) or history windows
+        are gathered; with an arena (a DataLoader worker) into its shared memory too, or the gather would make
+        a private tensor that torch copies once more into a shared-memory file of its own."""
         out = {}
         for k, v in vals.items():
             w = where[k]
@@ -214,25 +207,32 @@ class DriveDataset(TorchDataset):
                 out[k] = [[v[j] for j in row] if np.ndim(row) else v[row] for row in w]
             elif _in_storage_order(w, len(v)):
                 out[k] = v  # rows asked in storage order: the read is the batch, no gather
+            elif arena is not None:
+                w = np.asarray(w)
+                flat = torch.from_numpy(w.reshape(-1))
+                dst = arena.take((flat.numel(),) + tuple(v.shape[1:]), v.dtype)
+                torch.index_select(v, 0, flat, out=dst)
+                out[k] = dst.view(tuple(w.shape) + tuple(v.shape[1:]))
             else:
                 out[k] = v[torch.from_numpy(np.asarray(w))]
         return out
 
     def read_batch(self, indices) -> dict:
         """A collated batch: tensors with a leading batch axis (lists for strings), in the order asked."""
-        vals, where, _ = self._read(indices)
-        return self._collated(vals, where)
+        vals, where, _, arena = self._read(indices)
+        return self._collated(vals, where, arena)
 
     def __getitems__(self, indices) -> "Samples":
-        # the DataLoader path: one batched read; `drive_collate` takes the batch as read, the default
-        # collate function gets per-sample views (and makes the only copy)
+        # the DataLoader path: one batched read; `drive_collate` takes the batch as read (gathered in the
+        # arena when out of order), the default collate function gets per-sample views of the read (and makes
+        # the only copy, so nothing is gathered for it first)
         try:
-            vals, where, n = self._read(indices)
+            vals, where, n, arena = self._read(indices)
         except NonFiniteValueError as e:
             if self.nonfinite != "skip":
                 raise
             return SkippedBatch(str(e), len(indices))
-        return Samples(vals, where, n)
+        return Samples(vals, where, n, arena)
 
     def loader(self, batch_size: int, num_workers: int = 0, shuffle: bool = True, seed: int = 0, **kw):
         """A DataLoader over this dataset with a ChunkBatchSampler and drive_collate."""
@@ -281,8 +281,8 @@ class Samples(Sequence):
     """The samples of one batched read: per-sample dicts (views, built on first use) for any collate
     function, or the whole batch at once through `drive_collate`."""
 
-    def __init__(self, vals: dict, where: dict, n: int):
-        self._vals, self._where, self._n = vals, where, n
+    def __init__(self, vals: dict, where: dict, n: int, arena: "_Arena | None" = None):
+        self._vals, self._where, self._n, self._arena = vals, where, n, arena
         self._items: list[dict] | None = None
 
     def __len__(self) -> int:
@@ -294,7 +294,7 @@ class Samples(Sequence):
         return self._items[i]
 
     def collated(self) -> dict:
-        return DriveDataset._collated(self._vals, self._where)
+        return DriveDataset._collated(self._vals, self._where, self._arena)
 
 
 def drive_collate(batch):
