@@ -224,9 +224,10 @@ def test_segment_crossing_against_an_orientation_test_and_at_its_ends():
     from datatools.sim.safety_rule import _segments_intersect
 
     rng = np.random.default_rng(0)
-    for _ in range(300):
-        p1, d1, p2, d2 = (rng.uniform(-5, 5, 2) for _ in range(4))
-        assert _segments_intersect(p1, d1, p2, d2) == _crosses(p1, d1, p2, d2)
+    for scale in (5.0, 0.4):  # 0.4: segments whose cross product is far below 1 still cross
+        for _ in range(300):
+            p1, d1, p2, d2 = (rng.uniform(-scale, scale, 2) for _ in range(4))
+            assert _segments_intersect(p1, d1, p2, d2) == _crosses(p1, d1, p2, d2)
     ray, o = np.array([10.0, 0.0]), np.zeros(2)
     for p2, d2 in (((10.0, -1.0), (0.0, 2.0)), ((0.0, -1.0), (0.0, 2.0)),  # touching the ray's end, its start
                    ((5.0, 0.0), (0.0, 2.0)), ((5.0, -2.0), (0.0, 2.0))):  # starting, ending on the ray
@@ -236,14 +237,10 @@ def test_segment_crossing_against_an_orientation_test_and_at_its_ends():
 
 
 def test_short_and_nearly_parallel_crossings_count():
-    # segments whose cross product is far below 1 (short ones, or long ones at a shallow angle) still cross;
-    # only a determinant near zero (parallel) is treated as no crossing
+    # a cross product far below 1 (a short segment, or long ones at a shallow angle) still crosses; only a
+    # determinant near zero (parallel) is treated as no crossing
     from datatools.sim.safety_rule import _segments_intersect
 
-    rng = np.random.default_rng(1)
-    for _ in range(200):
-        p1, d1, p2, d2 = (rng.uniform(-0.4, 0.4, 2) for _ in range(4))
-        assert _segments_intersect(p1, d1, p2, d2) == _crosses(p1, d1, p2, d2)
     ray, o = np.array([10.0, 0.0]), np.zeros(2)
     shallow = np.array([8.0, 0.05])  # det = 10 * 0.05 = 0.5: crossing at 2 deg
     assert _segments_intersect(o, ray, np.array([1.0, -0.025]), shallow)
