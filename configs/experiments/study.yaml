@@ -15,9 +15,11 @@ teacher:                      # the recipe of configs/teacher/default.yaml with 
   # twice the expert episodes of the first study teacher (72), a third DAgger round and longer training: alone
   # 46.0 -> 65.5 DS, +19.5 [6.4, 32.5] paired over 45 episodes, with the rule 57.4 -> 84.1, +26.7 [15.5, 37.9];
   # the first one stood still in roundabouts and intersections in 16 of 45 episodes, this one in none
-  # (results/study-pilots/teacher-data-x2-vs-study-teacher*). About 24 min on 2 cores instead of 10.5
+  # (results/study-pilots/teacher-data-x2-vs-study-teacher*). Three more DAgger rounds (6 in all): alone 65.5 ->
+  # 81.4, +15.8 [4.5, 26.8]; with the rule 84.1 -> 93.8, +9.7 [0.8, 18.8]
+  # (results/study-pilots/teacher-dagger6-vs-study-teacher*). About 44 min on 2 cores
   expert_episodes: 144        # 16 per scenario
-  dagger_rounds: 3
+  dagger_rounds: 6
   dagger_episodes: 54
   epochs: 10                  # round 0, from scratch
   dagger_epochs: 4            # each DAgger round, warm-started at the lower dagger_lr
