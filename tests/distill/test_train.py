@@ -229,3 +229,24 @@ def test_torch_threads_sets_the_count_inside_and_gives_the_callers_back_after_an
     with torch_threads(None):
         torch.set_num_threads(other)  # what TeacherPolicy(num_threads=) does inside such a block
     assert torch.get_num_threads() == before
+
+
+def test_epoch_batches_take_the_first_batches_skip_the_trained_ones_and_say_how_many_are_left():
+    # a resumed run starts mid-epoch: the DataLoader's length (what the loop and DDP count on) is what is left
+    from distill.train import EpochBatches
+
+    class Batches:
+        def __init__(self):
+            self.epoch = None
+
+        def set_epoch(self, epoch):
+            self.epoch = epoch
+
+        def __iter__(self):
+            return iter([[self.epoch, i] for i in range(7)])
+
+    eb = EpochBatches(Batches(), take=5)
+    eb.set_epoch(3)
+    assert list(eb) == [[3, i] for i in range(5)] and len(eb) == 5
+    eb.set_epoch(4, skip=2)
+    assert list(eb) == [[4, 2], [4, 3], [4, 4]] and len(eb) == len(list(eb)) == 3
