@@ -393,3 +393,17 @@ def test_alignment_takes_float16_targets_as_stored_at_float32_precision():
     assert rounded.item() != exact.item()  # the case above really differs from computing in float16
     loss.backward()
     assert student.grad.dtype == torch.float32 and student.grad[1].abs().sum() == 0 and student.grad[0].abs().sum() > 0
+
+
+def test_dice_over_present_classes_counts_a_one_pixel_class_and_averages_per_sample():
+    # sample 0 holds a 4-pixel class and a 1-pixel class, sample 1 one 4-pixel class; everything missed
+    target = torch.zeros(2, 3, 4, 4, dtype=torch.bool)
+    target[0, 0, :2, :2] = True
+    target[0, 1, 3, 3] = True
+    target[1, 2, 2:, 2:] = True
+    logits = torch.full((2, 3, 4, 4), -12.0)
+    dice_only = dict(bce_weight=0.0, dice_weight=1.0)
+    four, one = 1 - 1 / 5, 1 - 1 / 2  # a missed class: 1 - eps / (|T| + eps)
+    per_sample = [(four + one) / 2, four / 1]  # each sample over its own present classes
+    assert bev_seg_loss(logits, target, **dice_only, dice_classes="present").item() == pytest.approx(
+        sum(per_sample) / 2, rel=1e-3)

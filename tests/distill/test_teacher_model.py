@@ -235,3 +235,26 @@ def test_random_bytes_are_refused_as_a_checkpoint_by_both_loaders(tmp_path):
             load_teacher(p)
         with pytest.raises(DistillCheckpointError):
             load_checkpoint(p)
+
+
+def test_teacher_policy_is_frozen_checks_its_sha_and_names_what_is_wrong(tmp_path, teacher, bev_batch):
+    path = tmp_path / "teacher.pt"
+    sha = save_teacher(path, teacher, LAYOUT)
+    with pytest.raises(TeacherMismatchError, match="sha256 000000000000"):
+        TeacherPolicy(path, expected_sha256="0" * 64)  # a checkpoint other than the one a dataset names
+    pol = TeacherPolicy(path, expected_sha256=sha)
+    assert not any(p.requires_grad for p in pol.model.parameters()) and pol.name == f"teacher:{sha[:12]}"
+    assert pol.provenance == load_teacher(path).provenance
+    bev, meas = (x.numpy() for x in bev_batch)
+    with pytest.raises(FrameValueError, match=r"expects BEV of shape .* got \(5, 192, 192\)"):
+        pol.act_batch(bev[:, :5], meas)
+    with pytest.raises(FrameValueError, match="expects uint8 BEV masks, got float32"):
+        pol.act_batch(bev.astype(np.float32), meas)
+    with pytest.raises(FrameValueError, match=r"measurements of shape \(6,\), got \(5,\)"):
+        pol.act_batch(bev, meas[:, :5])
+    bad = meas.copy()
+    bad[1, 0] = np.nan
+    with pytest.raises(FrameValueError, match="measurements hold NaN/inf"):
+        pol.act_batch(bev, bad)
+    # float64 measurements (a caller's numpy default) are taken as float32, with the same result
+    np.testing.assert_array_equal(pol.act_batch(bev, meas.astype(np.float64))["alpha"], pol.act_batch(bev, meas)["alpha"])
