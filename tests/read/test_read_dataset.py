@@ -263,3 +263,16 @@ def test_uniform_batches_from_workers_arrive_in_a_few_shared_segments(root):
             assert float(batch["speed"][k][1]) == pytest.approx(float(want["speed"]))
         seen += len(batch["step"])
     assert seen == len(dd)
+
+
+def test_uniform_batch_sampler_without_shuffle_and_drop_last_of_both_samplers(root):
+    root, _ = root
+    dd = DriveDataset(root, fields=FIELDS)
+    n = len(dd)
+    bs = next(b for b in range(3, n) if n % b)  # a batch size that leaves a partial last batch
+    plain = list(UniformBatchSampler(dd, bs, shuffle=False))
+    assert plain == [list(range(i, min(i + bs, n))) for i in range(0, n, bs)]  # index order, last one partial
+    for cls in (UniformBatchSampler, ChunkBatchSampler):
+        kept = list(cls(dd, bs, shuffle=False, drop_last=True))
+        assert len(kept) == n // bs and all(len(b) == bs for b in kept), cls.__name__
+        assert sum(map(len, cls(dd, bs, shuffle=False))) == n, cls.__name__  # without drop_last nothing is lost
