@@ -256,3 +256,13 @@ def test_walker_hazard_is_the_segment_against_our_heading_ray_itself():
     assert rule.check(scene_with([(9.0, -5.1, np.pi / 2, 1.4, 1)], speed=0.0))[0] == RULE_NONE
     # mirrored on our left, walking towards the ray from above
     assert rule.check(scene_with([(9.0, 4.7, -np.pi / 2, 1.4, 1)], speed=0.0))[0] == RULE_PEDESTRIAN
+
+
+def test_imminent_strip_has_all_four_corners():
+    # the strip at 10 m/s: x 2.5..7.5 (bumper to half a second ahead), y -1..1. A standing walker (0.5 m box,
+    # no walking segment) just inside each corner is imminent; one just past each far or side edge is not
+    fast = 10.0
+    for x, y in ((7.2, 0.7), (7.2, -0.7), (2.8, -0.7), (2.8, 0.7)):
+        assert rule.check(scene_with([(x, y, 0.0, 0.0, 1)], speed=fast))[0] == RULE_IMMINENT, (x, y)
+    for x, y in ((7.9, 0.7), (7.9, -0.7), (2.8, -1.4), (2.8, 1.4), (7.2, 1.4), (7.2, -1.4)):
+        assert rule.check(scene_with([(x, y, 0.0, 0.0, 1)], speed=fast))[0] == RULE_NONE, (x, y)
