@@ -98,10 +98,9 @@ def readme_section(summaries: list[dict], why: dict) -> str:
     lines.append("")
     for tool, jobs, cpus in runs:
         loads = [f"{s['name']} {s['load_average_at_end'][2]}" for s in summaries if (s["tool"], s["jobs"]) == (tool, jobs)]
-        lines.append(f"Measured with {tool}, {jobs} mutants at once on {cpus} cores at `nice -n 19`, on a machine"
-                     f" shared with another long job (15-minute load average at each module's end: {', '.join(loads)});"
-                     " wall times are that machine's; the tests' time is what mutmut measured for the selected tests once,"
-                     " unmutated.")
+        lines.append(f"Measured with {tool}, {jobs} mutants at once on {cpus} cores (15-minute load average at each"
+                     f" module's end: {', '.join(loads)}; above {cpus}, other work shared the cores); wall times are"
+                     " that machine's; the tests' time is what mutmut measured for the selected tests once, unmutated.")
     for s in summaries:
         if not s["survivors"]:
             continue
