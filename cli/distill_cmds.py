@@ -63,6 +63,30 @@ def register(app: typer.Typer) -> None:
             console.print(f"skipped {s.skipped_batches} training and {s.skipped_val_batches} validation batch(es) "
                           f"holding NaN/inf (--nan skip); the first: {s.first_skip}", highlight=False, soft_wrap=True)
 
+    @distill.command("dagger")
+    @handle_errors
+    def dagger_cmd(
+        data: str = typer.Option(..., "--data", help="distillation dataset root to add the episodes to"),
+        student: str = typer.Option(..., "--student", help="the trained student that drives (a run folder or .pt)"),
+        teacher: str = typer.Option(..., "--teacher", help="the teacher that labelled --data (PATH.pt or a teacher run folder)"),
+        episodes: int = typer.Option(36, min=1, help="train-split episodes to add"),
+        teacher_prob: float = typer.Option(0.3, "--teacher-prob", min=0.0, max=1.0,
+                                           help="per-step probability that the teacher + rule drive instead of the student"),
+        prefix: str = typer.Option("sdagger-", help="episode id prefix (a second round needs another)"),
+        benchmark: str = typer.Option("default", help="benchmark whose train split is driven"),
+        workers: int = typer.Option(2, min=1, help="simulator processes"),
+        quiet: bool = typer.Option(False, help="no progress bar"),
+    ) -> None:
+        """One DAgger round for a student: it drives (mixed with the teacher + rule), the teacher labels every stored
+        state, the episodes join --data; train on --data again afterwards (docs/design.md#distillation-recipe)."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
+        from distill.student_dagger import collect_student_dagger
+
+        s = collect_student_dagger(data, student, teacher, episodes=episodes, teacher_prob=teacher_prob,
+                                   benchmark=benchmark, workers=workers, prefix=prefix, progress=show_progress(quiet))
+        console.print(f"student DAgger: {s.done} episode(s) added to {data} ({s.skipped} already there, "
+                      f"{s.failed} failed; outcomes {s.outcomes}) in {s.seconds:.0f} s", highlight=False)
+
     @distill.command("eval-open")
     @handle_errors
     def eval_open_cmd(

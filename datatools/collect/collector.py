@@ -148,7 +148,9 @@ class EpisodeRunner:
                 final_native = np.asarray(final_native, np.float32)
                 fired_steps += bool(fired) and rule_changed_action(policy_native, final_native)
                 noise = (rng.normal(0, cfg.noise_std, 2).astype(np.float32) if noisy else np.zeros(2, np.float32))
-                applied = np.clip(final_native + noise, -1, 1)
+                # a DAgger learner's action, when the policy drives with one (the labels stay the policy's own)
+                driven = final_native if out.applied_native is None else np.asarray(out.applied_native, np.float32)
+                applied = np.clip(driven + noise, -1, 1)
                 if store:
                     expert_triple = None
                     if cfg.label_with_expert and self.expert is not None:

@@ -31,6 +31,9 @@ class PolicyOutput:
     beta: np.ndarray | None = None
     value: float | None = None
     taps: dict[str, np.ndarray] = field(default_factory=dict)  # named feature taps (schemas.ALL_TAPS)
+    # the action the simulator applies instead of the rule-checked `native` (a DAgger mixture: the learner drives
+    # while the output, and so every label the collector stores, stays the labelling policy's); None: `native`
+    applied_native: np.ndarray | None = None
 
 
 @runtime_checkable

@@ -52,7 +52,16 @@ def gather(coros, return_exceptions: bool = False):
         return []
 
     async def run():
-        return await asyncio.gather(*coros, return_exceptions=True)
+        results = await asyncio.gather(*coros, return_exceptions=True)
+        if any(isinstance(r, BaseException) for r in results):
+            # zarr's own gathers do not cancel their siblings when one fails: an array's metadata write may fail
+            # (disk full) while its parent group's zarr.json is still being written, and would land after the
+            # caller removed the temp shard. Wait for those orphaned tasks too.
+            me = asyncio.current_task()
+            orphans = [t for t in asyncio.all_tasks() if t is not me and not t.done()]
+            if orphans:
+                await asyncio.wait(orphans, timeout=10)
+        return results
 
     with extensions_ok():  # zarr re-serialises metadata (and warns) on resize and attribute updates
         results = sync(run())
