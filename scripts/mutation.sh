@@ -6,6 +6,8 @@
 #
 #   scripts/mutation.sh                 every module below
 #   scripts/mutation.sh losses rule     only these (names: losses rule samplers train taps)
+#   RECHECK=1 scripts/mutation.sh train only the survivors of results/mutation/train.json, after new tests: the
+#                                       ones killed now move to its killed count, the rest of it stays
 #
 # Env: PYTHON   the interpreter with drivekit's stack and mutmut (default .venv/bin/python;
 #               pip install -c constraints.txt -e ".[mutation]")
@@ -62,17 +64,23 @@ for name in "${names[@]}"; do
     echo "use_git_change_detection = false"
   } > "$work/setup.cfg"
   mkdir -p "$OUT/$name"
+  only=(); recheck=()
+  if [ -n "${RECHECK:-}" ]; then
+    mapfile -t only < <("$PY" "$ROOT/scripts/mutation_report.py" survivors "$SUMMARY/$name.json")
+    recheck=(--recheck-into "$SUMMARY/$name.json")
+    echo "== $name: rechecking the ${#only[@]} survivors of $SUMMARY/$name.json"
+  fi
   echo "== $name: ${MODULE[$name]} against ${TESTS[$name]} ($JOBS at once)"
   start=$(date +%s)
   rc=0
   (cd "$work" && env PYTHONPATH="$work" MPLBACKEND=Agg OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 \
-      "$MUTMUT" run --max-children "$JOBS") > "$OUT/$name/run.log" 2>&1 || rc=$?
+      "$MUTMUT" run --max-children "$JOBS" "${only[@]}") > "$OUT/$name/run.log" 2>&1 || rc=$?
   elapsed=$(( $(date +%s) - start ))
   [ -d "$work/mutants" ] || { echo "error: $name: mutmut made no mutants (see $OUT/$name/run.log)" >&2; exit 1; }
   rm -rf "$OUT/$name/mutants"; mkdir -p "$OUT/$name/mutants"
   (cd "$work/mutants" && find . \( -name '*.meta' -o -name mutmut-stats.json \) -print0 | xargs -0 cp --parents -t "$OUT/$name/mutants")
   (cd "$work" && "$PY" "$ROOT/scripts/mutation_report.py" summarize --name "$name" --module "${MODULE[$name]}" \
       --tests "${TESTS[$name]}" --elapsed "$elapsed" --jobs "$JOBS" --exit-code "$rc" \
-      --out "$SUMMARY/$name.json")
+      --out "$SUMMARY/$name.json" "${recheck[@]}")
   rm -rf "$work"
 done

@@ -2,6 +2,10 @@
 
     python scripts/mutation_report.py summarize --name N --module M --tests T ... --out results/mutation/N.json
         (run by scripts/mutation.sh inside the run's scratch copy: it reads mutmut's own mutants/*.meta)
+    python scripts/mutation_report.py survivors results/mutation/N.json     (their names, one a line)
+    python scripts/mutation_report.py summarize ... --recheck-into results/mutation/N.json
+        (a run of only that summary's survivors, after new tests: each one the rerun kills leaves the
+        survivors and counts as killed; everything else of the summary stays as it was)
     python scripts/mutation_report.py readme [--summaries results/mutation] [--readme README.md]
 
 The numbers come only from mutmut's records: the README table is never typed by hand. What a survivor means
@@ -73,10 +77,46 @@ def summarize(args) -> None:
         "finished_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
         "survivors": survivors,
     }
+    if args.recheck_into:
+        summary = recheck(json.loads(Path(args.recheck_into).read_text()), status, args.elapsed)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(summary, indent=1) + "\n")
     print(f"{args.name}: {summary['killed']} killed, {summary['survived']} survived, {summary['timeout']} timeouts,"
           f" {summary['no_tests']} without tests, of {total} mutants (score {summary['score_pct']}%) -> {args.out}")
+
+
+def recheck(old: dict, status: dict, elapsed: int) -> dict:
+    """`old` with its survivors run again (`status`: mutmut's verdicts of this rerun): a survivor now killed (or
+    timed out) moves to the killed count, one without tests that now has some and survives becomes a survivor."""
+    keep, moved = [], Counter()
+    for m in old["survivors"]:
+        new = status.get(m["name"], "not checked")
+        if new in ("killed", "timeout"):
+            moved[(m["status"], new)] += 1
+            continue
+        if new in ("survived", "no tests", "suspicious") and new != m["status"]:
+            moved[(m["status"], new)] += 1
+            m = {**m, "status": new}
+        keep.append(m)
+    out = dict(old)
+    key = {"survived": "survived", "no tests": "no_tests", "suspicious": "suspicious", "killed": "killed",
+           "timeout": "timeout"}
+    for (was, now), n in moved.items():
+        out[key[was]] -= n
+        out[key[now]] += n
+    tested = out["mutants"] - out["not_checked"] - out.get("other", {}).get("skipped", 0)
+    out["score_pct"] = round(100.0 * (out["killed"] + out["timeout"]) / tested, 1) if tested else None
+    out["survivors"] = keep
+    out["rechecks"] = [*old.get("rechecks", []), {
+        "finished_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"), "survivors_run": len(old["survivors"]),
+        "now_caught": sum(n for (_, now), n in moved.items() if now in ("killed", "timeout")),
+        "wall_seconds": elapsed, "load_average_at_end": [round(x, 1) for x in os.getloadavg()]}]
+    return out
+
+
+def survivors(args) -> None:
+    for m in json.loads(Path(args.summary).read_text())["survivors"]:
+        print(m["name"])
 
 
 def readme_section(summaries: list[dict], why: dict) -> str:
@@ -140,11 +180,15 @@ def main() -> None:
     s.add_argument("--jobs", type=int, required=True)
     s.add_argument("--exit-code", type=int, default=0)
     s.add_argument("--out", required=True)
+    s.add_argument("--recheck-into", default=None,
+                   help="this run was only that summary's survivors: update it (see the module docstring)")
+    v = sub.add_parser("survivors")
+    v.add_argument("summary")
     r = sub.add_parser("readme")
     r.add_argument("--summaries", default="results/mutation")
     r.add_argument("--readme", default="README.md")
     args = ap.parse_args()
-    summarize(args) if args.cmd == "summarize" else readme(args)
+    {"summarize": summarize, "survivors": survivors, "readme": readme}[args.cmd](args)
 
 
 if __name__ == "__main__":

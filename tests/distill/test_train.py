@@ -250,3 +250,54 @@ def test_epoch_batches_take_the_first_batches_skip_the_trained_ones_and_say_how_
     assert list(eb) == [[3, i] for i in range(5)] and len(eb) == 5
     eb.set_epoch(4, skip=2)
     assert list(eb) == [[4, 2], [4, 3], [4, 4]] and len(eb) == len(list(eb)) == 3
+    # a fresh one, before any set_epoch, skips nothing
+    assert list(EpochBatches(Batches(), take=4)) == [[None, i] for i in range(4)] and len(EpochBatches(Batches(), 4)) == 4
+
+
+def test_the_nan_policy_stops_naming_the_checkpoint_kept_or_counts_the_batches_it_leaves_out(tmp_path):
+    from distill.train import _NonFinite
+    from schemas.errors import NonFiniteValueError
+
+    stop = _NonFinite("stop", tmp_path / "last.pt", saved_step=40)
+    assert stop.check(None, "training", 41) is None  # a clean batch trains
+    with pytest.raises(NonFiniteValueError) as e:
+        stop.check("NaN in lidar.points of episode ep-3", "training", 41)
+    assert str(e.value) == (f"NaN in lidar.points of episode ep-3; training stopped in the training batch after "
+                            f"step 41 ({tmp_path / 'last.pt'} holds step 40); pass --nan skip to leave such "
+                            "batches out")
+    with pytest.raises(NonFiniteValueError, match=r"validation batch after step 0 \(no checkpoint was written\)"):
+        _NonFinite("stop", tmp_path / "last.pt", saved_step=None).check("inf in imu", "validation", 0)
+
+    skip = _NonFinite("skip", tmp_path / "last.pt", saved_step=None)
+    assert skip.skips == {"training": 0, "validation": 0} and skip.first is None
+    assert skip.check("first bad", "training", 1) == "first bad"
+    assert skip.check("second bad", "training", 2) == "second bad"
+    skip.check("third bad", "validation", 2)
+    assert skip.skips == {"training": 2, "validation": 1} and skip.first == "first bad"
+
+
+def test_the_alignment_targets_are_the_adapted_taps_and_a_target_recipes_own_tap(collection):
+    from distill.model import build_distill_model
+    from distill.train import trained_taps
+
+    teacher = load_teacher(collection.teacher).model
+    da = build_distill_model(tiny_config("driveadapter"), teacher, collection.schema)
+    assert trained_taps(da) == list(da.drive.adapted) and "cnn5" in trained_taps(da)
+    cnn4 = build_distill_model(tiny_config("target_cnn4"), teacher, collection.schema)
+    tap = cnn4.config.target_tap  # the paper's "CNN 4" is the tap cnn3 (cnn0 is the first)
+    assert tap == "cnn3" and tap not in cnn4.drive.adapted and trained_taps(cnn4)[0] == tap
+    assert trained_taps(cnn4) == [tap, *cnn4.drive.adapted]
+    frozen = build_distill_model(tiny_config("student_frozen_teacher"), teacher, collection.schema)
+    assert frozen.config.target_tap is None and trained_taps(frozen) == list(frozen.drive.adapted)
+
+
+def test_a_resume_with_nothing_to_resume_says_so_and_a_new_run_says_nothing(collection, tmp_path, capsys):
+    from distill.runs import RunFolder
+    from distill.train import resumable_checkpoint
+
+    cfg = tiny_config()
+    for resume, main, said in ((True, True, True), (False, True, False), (True, False, False)):
+        assert resumable_checkpoint(RunFolder(tmp_path / "run"), cfg, "ab" * 32, collection.teacher, 1, resume,
+                                    main) is None
+        out = capsys.readouterr().out
+        assert (f"nothing to resume in {tmp_path / 'run'}: starting a new run" in out) is said, (resume, main, out)
