@@ -8,6 +8,8 @@
 #   scripts/mutation.sh losses rule     only these (names: losses rule samplers train taps)
 #   RECHECK=1 scripts/mutation.sh train only the survivors of results/mutation/train.json, after new tests: the
 #                                       ones killed now move to its killed count, the rest of it stays
+#                                       (RECHECK_UNJUDGED=1 as well: only those results/mutation/why.json
+#                                       does not judge)
 #
 # Env: PYTHON   the interpreter with drivekit's stack and mutmut (default .venv/bin/python;
 #               pip install -c constraints.txt -e ".[mutation]")
@@ -66,7 +68,8 @@ for name in "${names[@]}"; do
   mkdir -p "$OUT/$name"
   only=(); recheck=()
   if [ -n "${RECHECK:-}" ]; then
-    mapfile -t only < <("$PY" "$ROOT/scripts/mutation_report.py" survivors "$SUMMARY/$name.json")
+    mapfile -t only < <("$PY" "$ROOT/scripts/mutation_report.py" survivors "$SUMMARY/$name.json" \
+                        ${RECHECK_UNJUDGED:+--unjudged})
     recheck=(--recheck-into "$SUMMARY/$name.json")
     echo "== $name: rechecking the ${#only[@]} survivors of $SUMMARY/$name.json"
   fi

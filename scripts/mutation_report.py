@@ -2,7 +2,7 @@
 
     python scripts/mutation_report.py summarize --name N --module M --tests T ... --out results/mutation/N.json
         (run by scripts/mutation.sh inside the run's scratch copy: it reads mutmut's own mutants/*.meta)
-    python scripts/mutation_report.py survivors results/mutation/N.json     (their names, one a line)
+    python scripts/mutation_report.py survivors results/mutation/N.json [--unjudged]   (names, one a line)
     python scripts/mutation_report.py summarize ... --recheck-into results/mutation/N.json
         (a run of only that summary's survivors, after new tests: each one the rerun kills leaves the
         survivors and counts as killed; everything else of the summary stays as it was)
@@ -115,8 +115,11 @@ def recheck(old: dict, status: dict, elapsed: int) -> dict:
 
 
 def survivors(args) -> None:
+    why_file = Path(args.summary).parent / "why.json"
+    why = json.loads(why_file.read_text()) if args.unjudged and why_file.exists() else {}
     for m in json.loads(Path(args.summary).read_text())["survivors"]:
-        print(m["name"])
+        if m["name"] not in why:
+            print(m["name"])
 
 
 def readme_section(summaries: list[dict], why: dict) -> str:
@@ -184,6 +187,7 @@ def main() -> None:
                    help="this run was only that summary's survivors: update it (see the module docstring)")
     v = sub.add_parser("survivors")
     v.add_argument("summary")
+    v.add_argument("--unjudged", action="store_true", help="only those why.json says nothing of")
     r = sub.add_parser("readme")
     r.add_argument("--summaries", default="results/mutation")
     r.add_argument("--readme", default="README.md")
