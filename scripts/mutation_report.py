@@ -108,7 +108,7 @@ def recheck(old: dict, status: dict, elapsed: int) -> dict:
     out["score_pct"] = round(100.0 * (out["killed"] + out["timeout"]) / tested, 1) if tested else None
     out["survivors"] = keep
     out["rechecks"] = [*old.get("rechecks", []), {
-        "finished_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"), "survivors_run": len(old["survivors"]),
+        "finished_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"), "survivors_run": sum(status.get(m["name"], "not checked") != "not checked" for m in old["survivors"]),
         "now_caught": sum(n for (_, now), n in moved.items() if now in ("killed", "timeout")),
         "wall_seconds": elapsed, "load_average_at_end": [round(x, 1) for x in os.getloadavg()]}]
     return out
@@ -135,6 +135,11 @@ def readme_section(summaries: list[dict], why: dict) -> str:
             lines += ["", f"{s['name']}: the run was stopped with {s['not_checked']} of {s['mutants']} mutants not run;"
                           " mutmut runs the mutants with the fastest tests first, so the score covers those, not a"
                           " random sample."]
+    for s in summaries:
+        for r in s.get("rechecks", []):
+            lines += ["", f"{s['name']}: {r['survivors_run']} of its survivors were run again on {r['finished_utc']} UTC"
+                          f" after new tests (`RECHECK=1 scripts/mutation.sh {s['name']}`): {r['now_caught']} now caught,"
+                          " counted as killed above."]
     missing = [n for n in ORDER if n not in {s["name"] for s in summaries}]
     if missing:
         lines += ["", f"Not measured yet: {', '.join(missing)} (`scripts/mutation.sh {' '.join(missing)}`)."]
