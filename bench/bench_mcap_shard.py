@@ -95,6 +95,7 @@ def main() -> None:
         rows.append(("mcap", info.nbytes / n, t_w, t_r))
 
         try:
+            # deferred: the Zarr row is optional here; a tree without the Zarr format still measures MCAP
             from datatools.store.formats import FORMATS
             zarr_writer = FORMATS["zarr"].writer
         except Exception:  # the Zarr format is optional here

@@ -31,6 +31,7 @@ from benchutil import timed
 
 def sensor_windows(schema: FrameSchema, batch: int) -> list:
     """`batch` copies of one real highway window [-1, 0] at 2 Hz (sensors rendered from highway-env)."""
+    # deferred: only the rows on real sensor windows start highway-env; the model rows run on synthetic input
     from datatools.sensors import SensorSuite
     from datatools.sim.scenarios import make_scenario
 

@@ -32,11 +32,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchutil import parse_args_with_quick  # noqa: E402
+from datatools.collect import CollectConfig, EpisodeRunner, NullSink, collect, plan_episodes  # noqa: E402
+from datatools.sim.expert import RuleBasedExpert  # noqa: E402
+from datatools.store.writer import DatasetWriter  # noqa: E402
+from schemas import ALL_TAPS, FrameSchema, FrameSchemaConfig  # noqa: E402
 
 
 def _cfg(steps: int, taps=()):
-    from datatools.collect import CollectConfig
-    from schemas import FrameSchemaConfig
     return CollectConfig(max_steps=steps, schema=FrameSchemaConfig(taps=tuple(taps)))  # the expert has no taps
 
 
@@ -44,15 +46,14 @@ class Collection:
     """What is collected: the policy factory and the config (taps) of one row of the table."""
 
     def __init__(self, kind: str, work: Path):
-        from datatools.sim.expert import RuleBasedExpert
         self.kind = kind
         if kind == "expert":
             self.factory, self.taps = functools.partial(RuleBasedExpert), ()
             return
+        # deferred: only the distillation rows load torch and the teacher; the expert rows run without them
         from distill.teacher.checkpoint import save_teacher
         from distill.teacher.model import RoachNet
         from distill.teacher.policy import TeacherPolicy
-        from schemas import ALL_TAPS, FrameSchema, FrameSchemaConfig
         import torch
         layout = FrameSchema(FrameSchemaConfig()).layout
         torch.manual_seed(0)
@@ -65,14 +66,11 @@ class Collection:
 
 
 def _plans(n: int, families=("highway", "merge")):
-    from datatools.collect import plan_episodes
     pairs = [(families[i % len(families)], 100 + i) for i in range(n)]
     return plan_episodes(pairs)
 
 
 def logging_overhead(col: Collection, episodes: int, steps: int) -> dict:
-    from datatools.collect import EpisodeRunner, NullSink
-    from datatools.store.writer import DatasetWriter
 
     cfg = col.cfg(steps)
     plans = [p for p in _plans(episodes, ("highway",))]
@@ -97,7 +95,6 @@ def logging_overhead(col: Collection, episodes: int, steps: int) -> dict:
 
 
 def scaling(col: Collection, episodes: int, steps: int) -> dict:
-    from datatools.collect import collect
 
     out = {}
     for key, workers, encoder in (("one_thread", 1, "thread"), ("one", 1, None), ("two", 2, None)):

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -35,6 +34,7 @@ def per_frame_ms(fn, scenes, repeat: int = 1) -> float:
 
 
 def record(scenario: str, frames: int):
+    # deferred: only the `sim SCENARIO` rows start highway-env; the rest runs on synthetic scenes
     from datatools.sim.scenarios import make_scenario
 
     sim = make_scenario(scenario, seed=0)

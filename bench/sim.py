@@ -28,25 +28,17 @@ from datatools.sim.benchmarks import load_benchmark  # noqa: E402
 from datatools.sim.expert import ExpertParams, RuleBasedExpert  # noqa: E402
 from datatools.sim.safety_rule import SafetyRule  # noqa: E402
 from datatools.sim.scenarios import FAMILIES, make_scenario  # noqa: E402
+from datatools.bev import BevHistory, BevRasterizer  # noqa: E402
+from datatools.sensors import SensorSuite  # noqa: E402
 
 
 def optional_components():
-    """BEV rasteriser and sensor suite, when their packages are there: name -> fn(scene, prev_triple)."""
+    """BEV rasteriser and sensor suite: name -> fn(scene, prev_triple)."""
     out = {}
-    try:
-        from datatools.bev import BevHistory, BevRasterizer
-
-        raster, history = BevRasterizer(), BevHistory()
-        out["bev"] = lambda scene, prev: raster.rasterize(scene, history)
-    except ImportError:
-        pass
-    try:
-        from datatools.sensors import SensorSuite
-
-        suite = SensorSuite(seed=0)
-        out["sensors"] = lambda scene, prev: suite.read(scene, prev)
-    except ImportError:
-        pass
+    raster, history = BevRasterizer(), BevHistory()
+    out["bev"] = lambda scene, prev: raster.rasterize(scene, history)
+    suite = SensorSuite(seed=0)
+    out["sensors"] = lambda scene, prev: suite.read(scene, prev)
     return out
 
 

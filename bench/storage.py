@@ -48,11 +48,22 @@ from torch.utils.data import DataLoader, Dataset as TorchDataset, RandomSampler
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+import zarr  # noqa: E402
+
+from datatools.inspect import dataset_info  # noqa: E402
 from datatools.read import DriveDataset, drive_collate  # noqa: E402
-from datatools.store import DatasetWriter, EpisodeMeta, EpisodeOutcome, format_available, open_dataset  # noqa: E402
+from datatools.store import (DatasetWriter, EpisodeMeta, EpisodeOutcome, filter_table, finalize_dataset,  # noqa: E402
+                             format_available, open_dataset)
 from datatools.store.base import IMAGE_CODECS  # noqa: E402
+from datatools.store.images import decode_image  # noqa: E402
+from datatools.store.zarr import ZarrShardReaderV2  # noqa: E402
 from datatools.store.zarr.v1_writer import CHUNK_BYTES  # noqa: E402
-from schemas import FrameSchema  # noqa: E402
+from datatools.store.zarr.v2_layout import chunk_key, decode_inner  # noqa: E402
+from distill.config import DistillConfig  # noqa: E402
+from distill.inputs import input_fields, target_fields  # noqa: E402
+from distill.student.model import student_fields  # noqa: E402
+from schemas import FrameSchema, FrameSchemaConfig  # noqa: E402
+from schemas.frame import CameraConfig  # noqa: E402
 from schemas.synthetic import synthetic_episode  # noqa: E402
 
 from benchutil import parse_args_with_quick  # noqa: E402
@@ -129,8 +140,6 @@ class NaiveZarrDataset(TorchDataset):
         return len(self.ds)
 
     def __getitem__(self, i):
-        import zarr
-        from datatools.store.images import decode_image
         if self._arrays is None:
             self._arrays = {}
         shard, row = self.ds.shard_names[self.ds.shard_of[i]], int(self.ds.row[i])
@@ -269,9 +278,6 @@ def group_of(name: str) -> str:
 
 def recipe_fields(schema: FrameSchema) -> tuple[list[str], dict]:
     """The fields and history windows distill trains the DriveAdapter recipe on (configs/distill/driveadapter.yaml)."""
-    from distill.config import DistillConfig
-    from distill.inputs import input_fields, target_fields
-    from distill.student.model import student_fields
     cfg = DistillConfig.from_yaml(Path(__file__).resolve().parent.parent / "configs" / "distill" / "driveadapter.yaml")
     st = cfg.student
     sf = student_fields(schema, st.use_lidar, st.use_cameras)
@@ -286,8 +292,6 @@ def recipe_fields(schema: FrameSchema) -> tuple[list[str], dict]:
 def decode_floor(root: Path, rows: np.ndarray) -> tuple[float, float, float]:
     """ms per full sample to decode its stored bytes alone, (inner chunks: crc32c + zstd, JPEG, total):
     the bytes are read into memory first, so no I/O, no DataLoader, no copy into the batch is counted."""
-    from datatools.store.zarr import ZarrShardReaderV2
-    from datatools.store.zarr.v2_layout import chunk_key, decode_inner
     ds = open_dataset(str(root))
     blobs = []  # per sample: [(plan, inner chunk bytes)], jpeg fields marked
     for g in rows:
@@ -320,10 +324,6 @@ def decode_floor(root: Path, rows: np.ndarray) -> tuple[float, float, float]:
 def scale_table(work: Path, counts: list[int]) -> list[dict]:
     """Time per call of open / info / episodes --where / one random sample on datasets of N shards, built
     from hard-linked copies of one tiny shard (each copy's zarr.json its own file, with unique episode ids)."""
-    from datatools.inspect import dataset_info
-    from datatools.store import filter_table, finalize_dataset
-    from schemas import FrameSchemaConfig
-    from schemas.frame import CameraConfig
     schema = FrameSchema(FrameSchemaConfig(cameras=(CameraConfig("front", 64, 48),), lidar_max_points=64,
                                            taps=("latent",)))
     base = work / "scale-template"

@@ -1,6 +1,7 @@
 """CPU figures of the Roach teacher, each beside a trivial baseline measured in the same run.
 
-    python bench/teacher.py [--threads N] [--repeat R] [--data ROOT] [--compare-losses --epochs E]
+    python bench/teacher.py [--threads N] [--repeat R] [--data ROOT] [--compare-losses --epochs E
+                            [--eval-episodes N --max-steps S --workers W --out DIR]]
 
 - forward ms/frame at batch 1 and 64 (all taps returned, as the collector and the featurizer run it) beside a
   single conv (Roach's first, 15 -> 8, k5 s2: the layer that dominates the teacher's cost) on the same input;
@@ -8,11 +9,13 @@
 - with --data: end-to-end BC throughput (shard reads on the prefetch thread + steps) over one epoch,
   beside reading alone (the ceiling the data path sets);
 - with --compare-losses: the two BC losses (Beta NLL vs KL to a target Beta) trained on the same data for
-  the same steps, held-out action error side by side.
+  the same steps, held-out action error after every epoch side by side, and with --eval-episodes N each
+  teacher's driving score on N eval episodes without and with the rule.
 """
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import tempfile
 import time
@@ -25,7 +28,9 @@ import torch.nn as nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from distill.teacher.config import TeacherTrainConfig  # noqa: E402
 from distill.teacher.model import RoachNet, count_parameters  # noqa: E402
+from distill.teacher.train import BCData, _prefetched, bc_loss, train_teacher  # noqa: E402
 from schemas import FrameSchema, get_layout  # noqa: E402
 from schemas.synthetic import synthetic_frame  # noqa: E402
 
@@ -66,8 +71,6 @@ def forward_figures(teacher, base, repeat: int) -> list[tuple]:
 
 
 def train_figures(teacher, base, repeat: int) -> list[tuple]:
-    from distill.teacher.config import TeacherTrainConfig
-    from distill.teacher.train import bc_loss
 
     cfg = TeacherTrainConfig()
     bev, meas = inputs(64)
@@ -88,8 +91,6 @@ def train_figures(teacher, base, repeat: int) -> list[tuple]:
 
 
 def data_figures(roots: list[str], batch: int) -> list[tuple]:
-    from distill.teacher.config import TeacherTrainConfig
-    from distill.teacher.train import BCData, _prefetched, train_teacher
 
     cfg = replace(TeacherTrainConfig(), batch_size=batch, val_fraction=0.0, trim=False)
     data = BCData.open(roots, cfg)
@@ -102,18 +103,31 @@ def data_figures(roots: list[str], batch: int) -> list[tuple]:
     return [(f"BC epoch ({n} frames, frames/s)", read_fps, r.train_frames / r.seconds)]
 
 
-def compare_losses(roots: list[str], epochs: int) -> None:
-    from distill.teacher.config import TeacherTrainConfig
-    from distill.teacher.train import train_teacher
+def compare_losses(roots: list[str], epochs: int, out: str | None, eval_episodes: int, max_steps: int | None,
+                   workers: int) -> None:
+    """Both losses from the same seed, batches and schedule; the validation action error after every epoch, and
+    with eval_episodes > 0 each teacher driven closed loop on the default benchmark's eval split, without and
+    with the rule (the same seeds for both)."""
+    # deferred: only --eval-episodes drives the simulator (highway-env), which the other figures never start
+    from distill.evaluate import evaluate_policy
+    from distill.teacher.policy import TeacherPolicy
 
     print(f"\nBC loss comparison on {', '.join(roots)}: {epochs} epochs each, same seed, batches and schedule")
-    print(f"{'loss':<6} {'val accel |mode-expert|':>24} {'val steer |mode-expert|':>24} {'seconds':>8}")
+    print(f"{'loss':<6} {'val accel |mode-expert| per epoch':>40} {'val steer, last':>16} {'seconds':>8}"
+          + (f" {'DS teacher':>11} {'DS + rule':>10} ({eval_episodes} episodes)" if eval_episodes else ""))
     with tempfile.TemporaryDirectory() as tmp:
+        base = Path(out) if out else Path(tmp)
         for loss in ("nll", "kl"):
             cfg = replace(TeacherTrainConfig.from_yaml(), loss=loss, val_fraction=0.2)
-            r = train_teacher(roots, Path(tmp) / loss, cfg, epochs=epochs, progress=False)
-            f = r.final
-            print(f"{loss:<6} {f['error/accel_l1']:>24.4f} {f['error/steer_l1']:>24.4f} {r.seconds:>8.0f}")
+            r = train_teacher(roots, base / loss, cfg, epochs=epochs, progress=False)
+            accel = " ".join(f"{h['error/accel_l1']:.3f}" for h in r.history if "error/accel_l1" in h)
+            line = f"{loss:<6} {accel:>40} {r.final['error/steer_l1']:>16.4f} {r.seconds:>8.0f}"
+            if eval_episodes:
+                ds = [100 * evaluate_policy(functools.partial(TeacherPolicy, r.checkpoint, num_threads=1), "default", "eval",
+                                      use_rule=rule, workers=workers, episodes=eval_episodes, max_steps=max_steps,
+                                      progress=False).summary["driving_score"] for rule in (False, True)]
+                line += f" {ds[0]:>11.1f} {ds[1]:>10.1f}"
+            print(line, flush=True)
 
 
 def main() -> None:
@@ -124,6 +138,11 @@ def main() -> None:
                     "repeat for several")
     ap.add_argument("--compare-losses", action="store_true")
     ap.add_argument("--epochs", type=int, default=4)
+    ap.add_argument("--out", default=None, help="keep the two teachers here (default: a temp folder)")
+    ap.add_argument("--eval-episodes", type=int, default=0, help="drive each teacher this many eval episodes, "
+                    "without and with the rule (0: no closed loop)")
+    ap.add_argument("--max-steps", type=int, default=None, help="closed-loop step cap (default: the scenarios')")
+    ap.add_argument("--workers", type=int, default=2, help="closed-loop simulator processes")
     a = ap.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -141,7 +160,7 @@ def main() -> None:
             print(f"\n{'figure':<44} {'read only':>12} {'read+train':>12} {'ratio':>17}")
             print(f"{name:<44} {r:>12.1f} {t:>12.1f} {t / r:>17.2f}")
         if a.compare_losses:
-            compare_losses(a.data, a.epochs)
+            compare_losses(a.data, a.epochs, a.out, a.eval_episodes, a.max_steps, a.workers)
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ KNOWN_LOOPS: set = set()
 # shrink, like the ones above (empty: every such import says why it waits)
 KNOWN_UNEXPLAINED_DEFERRED: tuple[str, ...] = ()
 DEFERRED = "# deferred:"
+SCRIPT_FOLDERS = ("bench", "scripts")
 
 
 def _modules(root: Path) -> dict[str, Path]:
@@ -90,8 +91,10 @@ def unexplained_deferred_imports(root: Path = ROOT) -> list[str]:
     or above the run of import statements it belongs to."""
     mods = _modules(root)
     found = set()
-    for mod, path in mods.items():
-        package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+    files = [(path, mod if path.name == "__init__.py" else mod.rpartition(".")[0]) for mod, path in mods.items()]
+    # the benchmarks and scripts are no layer, but they import the project too: the same rule holds there
+    files += [(f, "") for folder in SCRIPT_FOLDERS for f in sorted((root / folder).glob("*.py"))]
+    for path, package in files:
         lines = path.read_text().splitlines()
         tree = ast.parse("\n".join(lines), str(path))
         for fn in ast.walk(tree):
