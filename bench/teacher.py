@@ -110,25 +110,36 @@ def compare_losses(roots: list[str], epochs: int, out: str | None, eval_episodes
     with the rule (the same seeds for both)."""
     # deferred: only --eval-episodes drives the simulator (highway-env), which the other figures never start
     from distill.evaluate import evaluate_policy
+    from distill.study_summary import bootstrap_ci, paired_delta
     from distill.teacher.policy import TeacherPolicy
 
-    print(f"\nBC loss comparison on {', '.join(roots)}: {epochs} epochs each, same seed, batches and schedule")
+    print(f"\nBC loss comparison on {', '.join(roots)}: {epochs} epochs each, same seed, batches and schedule"
+          + (f"; closed loop: {eval_episodes} eval episodes, mean DS [95% bootstrap interval]" if eval_episodes else ""))
     print(f"{'loss':<6} {'val accel |mode-expert| per epoch':>40} {'val steer, last':>16} {'seconds':>8}"
-          + (f" {'DS teacher':>11} {'DS + rule':>10} ({eval_episodes} episodes)" if eval_episodes else ""))
+          + (f" {'DS teacher':>20} {'DS + rule':>20}" if eval_episodes else ""))
+    driven = {}
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(out) if out else Path(tmp)
         for loss in ("nll", "kl"):
             cfg = replace(TeacherTrainConfig.from_yaml(), loss=loss, val_fraction=0.2)
-            r = train_teacher(roots, base / loss, cfg, epochs=epochs, progress=False)
+            r = train_teacher(roots, base / loss, cfg, epochs=epochs, progress=False)  # resumes a finished run
             accel = " ".join(f"{h['error/accel_l1']:.3f}" for h in r.history if "error/accel_l1" in h)
             line = f"{loss:<6} {accel:>40} {r.final['error/steer_l1']:>16.4f} {r.seconds:>8.0f}"
             if eval_episodes:
-                ds = [100 * evaluate_policy(functools.partial(TeacherPolicy, r.checkpoint, num_threads=1), "default", "eval",
-                                      use_rule=rule, workers=workers, episodes=eval_episodes, max_steps=max_steps,
-                                      progress=False).summary["driving_score"] for rule in (False, True)]
-                line += f" {ds[0]:>11.1f} {ds[1]:>10.1f}"
+                for rule in (False, True):
+                    e = evaluate_policy(functools.partial(TeacherPolicy, r.checkpoint, num_threads=1), "default",
+                                        "eval", use_rule=rule, workers=workers, episodes=eval_episodes,
+                                        max_steps=max_steps, progress=False)
+                    driven[(loss, rule)] = e.episodes
+                    ds = [100 * x.driving_score for x in e.episodes]
+                    lo, hi = bootstrap_ci(ds)
+                    line += f" {np.mean(ds):>6.1f} [{lo:5.1f}, {hi:5.1f}]"
             print(line, flush=True)
-
+    for rule in (False, True):
+        if driven:
+            d = paired_delta(driven[("kl", rule)], driven[("nll", rule)])
+            print(f"kl - nll, {'with' if rule else 'without'} the rule, paired over {d['episodes']} episodes: "
+                  f"{100 * d['mean']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}] DS ({d['verdict']})")
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
