@@ -74,6 +74,8 @@ def register(app: typer.Typer) -> None:
                                            help="per-step probability that the teacher + rule drive instead of the student"),
         prefix: str = typer.Option("sdagger-", help="episode id prefix (a second round needs another)"),
         benchmark: str = typer.Option("default", help="benchmark whose train split is driven"),
+        max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,
+                                                help="cap on policy steps per episode (default: the dataset's own)"),
         workers: int = typer.Option(2, min=1, help="simulator processes"),
         quiet: bool = typer.Option(False, help="no progress bar"),
     ) -> None:
@@ -83,7 +85,8 @@ def register(app: typer.Typer) -> None:
         from distill.student_dagger import collect_student_dagger
 
         s = collect_student_dagger(data, student, teacher, episodes=episodes, teacher_prob=teacher_prob,
-                                   benchmark=benchmark, workers=workers, prefix=prefix, progress=show_progress(quiet))
+                                   benchmark=benchmark, workers=workers, prefix=prefix, max_steps=max_steps,
+                                   progress=show_progress(quiet))
         console.print(f"student DAgger: {s.done} episode(s) added to {data} ({s.skipped} already there, "
                       f"{s.failed} failed; outcomes {s.outcomes}) in {s.seconds:.0f} s", highlight=False)
 

@@ -20,6 +20,7 @@ so the new episodes are the same kind of frames as the old ones.
 from __future__ import annotations
 
 import functools
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -84,14 +85,17 @@ def dataset_collect_config(root: str | Path) -> tuple[CollectConfig, str | None]
 
 def collect_student_dagger(data_root: str | Path, student_run: str | Path, teacher: str | Path, *, episodes: int,
                            teacher_prob: float = 0.3, benchmark: str = "default", workers: int = 1,
-                           prefix: str = "sdagger-", progress: bool = True) -> CollectSummary:
+                           prefix: str = "sdagger-", max_steps: int | None = None,
+                           progress: bool = True) -> CollectSummary:
     """Add `episodes` train-split episodes driven by the student/teacher mixture to `data_root` (resumable:
-    a killed run continues, stored episodes are kept)."""
+    a killed run continues, stored episodes are kept). `max_steps`: a step cap (default: the dataset's own)."""
     if not 0.0 <= teacher_prob <= 1.0:
         raise DrivekitError(f"teacher_prob must be in [0, 1], got {teacher_prob}")
     if not Path(student_run).exists():
         raise NotFoundError(f"student checkpoint {student_run} not found")
     cfg, made_by = dataset_collect_config(data_root)
+    if max_steps is not None:
+        cfg = replace(cfg, max_steps=int(max_steps))
     sha = checkpoint_sha256(teacher)
     if made_by is not None and made_by != sha:
         raise DrivekitError(f"{data_root} was labelled by teacher {made_by[:12]}, not {sha[:12]} ({teacher}); "

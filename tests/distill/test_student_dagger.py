@@ -78,7 +78,7 @@ def test_a_round_adds_teacher_labelled_student_driven_episodes(student_and_data,
     n_before = before.episodes.num_rows
     for prefix, p in (("drive-", 0.0), ("teach-", 1.0)):
         s = collect_student_dagger(data, run, col.teacher, episodes=1, teacher_prob=p, workers=1, prefix=prefix,
-                                   progress=False)
+                                   max_steps=30, progress=False)
         assert s.done == 1 and s.failed == 0
     ds = open_dataset(data)
     ids = ds.episodes.column("episode_id").to_pylist()
