@@ -13,6 +13,7 @@ from datatools.store import open_dataset
 from distill.student_dagger import collect_student_dagger
 from distill.teacher.checkpoint import checkpoint_sha256
 from distill.train import train
+from schemas.errors import DrivekitError, NotFoundError
 
 from helpers.training import SMALL, tiny_config
 
@@ -114,7 +115,7 @@ def test_bad_input_gives_one_clear_line(student_and_data, tmp_path):
     cli = CliRunner()
     r = cli.invoke(app, ["distill", "dagger", "--data", str(col.root), "--student", str(tmp_path / "nope"),
                          "--teacher", str(col.teacher), "--episodes", "1", "--quiet"])
-    assert r.exit_code != 0 and "student checkpoint" in r.output and "not found" in r.output
+    assert r.exit_code == NotFoundError.exit_code and "student checkpoint" in r.output and "not found" in r.output
     assert "Traceback" not in r.output and len(r.output.strip().splitlines()) == 1
     other = tmp_path / "other.pt"
     from helpers.training import random_teacher
@@ -123,5 +124,5 @@ def test_bad_input_gives_one_clear_line(student_and_data, tmp_path):
     shutil.copytree(col.root, data)
     r = cli.invoke(app, ["distill", "dagger", "--data", str(data), "--student", str(run),
                          "--teacher", str(other), "--episodes", "1", "--quiet"])
-    assert r.exit_code != 0 and "labelled by teacher" in r.output and "Traceback" not in r.output
+    assert r.exit_code == DrivekitError.exit_code and "labelled by teacher" in r.output and "Traceback" not in r.output
     assert open_dataset(data).episodes.num_rows == open_dataset(col.root).episodes.num_rows  # nothing added
