@@ -25,16 +25,16 @@ from pathlib import Path
 
 import numpy as np
 
-from datatools.collect import CollectConfig, collect, plan_episodes
-from datatools.collect import CollectSummary
+from datatools.collect import CollectConfig, CollectSummary, collect, plan_episodes
 from datatools.sim.benchmarks import load_benchmark
 from datatools.sim.policy import Observation, PolicyOutput, sensor_only
-from datatools.store import open_dataset
+from datatools.store.location import DatasetLocation
 from schemas import FrameSchemaConfig
 from schemas.errors import DrivekitError, NotFoundError
+from schemas.manifest import DatasetManifest
 
 from .agent import DistillAgent
-from .teacher.checkpoint import checkpoint_sha256
+from .teacher.checkpoint import check_teacher_matches
 from .teacher.policy import TeacherPolicy
 
 
@@ -66,9 +66,8 @@ class StudentDAggerPolicy:
         return out
 
 
-def dataset_collect_config(root: str | Path) -> tuple[CollectConfig, str | None]:
-    """The CollectConfig a dataset was collected with (from its manifest), and the teacher sha256 it records."""
-    m = open_dataset(root).manifest
+def dataset_collect_config(m: DatasetManifest, root: str | Path) -> CollectConfig:
+    """The CollectConfig the dataset at `root` (manifest `m`) was collected with."""
     c = dict(m.collector or {})
     try:
         schema = FrameSchemaConfig.from_dict(c["schema"])
@@ -80,7 +79,7 @@ def dataset_collect_config(root: str | Path) -> tuple[CollectConfig, str | None]
                             "adds episodes only to a dataset drivekit collected") from None
     if not cfg.sensors or not schema.taps:
         raise DrivekitError(f"{root} holds no sensors or no teacher taps: it is teacher data, not distillation data")
-    return cfg, m.teacher_sha256
+    return cfg
 
 
 def collect_student_dagger(data_root: str | Path, student_run: str | Path, teacher: str | Path, *, episodes: int,
@@ -93,13 +92,11 @@ def collect_student_dagger(data_root: str | Path, student_run: str | Path, teach
         raise DrivekitError(f"teacher_prob must be in [0, 1], got {teacher_prob}")
     if not Path(student_run).exists():
         raise NotFoundError(f"student checkpoint {student_run} not found")
-    cfg, made_by = dataset_collect_config(data_root)
+    manifest = DatasetLocation(data_root).read_manifest()
+    cfg = dataset_collect_config(manifest, data_root)
     if max_steps is not None:
         cfg = replace(cfg, max_steps=int(max_steps))
-    sha = checkpoint_sha256(teacher)
-    if made_by is not None and made_by != sha:
-        raise DrivekitError(f"{data_root} was labelled by teacher {made_by[:12]}, not {sha[:12]} ({teacher}); "
-                            "label the new episodes with the same teacher")
+    sha = check_teacher_matches(teacher, data_root)  # the same check as training: the dataset's own teacher labels
     student_sha = DistillAgent(student_run).sha256
     plans = plan_episodes(load_benchmark(benchmark).split("train"), episodes, prefix=prefix)
     factory = functools.partial(StudentDAggerPolicy, str(teacher), str(student_run), teacher_prob)

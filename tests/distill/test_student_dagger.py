@@ -13,7 +13,7 @@ from datatools.store import open_dataset
 from distill.student_dagger import collect_student_dagger
 from distill.teacher.checkpoint import checkpoint_sha256
 from distill.train import train
-from schemas.errors import DrivekitError, NotFoundError
+from schemas.errors import NotFoundError, TeacherMismatchError
 
 from helpers.training import SMALL, tiny_config
 
@@ -124,5 +124,6 @@ def test_bad_input_gives_one_clear_line(student_and_data, tmp_path):
     shutil.copytree(col.root, data)
     r = cli.invoke(app, ["distill", "dagger", "--data", str(data), "--student", str(run),
                          "--teacher", str(other), "--episodes", "1", "--quiet"])
-    assert r.exit_code == DrivekitError.exit_code and "labelled by teacher" in r.output and "Traceback" not in r.output
+    assert r.exit_code == TeacherMismatchError.exit_code and "featurized with a teacher" in r.output
+    assert "Traceback" not in r.output
     assert open_dataset(data).episodes.num_rows == open_dataset(col.root).episodes.num_rows  # nothing added
