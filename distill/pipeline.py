@@ -11,6 +11,7 @@ import functools
 import json
 import math
 import os
+import shutil
 import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -23,11 +24,13 @@ from datatools.sim.benchmarks import load_benchmark
 from datatools.store import open_dataset
 from datatools.store.convert import convert_dataset
 from datatools.store.location import DatasetLocation
+from distill.agent import DistillAgent
 from distill.agents import agent_factory  # the same agent specs as `drivekit eval`
 from distill.checkpoint import load_checkpoint
 from distill.config import DistillConfig
 from distill.evaluate import EvalResult, evaluate_policy, markdown_table
-from distill.study_summary import build_summary, load_episode_scores, write_results
+from distill.student_dagger import collect_student_dagger, student_dagger_runs
+from distill.study_summary import SDAGGER_ROW, build_summary, load_episode_scores, write_results
 from distill.teacher.checkpoint import checkpoint_sha256
 from distill.teacher.config import TeacherTrainConfig
 from distill.teacher.dagger import run_dagger
@@ -58,6 +61,41 @@ ROW_NAMES = {
 }
 
 
+def row_name(row: str) -> str:
+    """The display name of a results row (`NAME+sdaggerK`: NAME's recipe after K student-DAgger rounds; `ROW+rule`:
+    ROW with the rule on top)."""
+    if row not in ROW_NAMES and row.endswith("+rule"):
+        return f"{row_name(row[:-len('+rule')])} + Rule"
+    m = SDAGGER_ROW.match(row)
+    if m:
+        k = int(m["round"])
+        return f"{row_name(m['base'])} + student DAgger ({k} round{'s' if k > 1 else ''})"
+    return ROW_NAMES.get(row, row)
+
+
+def student_dagger_section(sd: dict, agents: list, name: str) -> dict:
+    """The experiment's `student_dagger:` section, checked: agents (trained agents of this experiment that drive
+    and are trained again), episodes per round, teacher_prob, rounds."""
+    known = {"agents", "episodes", "teacher_prob", "rounds"}
+    stray = set(sd) - known
+    if stray:
+        raise ConfigError(f"experiment {name!r}: student_dagger has unknown key(s) {', '.join(sorted(stray))} "
+                          f"(known: {', '.join(sorted(known))})")
+    try:
+        out = {"agents": [str(a) for a in sd.get("agents") or []], "episodes": int(sd.get("episodes", 36)),
+               "teacher_prob": float(sd.get("teacher_prob", 0.3)), "rounds": int(sd.get("rounds", 1))}
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"experiment {name!r}: student_dagger: {e}") from None
+    missing = [a for a in out["agents"] if a not in agents]
+    if not out["agents"] or missing:
+        raise ConfigError(f"experiment {name!r}: student_dagger.agents must name agents of the experiment"
+                          + (f" ({', '.join(missing)} is not one)" if missing else ""))
+    if out["episodes"] < 1 or out["rounds"] < 1 or not 0.0 <= out["teacher_prob"] <= 1.0:
+        raise ConfigError(f"experiment {name!r}: student_dagger needs episodes >= 1, rounds >= 1 and teacher_prob "
+                          f"in [0, 1] (got {out['episodes']}, {out['rounds']}, {out['teacher_prob']})")
+    return out
+
+
 @dataclass
 class ExperimentConfig:
     """configs/experiments/<name>.yaml: what the study runs. Each section is handed to the stage that reads it
@@ -73,6 +111,7 @@ class ExperimentConfig:
     train: dict = field(default_factory=dict)
     eval: dict = field(default_factory=dict)
     preview: dict | None = None
+    student_dagger: dict = field(default_factory=dict)
     workers: int = 1
     bev_layout: str = "roach15"
     description: str = ""
@@ -88,6 +127,8 @@ class ExperimentConfig:
         if stray:
             raise ConfigError(f"experiment {self.name!r}: train.per_agent names {', '.join(sorted(stray))}, "
                               f"not in agents")
+        if self.student_dagger:
+            self.student_dagger = student_dagger_section(self.student_dagger, self.agents, self.name)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -233,36 +274,27 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     # 4. agents ------------------------------------------------------------------------------------------------
     tr = exp["train"]
     runs = {name: str(out / "runs" / name) for name in exp["agents"]}
+    steps = _scaled(tr["max_steps"], scale)
     todo = []
     for name in exp["agents"]:
-        if (out / "runs" / name / "last.pt").exists() and (out / "runs" / name / "done").exists():
-            ckpt = load_checkpoint(out / "runs" / name / "last.pt")
-            _refuse_stale(out / "runs" / name, {**ckpt["config"], "teacher_sha256": ckpt["teacher_sha256"]},
-                          {**study_agent_config(name, tr, _scaled(tr["max_steps"], scale)).to_dict(),
-                           "teacher_sha256": sha})
+        if _trained(out / "runs" / name, name, tr, steps, sha, zarr_root):
             reused.append(f"trained agent {runs[name]}")
         else:
             todo.append(name)
     jobs = [dict(name=name, zarr_root=str(zarr_root), teacher=str(teacher), run_dir=runs[name], tr=tr, scale=scale,
                  progress=progress) for name in todo]
     parallel = max(1, min(int(tr.get("parallel", 1)), len(jobs)))
-    for i, name in enumerate(todo):
+    for name in todo:
         log(f"[3/5] training {name} ({exp['agents'].index(name) + 1}/{len(exp['agents'])}) -> {runs[name]}"
             + (f", {parallel} at a time" if parallel > 1 else ""))
-    if parallel == 1:
-        for job in jobs:
-            _train_agent(**job)
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        # one process per agent (a fresh torch each, `threads` intra-op threads), `parallel` at a time
-        with ProcessPoolExecutor(parallel, mp_context=mp.get_context("spawn"), initializer=exit_with_parent) as pool:
-            futures = {pool.submit(_train_agent, **{**job, "progress": False}): job["name"] for job in jobs}
-            for n_done, f in enumerate(as_completed(futures), 1):
-                f.result()
-                log(f"      trained {futures[f]} ({n_done}/{len(jobs)}, {time.perf_counter() - t_start:.0f} s into this run)")
+    _train_agents(jobs, parallel, log, t_start)
     stage_done("train")
+
+    # 4b. student DAgger: the listed agents drive, the teacher labels, each is trained again ---------------------
+    if exp.get("student_dagger"):
+        runs.update(_student_dagger_stage(exp, out, runs, zarr_root, teacher, sha, scale=scale, workers=workers,
+                                          progress=progress, log=log, reused=reused, t_start=t_start))
+        stage_done("student_dagger")
 
     # 5. closed loop -------------------------------------------------------------------------------------------
     ev = exp["eval"]
@@ -279,7 +311,7 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
         elif ref == "teacher+rule":
             specs.append(("teacher+rule", f"teacher:{teacher}", True))
     agent_rule = bool(ev.get("agent_rule", False))
-    specs += [(name, f"distill:{runs[name]}", agent_rule) for name in exp["agents"]]
+    specs += [(name, f"distill:{runs[name]}", agent_rule) for name in runs]
     # agents also evaluated with the rule on top (row NAME+rule), e.g. DriveAdapter + rule as in the paper's Table 1
     specs += [(f"{name}+rule", f"distill:{runs[name]}", True) for name in ev.get("agents_with_rule", [])
               if name in runs]
@@ -295,11 +327,11 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
                                           videos=[{"path": str(v)} for v in vids]))
                 reused.append(f"closed-loop results {eval_dir / row}")
                 continue
-        log(f"[4/5] closed loop: {ROW_NAMES.get(row, row)} ({'with' if rule else 'without'} rule), {n_eval} episodes")
+        log(f"[4/5] closed loop: {row_name(row)} ({'with' if rule else 'without'} rule), {n_eval} episodes")
         factory, _ = agent_factory(spec)
         r = evaluate_policy(factory, bench, ev.get("split", "eval"), use_rule=rule, workers=workers, episodes=n_eval,
                             max_steps=ev.get("max_steps"), out_dir=eval_dir / row, progress=progress,
-                            agent_name=ROW_NAMES.get(row, row),
+                            agent_name=row_name(row),
                             videos=int(ev.get("videos", 0)) if row in exp["agents"] else 0)
         results.append(r)
     stage_done("eval")
@@ -313,12 +345,14 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
 
     # figures with intervals: summary.json, results.md, ds.png (results_dir: also a copy to commit) ---------------
 
-    rows = [(row, ROW_NAMES.get(row, row), rule, load_episode_scores(eval_dir / row)) for row, _, rule in specs]
+    rows = [(row, row_name(row), rule, load_episode_scores(eval_dir / row)) for row, _, rule in specs]
     meta = {"experiment": exp["name"], "benchmark": bench, "split": ev.get("split", "eval"), "scale": scale,
             "git_sha": _git_sha(), "machine": _machine(), "wall_time_s": round(sum(stages.values()), 1),
             "stage_seconds": {k: round(v, 1) for k, v in stages.items()},
             "episodes_per_agent": n_eval, "max_steps": ev.get("max_steps"), "bev_layout": exp.get("bev_layout", "roach15"),
             "train": {"max_steps": _scaled(tr["max_steps"], scale), "batch_size": tr.get("batch_size")},
+            "student_dagger": ({**exp["student_dagger"], "episodes": _scaled(exp["student_dagger"]["episodes"], scale)}
+                               if exp.get("student_dagger") else None),
             "note": exp.get("note", "")}
     summary = build_summary(rows, meta)
     study_files = write_results(summary, out / "study")
@@ -340,6 +374,103 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     return StudyResult(str(out), str(teacher), datasets, runs, str(out / "results.md"), str(out / "results.json"),
                        preview, time.perf_counter() - t_start, [r.to_dict() for r in results], study=study_files,
                        reused=reused)
+
+
+def _train_agents(jobs: list[dict], parallel: int, log, t_start: float) -> None:
+    """Run `_train_agent` for every job, `parallel` at a time (one process per agent: a fresh torch each)."""
+    parallel = max(1, min(parallel, len(jobs)))
+    if parallel == 1:
+        for job in jobs:
+            _train_agent(**job)
+        return
+    import multiprocessing as mp  # deferred: only a study that trains agents side by side needs a pool
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(parallel, mp_context=mp.get_context("spawn"), initializer=exit_with_parent) as pool:
+        futures = {pool.submit(_train_agent, **{**job, "progress": False}): job["run_dir"] for job in jobs}
+        for n_done, f in enumerate(as_completed(futures), 1):
+            f.result()
+            log(f"      trained {Path(futures[f]).name} ({n_done}/{len(jobs)}, {time.perf_counter() - t_start:.0f} s "
+                "into this run)")
+
+
+def _trained(run_dir: Path, name: str, tr: dict, steps: int, sha: str, data: Path) -> bool:
+    """Whether run_dir holds a finished run of agent `name`'s study recipe on this teacher and on every episode of
+    `data` (refused, exit 2, when another experiment made it)."""
+    if not ((run_dir / "last.pt").exists() and (run_dir / "done").exists()):
+        return False
+    ckpt = load_checkpoint(run_dir / "last.pt")
+    _refuse_stale(run_dir, {**ckpt["config"], "teacher_sha256": ckpt["teacher_sha256"]},
+                  {**study_agent_config(name, tr, steps).to_dict(), "teacher_sha256": sha})
+    seen = set(ckpt["dataset"]["train_episodes"]) | set(ckpt["dataset"]["val_episodes"])
+    held = set(open_dataset(data).episodes["episode_id"].to_pylist())
+    if seen != held:
+        raise StudyResumeError(f"{run_dir} was made by another experiment than this one (trained on {len(seen)} "
+                               f"episodes, {data} holds {len(held)}); remove it or choose another --out")
+    return True
+
+
+def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, teacher: Path, sha: str, *,
+                          scale: float, workers: int, progress: bool, log, reused: list, t_start: float) -> dict:
+    """Rounds of DAgger for trained students (distill/student_dagger.py). Round k of agent NAME: the run of round
+    k - 1 (round 0: the agent itself) drives `episodes` train-split episodes (the teacher + rule on `teacher_prob`
+    of the steps), the teacher labels them, and they join a copy of round k - 1's dataset
+    (OUT/data/sdagger-NAME-rK-zarr, round 0: the distillation data); NAME's study recipe is then trained from
+    scratch on that copy into OUT/runs/NAME+sdaggerK, a results row of its own. Returns {row: run folder}."""
+    sd, tr, bench = exp["student_dagger"], exp["train"], exp["benchmark"]
+    episodes, steps = _scaled(sd["episodes"], scale), _scaled(tr["max_steps"], scale)
+    n_base = open_dataset(zarr_root).episodes.num_rows
+
+    def where(name: str, k: int) -> tuple[Path, Path]:
+        return out / "data" / f"sdagger-{name}-r{k}-zarr", out / "runs" / f"{name}+sdagger{k}"
+
+    # before any work: refuse the rounds' data and runs that another experiment made
+    for name in sd["agents"]:
+        rounds = [where(name, k) for k in range(1, sd["rounds"] + 1)]
+        students = {DistillAgent(p).sha256 for p in [Path(runs[name])] + [r for _, r in rounds]
+                    if (p / "done").exists()}
+        for k, (data, run_dir) in enumerate(rounds, 1):
+            for r in student_dagger_runs(data) if DatasetLocation(data).exists("dataset.json") else []:
+                why = (f"driven by a student of sha256 {r['student'][:12]}, not this experiment's"
+                       if r["student"] not in students else f"teacher_prob {r['teacher_prob']}, not {sd['teacher_prob']}"
+                       if r["teacher_prob"] != sd["teacher_prob"] else None)
+                if why:
+                    raise StudyResumeError(f"{data} was made by another experiment than this one ({why}); remove it "
+                                           "or choose another --out")
+            if (run_dir / "done").exists():
+                c = load_checkpoint(run_dir / "last.pt")["dataset"]
+                seen = len(c["train_episodes"]) + len(c["val_episodes"])
+                if seen != n_base + k * episodes:
+                    raise StudyResumeError(f"{run_dir} was made by another experiment than this one (trained on {seen} "
+                                           f"episodes, not {n_base} + {k} x {episodes}); remove it or choose another --out")
+
+    made = {}
+    for name in sd["agents"]:
+        student, data_prev = Path(runs[name]), Path(zarr_root)
+        for k in range(1, sd["rounds"] + 1):
+            data, run_dir = where(name, k)
+            if DatasetLocation(data).exists("dataset.json") and _complete(data, n_base + k * episodes):
+                reused.append(f"student-DAgger data {data}")
+            else:
+                if not data.exists():  # a copy of the round before, renamed into place once whole
+                    tmp = data.with_name(data.name + ".copying")
+                    shutil.rmtree(tmp, ignore_errors=True)
+                    shutil.copytree(data_prev, tmp)
+                    os.replace(tmp, data)
+                log(f"[3/5] student DAgger round {k} of {name}: {episodes} episodes driven by {student.name} "
+                    f"(teacher + rule on {sd['teacher_prob']:.0%} of steps) into {data}")
+                s = collect_student_dagger(data, student, teacher, episodes=episodes, teacher_prob=sd["teacher_prob"],
+                                           benchmark=bench, workers=workers, prefix=f"sdagger{k}-", progress=progress)
+                log(f"      {s.done} episode(s) added in {s.seconds:.0f} s; outcomes {s.outcomes}")
+            if _trained(run_dir, name, tr, steps, sha, data):
+                reused.append(f"trained agent {run_dir}")
+            else:
+                log(f"[3/5] training {name} on the distillation data + {k} student-DAgger round(s) -> {run_dir}")
+                _train_agents([dict(name=name, zarr_root=str(data), teacher=str(teacher), run_dir=str(run_dir), tr=tr,
+                                    scale=scale, progress=progress)], 1, log, t_start)
+            made[run_dir.name] = str(run_dir)
+            student, data_prev = run_dir, data
+    return made
 
 
 def exit_with_parent(poll_s: float = 0.5) -> None:

@@ -105,3 +105,10 @@ def collect_student_dagger(data_root: str | Path, student_run: str | Path, teach
                                    "sim": {"benchmark": benchmark, "split": "train"},
                                    "collector": {"policy": "student-dagger", "teacher_prob": teacher_prob,
                                                  "student": {"path": str(student_run), "sha256": student_sha}}})
+
+
+def student_dagger_runs(data_root: str | Path) -> list[dict]:
+    """Every student-DAgger collect run into `data_root`, from its manifest: {"student": sha256, "teacher_prob": p}."""
+    runs = (DatasetLocation(data_root).read_manifest().collector or {}).get("runs", [])
+    return [{"student": c["student"]["sha256"], "teacher_prob": float(c.get("teacher_prob", 0.0))}
+            for c in (r.get("collector") or {} for r in runs) if c.get("policy") == "student-dagger"]

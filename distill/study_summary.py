@@ -11,6 +11,7 @@ delta whose interval contains 0 is inside the noise; the text generated from it 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,8 @@ STUDENT_ROWS = ("bc_student", "student_frozen_teacher", "wo_feature_alignment", 
 # rows compared with DriveAdapter that are not the paper's: the same recipe trained another way (a "holds"
 # verdict there reads "DriveAdapter's way is better"; inside noise reads "no difference found")
 OTHER_ROWS = ("driveadapter_uniform", "driveadapter_teacher_target", "driveadapter_no_prev_action")
+# NAME+sdaggerK: agent NAME trained again after K rounds of student DAgger (distill/pipeline.py)
+SDAGGER_ROW = re.compile(r"^(?P<base>[a-z0-9_]+)\+sdagger(?P<round>[0-9]+)$")
 METRICS = (("driving_score", "DS"), ("route_completion", "RC"), ("infraction_score", "IS"))
 
 
@@ -85,9 +88,22 @@ def build_summary(rows: list[tuple[str, str, bool, list[EpisodeScore]]], meta: d
     ref = agents.get("teacher+rule", {}).get("driving_score", {}).get("mean")
     main = agents.get(MAIN_ROW, {}).get("driving_score", {}).get("mean")
     ratio = (main / ref) if (ref and main is not None) else None
+    # each student-DAgger round against the row it was trained from (round 1: the agent itself)
+    sdagger = {}
+    for key in by_key:
+        m = SDAGGER_ROW.match(key)
+        if not m:
+            continue
+        k = int(m["round"])
+        before = m["base"] if k == 1 else f"{m['base']}+sdagger{k - 1}"
+        if before in by_key:
+            ds = agents[key]["driving_score"]["mean"]
+            sdagger[key] = {"before": before, "round": k,
+                            "paired_delta": {mt: paired_delta(by_key[key], by_key[before], mt) for mt, _ in METRICS},
+                            "share_of_teacher_rule_ds": (ds / ref) if ref else None}
     return {**meta, "bootstrap": {"resamples": BOOTSTRAP_RESAMPLES, "seed": BOOTSTRAP_SEED, "level": 0.95},
             "agents": agents, "paired_deltas_vs_driveadapter": deltas,
-            "driveadapter_vs_teacher_rule_ds": ratio}
+            "driveadapter_vs_teacher_rule_ds": ratio, "student_dagger": sdagger}
 
 
 def _pct(x: float) -> str:
@@ -119,7 +135,22 @@ def results_markdown(summary: dict) -> str:
         lines.append(f"DriveAdapter (no rule) reaches {100 * r:.0f}% of teacher + rule's DS (goal >= 90%; "
                      "the paper: 71%).")
         lines.append("")
+    sd = summary.get("student_dagger") or {}
+    if sd:
+        lines += ["Student DAgger (not in the paper): each round minus the row it was trained from, per episode, DS:", "",
+                  "| row | minus | episodes | delta DS [95% CI] | verdict | share of teacher + rule's DS |",
+                  "|---|---|---|---|---|---|"]
+        for key, d in sd.items():
+            ds, share = d["paired_delta"]["driving_score"], d["share_of_teacher_rule_ds"]
+            lines.append(f"| {summary['agents'][key]['name']} | {summary['agents'][d['before']]['name']} | "
+                         f"{ds['episodes']} | {_pct(ds['mean'])} [{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] | "
+                         f"{SDAGGER_VERDICTS[ds['verdict']]} | {'' if share is None else f'{100 * share:.0f}%'} |")
+        lines.append("")
     return "\n".join(lines)
+
+
+# what a verdict says for a student-DAgger round against the row before it
+SDAGGER_VERDICTS = {"holds": "better", "reversed": "worse", "inside noise": "inside noise: no difference found"}
 
 
 # what a verdict says for a row that is the same recipe trained another way (not one the paper ranks)
@@ -209,6 +240,13 @@ def findings(summary: dict) -> list[str]:
         out.append(f"DriveAdapter above {ag[other]['name']}: delta DS {_pct(ds['mean'])} "
                    f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] over {ds['episodes']} paired episodes: "
                    f"{_verdict_text(other, ds['verdict'])}.")
+    for key, d in (summary.get("student_dagger") or {}).items():
+        ds, share = d["paired_delta"]["driving_score"], d["share_of_teacher_rule_ds"]
+        out.append(f"{ag[key]['name']} against {ag[d['before']]['name']}: delta DS {_pct(ds['mean'])} "
+                   f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] over {ds['episodes']} paired episodes: "
+                   f"{SDAGGER_VERDICTS[ds['verdict']]}"
+                   + ("." if share is None else f"; {100 * share:.0f}% of teacher + rule's DS (goal >= "
+                                                  f"{100 * GOAL_RATIO:.0f}%: {'met' if share >= GOAL_RATIO else 'not met'})."))
     return out
 
 

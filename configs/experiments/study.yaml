@@ -73,10 +73,16 @@ agents:                       # configs/distill/<name>.yaml
   - wo_action_loss
   - wo_raw_bev_feature
   - unfrozen_teacher
+# Student DAgger (not in the paper; distill/student_dagger.py): DriveAdapter drives 36 train episodes (the teacher +
+# rule on 30% of the steps), the teacher labels every stored state, and the recipe is trained again from scratch on
+# the distillation data and those episodes; a second round does the same with that student. On a 3-round teacher
+# one round gave +15.6 [8.9, 22.6] DS over 45 paired episodes, one training run per arm
+# (results/study-pilots/student-dagger-vs-driveadapter). Rows DriveAdapter + student DAgger (1 round, 2 rounds)
+student_dagger: {agents: [driveadapter], episodes: 36, teacher_prob: 0.3, rounds: 2}
 eval:
   split: eval
   episodes: 45                # 5 seeds of each of the 9 scenarios
   max_steps: 450              # the scenarios' own time limits decide; the cap cuts no route short
   reference_agents: [expert, teacher, teacher+rule]
-  agents_with_rule: [driveadapter]
+  agents_with_rule: [driveadapter, driveadapter+sdagger2]
 preview: {scenario: intersection-left, seed: 3, max_steps: 250, every: 2}

@@ -22,10 +22,12 @@ train:
   student: {use_cameras: true}
   loss: {seg_dice_classes: present}
 agents: [driveadapter]
+student_dagger: {agents: [driveadapter], episodes: 1, rounds: 2}
 eval:
   split: eval
   episodes: 2
   max_steps: 30
   reference_agents: [teacher+rule]
+  agents_with_rule: [driveadapter+sdagger2]
   videos: 1
 preview: {scenario: highway, seed: 0, max_steps: 12, every: 2}

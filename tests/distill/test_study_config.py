@@ -84,3 +84,29 @@ def test_per_agent_must_name_agents_of_the_experiment():
 
     with pytest.raises(ConfigError, match="per_agent names nobody"):
         build(ExperimentConfig, {**exp, "train": {**exp["train"], "per_agent": {"nobody": {}}}}, "x")
+
+
+@pytest.mark.parametrize("section, needle", [({"agents": ["nobody"]}, "nobody is not one"),
+                                             ({"agents": []}, "must name agents"),
+                                             ({"agents": ["driveadapter"], "round": 2}, "unknown key.*round"),
+                                             ({"agents": ["driveadapter"], "rounds": 0}, "rounds >= 1"),
+                                             ({"agents": ["driveadapter"], "teacher_prob": 1.5}, "teacher_prob"),
+                                             ({"agents": ["driveadapter"], "episodes": "many"}, "student_dagger")])
+def test_a_bad_student_dagger_section_is_refused_with_what_is_wrong(section, needle):
+    from distill.pipeline import ExperimentConfig
+    from schemas.config_loader import build
+
+    exp = load_experiment("tiny")
+    with pytest.raises(ConfigError, match=needle):
+        build(ExperimentConfig, {**exp, "student_dagger": section}, "x")
+
+
+def test_student_dagger_section_defaults_and_rows_are_named():
+    from distill.pipeline import ExperimentConfig, row_name
+    from schemas.config_loader import build
+
+    exp = build(ExperimentConfig, {**load_experiment("tiny"), "student_dagger": {"agents": ["driveadapter"]}}, "x")
+    assert exp.student_dagger == {"agents": ["driveadapter"], "episodes": 36, "teacher_prob": 0.3, "rounds": 1}
+    assert row_name("driveadapter+sdagger1") == "DriveAdapter + student DAgger (1 round)"
+    assert row_name("driveadapter+sdagger2+rule") == "DriveAdapter + student DAgger (2 rounds) + Rule"
+    assert row_name("driveadapter+rule") == "DriveAdapter + Rule"

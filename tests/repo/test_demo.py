@@ -9,6 +9,10 @@ from datatools.store import open_dataset, validate_dataset
 from helpers import ROOT
 
 
+ROWS = ["Teacher + Rule", "DriveAdapter", "DriveAdapter + student DAgger (1 round)",
+        "DriveAdapter + student DAgger (2 rounds)", "DriveAdapter + student DAgger (2 rounds) + Rule"]
+
+
 def test_tiny_study_end_to_end(tmp_path):
     out = tmp_path / "tiny"
     r = subprocess.run([sys.executable, "-m", "cli.main", "study", "--experiment", "tiny", "--out", str(out), "--quiet"],
@@ -49,7 +53,7 @@ def test_tiny_study_end_to_end(tmp_path):
     grid = imageio.imread(out / "frame.png")
     assert grid.ndim == 3 and grid.shape[0] > 50 and grid.shape[1] > 50 and grid.std() > 0
     rows = json.loads((out / "results.json").read_text())
-    assert [row["agent"] for row in rows] == ["Teacher + Rule", "DriveAdapter"]
+    assert [row["agent"] for row in rows] == ROWS
     assert all(row["summary"]["episodes"] == 2 for row in rows)
     # the trained agent's first eval episode as a video, driven again the same way as in the evaluation
     assert rows[0]["videos"] == [] and len(rows[1]["videos"]) == 1
@@ -66,8 +70,9 @@ def test_tiny_study_end_to_end(tmp_path):
     for key in ("git_sha", "wall_time_s", "machine", "stage_seconds", "episodes_per_agent", "agents",
                 "paired_deltas_vs_driveadapter", "bootstrap"):
         assert key in s, key
-    assert set(s["stage_seconds"]) == {"teacher", "distill_data", "train", "eval"}
-    assert set(s["agents"]) == {"teacher+rule", "driveadapter"}
+    assert set(s["stage_seconds"]) == {"teacher", "distill_data", "train", "student_dagger", "eval"}
+    assert list(s["agents"]) == ["teacher+rule", "driveadapter", "driveadapter+sdagger1", "driveadapter+sdagger2",
+                                 "driveadapter+sdagger2+rule"]
     for a in s["agents"].values():
         assert a["episodes"] == 2
         for m in ("driving_score", "route_completion", "infraction_score"):
@@ -78,6 +83,31 @@ def test_tiny_study_end_to_end(tmp_path):
     assert abs(s["driveadapter_vs_teacher_rule_ds"] - ds["driveadapter"] / ds["teacher+rule"]) < 1e-9
     assert (out / "study" / "ds.png").stat().st_size > 0 and "[" in (out / "study" / "results.md").read_text()
 
+    # student DAgger, two rounds: each round's student drove one episode into a copy of the round before's data,
+    # the teacher labelled it, and the recipe was trained again on all of it; each round is compared with the last
+    n = len(z.episodes)
+    students = [checkpoint_sha256(load_checkpoint(out / "runs" / r / "best.pt")["path"])
+                for r in ("driveadapter", "driveadapter+sdagger1")]
+    for k in (1, 2):
+        data = out / "data" / f"sdagger-driveadapter-r{k}-zarr"
+        d = open_dataset(data)
+        ids = d.episodes["episode_id"].to_pylist()
+        assert validate_dataset(data).ok and len(ids) == n + k, ids
+        assert sum(i.startswith(f"sdagger{k}-") for i in ids) == 1
+        assert d.manifest.teacher_sha256 == z.manifest.teacher_sha256
+        drove = [r["collector"]["student"]["sha256"] for r in d.manifest.collector["runs"]
+                 if r["collector"].get("policy") == "student-dagger"]
+        assert drove == students[:k]  # round 2 was driven by round 1's student, on top of round 1's episodes
+        c = load_checkpoint(out / "runs" / f"driveadapter+sdagger{k}" / "last.pt")
+        assert sorted(c["dataset"]["train_episodes"] + c["dataset"]["val_episodes"]) == sorted(ids)
+        assert c["config"] == ckpt["config"]  # the same recipe, from scratch
+        sd = s["student_dagger"][f"driveadapter+sdagger{k}"]
+        assert sd["before"] == ("driveadapter" if k == 1 else "driveadapter+sdagger1")
+        delta = sd["paired_delta"]["driving_score"]
+        assert delta["episodes"] == 2 and delta["ci95"][0] <= delta["mean"] <= delta["ci95"][1]
+        assert abs(delta["mean"] - (ds[f"driveadapter+sdagger{k}"] - ds[sd["before"]])) < 1e-9
+    assert "Student DAgger (not in the paper)" in (out / "study" / "results.md").read_text()
+
     before = (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns
     assert "capped at 30 policy steps" in r.stdout and "at most 30 steps each" in md
     # a rerun into the same folder says what it reuses; --json gives the summary alone on stdout
@@ -86,9 +116,10 @@ def test_tiny_study_end_to_end(tmp_path):
                            cwd=ROOT)
     assert again.returncode == 0, again.stderr[-3000:]
     summary = json.loads(again.stdout)
-    assert summary["out"] == str(out) and [row["agent"] for row in summary["rows"]] == ["Teacher + Rule", "DriveAdapter"]
+    assert summary["out"] == str(out) and [row["agent"] for row in summary["rows"]] == ROWS
     kinds = [x.split(" ")[0] for x in summary["reused"]]
-    assert kinds == ["teacher", "distillation", "MCAP", "trained", "closed-loop", "closed-loop"], summary["reused"]
+    assert kinds == ["teacher", "distillation", "MCAP", "trained", "student-DAgger", "trained", "student-DAgger",
+                     "trained"] + ["closed-loop"] * 5, summary["reused"]
     assert (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns == before  # nothing trained again
     assert json.loads((out / "study" / "summary.json").read_text())["agents"] == s["agents"]
 
@@ -103,7 +134,11 @@ def test_tiny_study_end_to_end(tmp_path):
     for args, where, key in [
             (["--experiment", variant("epochs", "teacher: {epochs: 2}")], "teacher", "epochs"),
             (["--experiment", "tiny", "--scale", "2"], "teacher", "scale"),
-            (["--experiment", variant("loss", "train: {loss: {seg_dice_classes: all}}")], "runs/driveadapter", "loss")]:
+            (["--experiment", variant("loss", "train: {loss: {seg_dice_classes: all}}")], "runs/driveadapter", "loss"),
+            (["--experiment", variant("prob", "student_dagger: {agents: [driveadapter], episodes: 1, rounds: 2, "
+                                              "teacher_prob: 0.5}")], "data/sdagger-driveadapter-r1-zarr", "teacher_prob"),
+            (["--experiment", variant("more", "student_dagger: {agents: [driveadapter], episodes: 2, rounds: 2}")],
+             "runs/driveadapter+sdagger1", "episodes")]:
         r = subprocess.run([sys.executable, "-m", "cli.main", "study", *args, "--out", str(out), "--quiet"],
                            capture_output=True, text=True, timeout=900, cwd=ROOT)
         assert r.returncode == 2, (args, r.stdout[-2000:], r.stderr[-2000:])
