@@ -5,7 +5,7 @@
 # starts a fresh interpreter per mutant pays torch's import for every mutant).
 #
 #   scripts/mutation.sh                 every module below
-#   scripts/mutation.sh losses rule     only these (names: losses rule samplers train taps)
+#   scripts/mutation.sh losses rule     only these (names: losses rule samplers train taps runs)
 #   RECHECK=1 scripts/mutation.sh train only the survivors of results/mutation/train.json, after new tests: the
 #                                       ones killed now move to its killed count, the rest of it stays
 #                                       (RECHECK_UNJUDGED=1 as well: only those results/mutation/why.json
@@ -40,8 +40,9 @@ MODULE[rule]=datatools/sim/safety_rule.py;    TESTS[rule]="tests/sim/test_rule.p
 MODULE[samplers]=datatools/read/samplers.py;  TESTS[samplers]="tests/read/test_read_dataset.py"
 MODULE[train]=distill/train.py;               TESTS[train]="tests/distill/test_train.py"
 MODULE[taps]=distill/teacher/policy.py;       TESTS[taps]="tests/distill/test_featurize.py tests/distill/test_teacher_model.py"
+MODULE[runs]=distill/runs.py;                 TESTS[runs]="tests/distill/test_train.py tests/distill/test_teacher_train.py"
 names=("$@")
-[ ${#names[@]} -eq 0 ] && names=(losses rule samplers train taps)
+[ ${#names[@]} -eq 0 ] && names=(losses rule samplers train taps runs)
 for name in "${names[@]}"; do
   [ -n "${MODULE[$name]:-}" ] || { echo "error: unknown module '$name' (known: ${!MODULE[*]})" >&2; exit 2; }
 done
