@@ -424,6 +424,9 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
     def where(name: str, k: int) -> tuple[Path, Path]:
         return out / "data" / f"sdagger-{name}-r{k}-zarr", out / "runs" / f"{name}+sdagger{k}"
 
+    def record(k: int) -> dict:  # what made round k's run, kept beside it
+        return {"round": k, "episodes": episodes, "teacher_prob": sd["teacher_prob"]}
+
     # before any work: refuse the rounds' data and runs that another experiment made
     for name in sd["agents"]:
         rounds = [where(name, k) for k in range(1, sd["rounds"] + 1)]
@@ -437,12 +440,9 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
                 if why:
                     raise StudyResumeError(f"{data} was made by another experiment than this one ({why}); remove it "
                                            "or choose another --out")
-            if (run_dir / "done").exists():
-                c = load_checkpoint(run_dir / "last.pt")["dataset"]
-                seen = len(c["train_episodes"]) + len(c["val_episodes"])
-                if seen != n_base + k * episodes:
-                    raise StudyResumeError(f"{run_dir} was made by another experiment than this one (trained on {seen} "
-                                           f"episodes, not {n_base} + {k} x {episodes}); remove it or choose another --out")
+            made_by = run_dir / "student_dagger.json"
+            if made_by.is_file() or run_dir.exists():
+                _refuse_stale(run_dir, json.loads(made_by.read_text()) if made_by.is_file() else {}, record(k))
 
     made = {}
     for name in sd["agents"]:
@@ -466,6 +466,8 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
                 reused.append(f"trained agent {run_dir}")
             else:
                 log(f"[3/5] training {name} on the distillation data + {k} student-DAgger round(s) -> {run_dir}")
+                run_dir.mkdir(parents=True, exist_ok=True)
+                (run_dir / "student_dagger.json").write_text(json.dumps(record(k)) + "\n")
                 _train_agents([dict(name=name, zarr_root=str(data), teacher=str(teacher), run_dir=str(run_dir), tr=tr,
                                     scale=scale, progress=progress)], 1, log, t_start)
             made[run_dir.name] = str(run_dir)
