@@ -39,6 +39,7 @@ from distill.train import train
 from schemas import ALL_TAPS, FrameSchemaConfig, default_cameras
 from schemas.config_loader import ConfigError, build, differing_keys, load_yaml_with_base, merge
 from schemas.errors import DrivekitError
+from schemas.manifest import atomic_write_bytes
 from schemas.paths import configs_dir
 
 # Rows of the results table, in the paper's order (Tables 1, 4, 5)
@@ -208,15 +209,9 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
         if (out / "experiment.json").is_file() else scale
     workers = int(workers or exp.get("workers", 1))
     bench = exp["benchmark"]
-    # seconds per stage, summed over resumed runs (a stage skipped on resume adds ~0)
-    stages = json.loads((out / "stages.json").read_text()) if (out / "stages.json").exists() else {}
-    t_stage = time.perf_counter()
-
-    def stage_done(name: str) -> None:
-        nonlocal t_stage
-        stages[name] = stages.get(name, 0.0) + time.perf_counter() - t_stage
-        _save_stages(out, stages)
-        t_stage = time.perf_counter()
+    # seconds per stage, summed over every run into OUT, killed ones included (a stage skipped on resume adds ~0)
+    clock = StageClock(out / "stages.json")
+    clock.stage("teacher")
 
     # 1-2. teacher: expert data, BC, DAgger rounds --------------------------------------------------------------
     teacher_dir = out / "teacher"
@@ -239,7 +234,10 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
                    expert_episodes=_scaled(tcfg.expert_episodes, scale), epochs=None,
                    benchmark=bench, workers=workers, eval_episodes=None, progress=progress, log=log)
     log(f"teacher: {teacher}")
-    stage_done("teacher")
+    # the rounds' own collect and train seconds are a floor for the stage (an OUT made before the clock ticked
+    # while it ran holds only its last run's time)
+    clock.at_least("teacher", _rounds_seconds(teacher_dir / "rounds.json"))
+    clock.stage("distill_data")
 
     # 3. distillation data: teacher + rule drive, sensors and taps logged ----------------------------------------
     d = exp["distill_data"]
@@ -269,7 +267,7 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
             log(f"      lossless copy as MCAP: {mcap_root}")
             convert_dataset(zarr_root, mcap_root, to="mcap")
         datasets["mcap"] = str(mcap_root)
-    stage_done("distill_data")
+    clock.stage("train")
 
     # 4. agents ------------------------------------------------------------------------------------------------
     tr = exp["train"]
@@ -288,13 +286,13 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
         log(f"[3/5] training {name} ({exp['agents'].index(name) + 1}/{len(exp['agents'])}) -> {runs[name]}"
             + (f", {parallel} at a time" if parallel > 1 else ""))
     _train_agents(jobs, parallel, log, t_start)
-    stage_done("train")
+    clock.stage("student_dagger" if exp.get("student_dagger") else "eval")
 
     # 4b. student DAgger: the listed agents drive, the teacher labels, each is trained again ---------------------
     if exp.get("student_dagger"):
         runs.update(_student_dagger_stage(exp, out, runs, zarr_root, teacher, sha, scale=scale, workers=workers,
                                           progress=progress, log=log, reused=reused, t_start=t_start))
-        stage_done("student_dagger")
+        clock.stage("eval")
 
     # 5. closed loop -------------------------------------------------------------------------------------------
     ev = exp["eval"]
@@ -334,7 +332,8 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
                             agent_name=row_name(row),
                             videos=int(ev.get("videos", 0)) if row in exp["agents"] else 0)
         results.append(r)
-    stage_done("eval")
+    clock.stop()
+    stages = clock.stages
     md = markdown_table(results, title_col="method")
     header = (f"# {exp['name']}: closed loop on `{bench}`/{ev.get('split', 'eval')} (held-out seeds), "
               f"{n_eval} episodes per row, scale {scale}"
@@ -524,8 +523,56 @@ def _train_agent(name: str, zarr_root: str, teacher: str, run_dir: str, tr: dict
     return run_dir
 
 
-def _save_stages(out: Path, stages: dict) -> None:
-    (out / "stages.json").write_text(json.dumps(stages, indent=2))
+class StageClock:
+    """Seconds per study stage in `path` (OUT/stages.json), summed over every run into OUT: a daemon thread adds
+    the running stage's time every `every_s` seconds, so a killed run loses at most that much of it."""
+
+    def __init__(self, path: Path, every_s: float = 15.0):
+        self.path = Path(path)
+        self.stages: dict = json.loads(self.path.read_text()) if self.path.is_file() else {}
+        self.current: str | None = None
+        self.t = time.perf_counter()
+        self._lock = threading.Lock()
+        self._stopped = threading.Event()
+        self._every = every_s
+        threading.Thread(target=self._run, name="study-stage-clock", daemon=True).start()
+
+    def _tick(self) -> None:  # under the lock
+        now = time.perf_counter()
+        if self.current is not None:
+            self.stages[self.current] = self.stages.get(self.current, 0.0) + now - self.t
+        self.t = now
+        atomic_write_bytes(self.path, json.dumps(self.stages, indent=2).encode())
+
+    def _run(self) -> None:
+        while not self._stopped.wait(self._every):
+            with self._lock:
+                self._tick()
+
+    def stage(self, name: str | None) -> None:
+        """End the running stage and start `name` (None: none)."""
+        with self._lock:
+            self._tick()
+            self.current = name
+
+    def at_least(self, name: str, seconds: float) -> None:
+        with self._lock:
+            self._tick()
+            self.stages[name] = max(self.stages.get(name, 0.0), float(seconds))
+            atomic_write_bytes(self.path, json.dumps(self.stages, indent=2).encode())
+
+    def stop(self) -> None:
+        self.stage(None)
+        self._stopped.set()
+
+
+def _rounds_seconds(rounds_json: Path) -> float:
+    """The collect and train seconds of every teacher round in rounds.json (0 when there is none)."""
+    try:
+        rounds = json.loads(rounds_json.read_text())
+        return float(sum(r.get("collect_seconds", 0.0) + r.get("train_seconds", 0.0) for r in rounds))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return 0.0
 
 
 def _git_sha() -> str | None:
