@@ -350,7 +350,7 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
             "stage_seconds": {k: round(v, 1) for k, v in stages.items()},
             "episodes_per_agent": n_eval, "max_steps": ev.get("max_steps"), "bev_layout": exp.get("bev_layout", "roach15"),
             "train": {"max_steps": _scaled(tr["max_steps"], scale), "batch_size": tr.get("batch_size")},
-            "student_dagger": ({**exp["student_dagger"], "episodes": _scaled(exp["student_dagger"]["episodes"], scale)}
+            "student_dagger_config": ({**exp["student_dagger"], "episodes": _scaled(exp["student_dagger"]["episodes"], scale)}
                                if exp.get("student_dagger") else None),
             "note": exp.get("note", "")}
     summary = build_summary(rows, meta)

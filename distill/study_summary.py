@@ -250,6 +250,14 @@ def findings(summary: dict) -> list[str]:
     return out
 
 
+def _student_dagger_text(sd: dict | None) -> str:
+    if not sd:
+        return ""
+    return (f"; student DAgger for {', '.join(sd['agents'])}: {sd['rounds']} round(s) of {sd['episodes']} train "
+            f"episodes each (the teacher + rule on {100 * sd['teacher_prob']:.0f}% of the steps), the recipe trained "
+            "again from scratch after each")
+
+
 def readme_section(summary: dict, command: str, results_dir: str = "results/study") -> str:
     """The README's study section, generated from summary.json (scripts/update_readme_study.py puts it in)."""
     m = summary.get("machine", {})
@@ -263,8 +271,9 @@ def readme_section(summary: dict, command: str, results_dir: str = "results/stud
     lines += ["", f"Closed loop on `{summary.get('benchmark')}`/{summary.get('split')} (held-out seeds), "
               f"{summary.get('episodes_per_agent')} episodes per agent (5 seeds of each of the 9 scenarios), at "
               f"most {summary.get('max_steps')} steps. Each student trained {summary.get('train', {}).get('max_steps')}"
-              f" steps of batch {summary.get('train', {}).get('batch_size')}. `{results_dir}/` holds summary.json, "
-              "results.md and ds.png.", "", f"![driving score per agent]({results_dir}/ds.png)", "",
+              f" steps of batch {summary.get('train', {}).get('batch_size')}"
+              + _student_dagger_text(summary.get("student_dagger_config"))
+              + f". `{results_dir}/` holds summary.json, results.md and ds.png.", "", f"![driving score per agent]({results_dir}/ds.png)", "",
               results_markdown(summary), "What does and does not reproduce (generated from summary.json):", ""]
     lines += [f"- {f}" for f in findings(summary)]
     return "\n".join(lines) + "\n"

@@ -81,3 +81,33 @@ def test_readme_section_states_goals_from_the_numbers():
     assert "`abc`" in text and "10 minutes" in text
     assert "![driving score per agent](results/study/ds.png)" in text
     assert "(results/study-levers/ds.png)" in readme_section(s, "drivekit study", "results/study-levers")
+
+
+def test_student_dagger_rounds_are_paired_with_the_round_before_and_shared_of_teacher_rule():
+    from distill.study_summary import findings, readme_section
+
+    tr = [_ep(i, 1.0, "success") for i in range(8)]
+    da = [_ep(i, 0.5) for i in range(8)]
+    r1 = [_ep(i, 0.7) for i in range(8)]  # better than DriveAdapter in every episode
+    r2 = [_ep(i, 0.7 + (0.2 if i % 2 else -0.2)) for i in range(8)]  # level with round 1 on average
+    s = build_summary([("teacher+rule", "Teacher + Rule", True, tr), ("driveadapter", "DriveAdapter", False, da),
+                       ("driveadapter+sdagger1", "DA + sd1", False, r1), ("driveadapter+sdagger2", "DA + sd2", False, r2),
+                       ("driveadapter+sdagger2+rule", "DA + sd2 + Rule", True, r2)],
+                      {"student_dagger_config": {"agents": ["driveadapter"], "rounds": 2, "episodes": 36,
+                                                 "teacher_prob": 0.3}})
+    sd = s["student_dagger"]
+    assert set(sd) == {"driveadapter+sdagger1", "driveadapter+sdagger2"}  # the +rule row is not a round
+    assert sd["driveadapter+sdagger1"]["before"] == "driveadapter"
+    assert sd["driveadapter+sdagger2"]["before"] == "driveadapter+sdagger1"
+    d1, d2 = (sd[k]["paired_delta"]["driving_score"] for k in ("driveadapter+sdagger1", "driveadapter+sdagger2"))
+    assert abs(d1["mean"] - 0.2) < 1e-9 and d1["verdict"] == "holds" and d2["verdict"] == "inside noise"
+    assert abs(sd["driveadapter+sdagger1"]["share_of_teacher_rule_ds"] - 0.7) < 1e-9
+    # the rounds stay out of the paper's orderings
+    assert not set(s["paired_deltas_vs_driveadapter"]) & set(sd)
+    md = results_markdown(s)
+    assert "| DA + sd1 | DriveAdapter | 8 | 20.0 [20.0, 20.0] | better | 70% |" in md
+    assert "| DA + sd2 | DA + sd1 | 8 |" in md and "inside noise: no difference found" in md
+    f = findings(s)
+    assert any(x.startswith("DA + sd1 against DriveAdapter: delta DS 20.0") and "(goal >= 90%: not met)" in x
+               for x in f)
+    assert "student DAgger for driveadapter: 2 round(s) of 36 train episodes each" in readme_section(s, "x")
