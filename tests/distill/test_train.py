@@ -301,3 +301,17 @@ def test_a_resume_with_nothing_to_resume_says_so_and_a_new_run_says_nothing(coll
                                     main) is None
         out = capsys.readouterr().out
         assert (f"nothing to resume in {tmp_path / 'run'}: starting a new run" in out) is said, (resume, main, out)
+
+
+def test_the_schedule_at_its_edges_warmup_end_constant_and_past_the_last_step():
+    from distill.runs import cosine_lr_factor
+
+    assert [cosine_lr_factor(s, 10, 4) for s in range(4)] == pytest.approx([0.25, 0.5, 0.75, 1.0])
+    assert cosine_lr_factor(4, 10, 4) == pytest.approx(1.0)  # the first step after warmup is the cosine's peak
+    assert cosine_lr_factor(7, 10, 4) == pytest.approx(0.5)  # half way through the 6 cosine steps
+    assert cosine_lr_factor(25, 10, 4) == pytest.approx(0.0)  # past the end it stays at the floor
+    assert cosine_lr_factor(25, 10, 4, final=0.1) == pytest.approx(0.1)
+    assert cosine_lr_factor(1, 2, 0) == pytest.approx(0.5) and cosine_lr_factor(0, 1, 0) == pytest.approx(1.0)
+    assert cosine_lr_factor(1, 1, 0) == pytest.approx(0.0)  # a one-step cosine is over after its step
+    assert [cosine_lr_factor(s, 10, 0, schedule="constant") for s in (0, 5, 50)] == [1.0, 1.0, 1.0]
+    assert cosine_lr_factor(1, 10, 4, schedule="constant") == pytest.approx(0.5)  # warmup holds for constant too
