@@ -54,6 +54,8 @@ def register(app: typer.Typer) -> None:
         max_steps: Optional[int] = typer.Option(None, min=1, help="cap on policy steps per episode"),
         noise: float = typer.Option(0.0, min=0.0, help="std of Gaussian noise on the applied action"),
         noise_fraction: float = typer.Option(0.0, min=0.0, max=1.0, help="share of episodes driven with --noise"),
+        noise_correlation: float = typer.Option(0.0, min=0.0, help="seconds: correlated (Ornstein-Uhlenbeck) noise "
+                                                "with this time constant; 0 draws it afresh every step"),
         dagger: bool = typer.Option(False, help="label every stored state with the expert's action"),
         rule: bool = typer.Option(True, "--rule/--no-rule", help="apply the safety rule"),
         sensors: bool = typer.Option(True, "--sensors/--no-sensors", help="cameras, LiDAR, IMU (off: BEV only)"),
@@ -86,7 +88,8 @@ def register(app: typer.Typer) -> None:
         if not sensors:
             schema_cfg = schema_cfg.with_(cameras=(), lidar_max_points=1)
         cfg = CollectConfig(store_every=store_every, max_steps=max_steps, noise_std=noise,
-                            noise_episode_fraction=noise_fraction, label_with_expert=dagger, use_rule=rule,
+                            noise_episode_fraction=noise_fraction, noise_correlation_s=noise_correlation,
+                            label_with_expert=dagger, use_rule=rule,
                             sensors=sensors, schema=schema_cfg)
         expert_factory = None
         if dagger:

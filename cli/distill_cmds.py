@@ -90,6 +90,32 @@ def register(app: typer.Typer) -> None:
         console.print(f"student DAgger: {s.done} episode(s) added to {data} ({s.skipped} already there, "
                       f"{s.failed} failed; outcomes {s.outcomes}) in {s.seconds:.0f} s", highlight=False)
 
+    @distill.command("eval-bev")
+    @handle_errors
+    def eval_bev_cmd(
+        run: str = typer.Argument(..., help="run folder of `drivekit distill train` (its best.pt) or a checkpoint"),
+        driver: str = typer.Option("self", help="who drives: self (the run's agent, sensor-only) or an agent "
+                                   "spec (expert, teacher:PATH, distill:RUN) while the run's student watches"),
+        benchmark: str = typer.Option("default", help="benchmark name (configs/benchmarks/NAME.yaml)"),
+        split: str = typer.Option("eval", help="benchmark split (held-out seeds)"),
+        rule: bool = typer.Option(False, "--rule/--no-rule", help="apply the safety rule on the driver's action"),
+        workers: int = typer.Option(1, min=1, help="simulator processes"),
+        episodes: Optional[int] = typer.Option(None, min=1, help="episodes (default: the split's pairs once)"),
+        max_steps: Optional[int] = typer.Option(None, min=1, help="cap on policy steps per episode"),
+        out: Optional[str] = typer.Option(None, "--out", help="folder for closed_loop_bev.json and .md"),
+        quiet: bool = typer.Option(False, help="no progress bar"),
+    ) -> None:
+        """Closed loop: the student's BEV segmentation against the live ground truth, every step, per class."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
+        from distill.closed_loop_bev import evaluate_closed_loop_bev, markdown
+
+        res = evaluate_closed_loop_bev(run, driver=driver, benchmark=benchmark, split=split, use_rule=rule,
+                                       episodes=episodes, max_steps=max_steps, workers=workers, out=out,
+                                       progress=show_progress(quiet))
+        console.print(markdown(res), highlight=False, soft_wrap=True, markup=False)
+        if res.files:
+            console.print(f"wrote {', '.join(res.files)}", highlight=False, soft_wrap=True)
+
     @distill.command("eval-open")
     @handle_errors
     def eval_open_cmd(

@@ -73,6 +73,7 @@ class DistillAgent:
         self.name = f"distill:{self.config.name}:{self.sha256[:12]}"
         self._frames: deque = deque(maxlen=self.history_steps + 1)
         self._step = 0
+        self.last_seg_logits: torch.Tensor | None = None
 
     def reset(self, seed: int) -> None:
         """A new episode: forget the sensor history, restart the clock (the model itself is deterministic)."""
@@ -131,6 +132,8 @@ class DistillAgent:
             s = self.model.student(inputs)
             bev = torch.from_numpy(np.ascontiguousarray(obs.bev))[None]
             out = self.model.drive(bev, inputs["measurements"], s["raw_feature"], inputs["route_mask"])
+        # the student's segmentation of this step, for probes that score it (distill/closed_loop_bev.py)
+        self.last_seg_logits = out.get("seg_logits") if self.use_predicted_bev else s.get("seg_logits")
         alpha = out["alpha"][0].numpy().astype(np.float32)
         beta = out["beta"][0].numpy().astype(np.float32)
         return PolicyOutput(native=beta_to_native(alpha, beta), alpha=alpha, beta=beta,

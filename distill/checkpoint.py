@@ -12,13 +12,14 @@ from pathlib import Path
 
 import torch
 
-from schemas.errors import DrivekitError, short_reason
+from schemas.errors import DrivekitError, NotFoundError, short_reason
 
 from .config import DistillConfig
 from .model import DistillModel, build_distill_model
 from .runs import UNREADABLE_STATE_ERRORS, RunFolder, save_state
 from schemas.bev import BevLayout
 from schemas.frame import FrameSchema
+from .teacher.checkpoint import checkpoint_sha256
 from .teacher.model import RoachConfig, RoachNet
 
 CHECKPOINT_FORMAT = "drivekit.distill"
@@ -34,6 +35,12 @@ class DistillCheckpointError(DrivekitError):
     exit_code = 4
 
 
+class MissingCheckpointError(DistillCheckpointError, NotFoundError):
+    """No checkpoint file there at all: a missing input, exit 7 as every missing dataset, shard or recipe."""
+
+    exit_code = 7
+
+
 def save_checkpoint(path: str | os.PathLike, payload: dict) -> None:
     save_state(path, {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **payload})
 
@@ -44,8 +51,14 @@ def checkpoint_path(path: str | os.PathLike) -> Path:
     if path.is_dir():
         path = next((path / n for n in (BEST, LAST) if (path / n).is_file()), path / LAST)
     if not path.is_file():
-        raise DistillCheckpointError(f"no distillation checkpoint at {path}")
+        raise MissingCheckpointError(f"no distillation checkpoint at {path}")
     return path
+
+
+def agent_sha256(path: str | os.PathLike) -> str:
+    """sha256 of the checkpoint an agent of this run (or file) drives with: best.pt, else last.pt (what
+    `DistillAgent.sha256` is), without loading it."""
+    return checkpoint_sha256(checkpoint_path(path))
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:

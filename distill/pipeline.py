@@ -17,16 +17,15 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from datatools.collect import CollectConfig, collect, plan_episodes
+from datatools.collect import CollectConfig, collect, exit_with_parent, plan_episodes
 from datatools.inspect.preview import preview_episode
 from datatools.inspect.render import render_frame_grid, save_png
 from datatools.sim.benchmarks import load_benchmark
 from datatools.store import open_dataset
 from datatools.store.convert import convert_dataset
 from datatools.store.location import DatasetLocation
-from distill.agent import DistillAgent
 from distill.agents import agent_factory  # the same agent specs as `drivekit eval`
-from distill.checkpoint import load_checkpoint
+from distill.checkpoint import agent_sha256, load_checkpoint
 from distill.config import DistillConfig
 from distill.evaluate import EvalResult, evaluate_policy, markdown_table
 from distill.student_dagger import collect_student_dagger, student_dagger_runs
@@ -128,6 +127,7 @@ class ExperimentConfig:
         if stray:
             raise ConfigError(f"experiment {self.name!r}: train.per_agent names {', '.join(sorted(stray))}, "
                               f"not in agents")
+        distill_noise(self.distill_data)  # refused at load, before any work
         if self.student_dagger:
             self.student_dagger = student_dagger_section(self.student_dagger, self.agents, self.name)
 
@@ -197,6 +197,28 @@ def distill_schema(exp: dict) -> FrameSchemaConfig:
                              bev_layout=exp.get("bev_layout", "roach15"))
 
 
+NOISE_KEYS = ("noise_std", "noise_episode_fraction", "noise_correlation_s")
+
+
+def distill_noise(d: dict) -> dict:
+    """The distillation collection's action noise (CollectConfig's fields; none by default): the teacher + rule
+    drive, the noise perturbs what is applied, the labels stay the teacher's, so the students see recoveries."""
+    try:
+        noise = {k: float(d.get(k) or 0.0) for k in NOISE_KEYS}
+    except (TypeError, ValueError):
+        raise ConfigError(f"distill_data: {', '.join(NOISE_KEYS)} must be numbers, got "
+                          f"{ {k: d[k] for k in NOISE_KEYS if k in d} }") from None
+    if noise["noise_std"] < 0 or noise["noise_correlation_s"] < 0 or not 0.0 <= noise["noise_episode_fraction"] <= 1.0:
+        raise ConfigError(f"distill_data: noise_std and noise_correlation_s must be >= 0 and noise_episode_fraction "
+                          f"in [0, 1], got {noise}")
+    return noise
+
+
+def recorded_noise(collector: dict) -> dict:
+    """The noise a dataset's manifest says it was collected with (older manifests: no correlation key = 0)."""
+    return {k: float(collector.get(k) or 0.0) for k in NOISE_KEYS}
+
+
 def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int | None = None, progress: bool = True,
               log=print, results_dir=None) -> StudyResult:
     t_start = time.perf_counter()
@@ -247,10 +269,12 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     plans = plan_episodes(pairs, _scaled(d["episodes"], scale), prefix="distill-")
 
     sha = checkpoint_sha256(teacher)
-    cfg = CollectConfig(store_every=int(d.get("store_every", 5)), max_steps=d.get("max_steps"), schema=distill_schema(exp))
+    cfg = CollectConfig(store_every=int(d.get("store_every", 5)), max_steps=d.get("max_steps"), schema=distill_schema(exp),
+                        **distill_noise(d))
     if DatasetLocation(zarr_root).exists("dataset.json") and _complete(zarr_root, len(plans)):
-        made_by = open_dataset(zarr_root).manifest.teacher_sha256
-        _refuse_stale(zarr_root, {"teacher_sha256": made_by}, {"teacher_sha256": sha})
+        made = open_dataset(zarr_root).manifest
+        _refuse_stale(zarr_root, {"teacher_sha256": made.teacher_sha256, **recorded_noise(made.collector)},
+                      {"teacher_sha256": sha, **distill_noise(d)})
         reused.append(f"distillation data {zarr_root}")
     else:
         log(f"[2/5] distillation data: {len(plans)} episodes, teacher + rule, into {zarr_root}")
@@ -429,7 +453,7 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
     # before any work: refuse the rounds' data and runs that another experiment made
     for name in sd["agents"]:
         rounds = [where(name, k) for k in range(1, sd["rounds"] + 1)]
-        students = {DistillAgent(p).sha256 for p in [Path(runs[name])] + [r for _, r in rounds]
+        students = {agent_sha256(p) for p in [Path(runs[name])] + [r for _, r in rounds]
                     if (p / "done").exists()}
         for k, (data, run_dir) in enumerate(rounds, 1):
             for r in student_dagger_runs(data) if DatasetLocation(data).exists("dataset.json") else []:
@@ -472,24 +496,6 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
             made[run_dir.name] = str(run_dir)
             student, data_prev = run_dir, data
     return made
-
-
-def exit_with_parent(poll_s: float = 0.5) -> None:
-    """Make this process (a study's training worker) end when the process that started it is gone.
-
-    A study killed without cleanup (SIGKILL, or SIGTERM's default) leaves its pool's workers orphaned. They would
-    go on training into OUT/runs/ and mark their run done, and a resumed study would take that run, trained
-    with whatever code the killed study had, as finished. A daemon thread watches the parent pid and leaves
-    the process (exit 1) once the worker has been handed to another parent."""
-    parent = os.getppid()
-
-    def watch() -> None:
-        while True:
-            time.sleep(poll_s)
-            if os.getppid() != parent:
-                os._exit(1)
-
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 STUDY_RECIPE_SECTIONS = ("student", "adapter", "loss", "sampler", "optim")  # train.<section> overrides the recipe's

@@ -34,6 +34,7 @@ from schemas.errors import DrivekitError, NotFoundError
 from schemas.manifest import DatasetManifest
 
 from .agent import DistillAgent
+from .checkpoint import agent_sha256
 from .teacher.checkpoint import check_teacher_matches
 from .teacher.policy import TeacherPolicy
 
@@ -97,7 +98,7 @@ def collect_student_dagger(data_root: str | Path, student_run: str | Path, teach
     if max_steps is not None:
         cfg = replace(cfg, max_steps=int(max_steps))
     sha = check_teacher_matches(teacher, data_root)  # the same check as training: the dataset's own teacher labels
-    student_sha = DistillAgent(student_run).sha256
+    student_sha = agent_sha256(student_run)
     plans = plan_episodes(load_benchmark(benchmark).split("train"), episodes, prefix=prefix)
     factory = functools.partial(StudentDAggerPolicy, str(teacher), str(student_run), teacher_prob)
     return collect(str(data_root), plans, cfg, factory, workers=workers, resume=True, append=True, progress=progress,

@@ -71,8 +71,43 @@ def paired_delta(a: list[EpisodeScore], b: list[EpisodeScore], metric: str = "dr
     d = [_value(s, metric) - _value(bb[s.episode_id], metric) for s in common]
     lo, hi = bootstrap_ci(d)
     mean = float(np.mean(d)) if d else float("nan")
-    verdict = "holds" if lo > 0 else ("reversed" if hi < 0 else "inside noise")
-    return {"episodes": len(d), "mean": mean, "ci95": [lo, hi], "verdict": verdict}
+    return {"episodes": len(d), "mean": mean, "ci95": [lo, hi], "verdict": _verdict(lo, hi)}
+
+
+def _verdict(lo: float, hi: float) -> str:
+    """A delta's verdict from its 95% interval: above 0 holds, below 0 reversed, else inside the noise."""
+    return "holds" if lo > 0 else ("reversed" if hi < 0 else "inside noise")
+
+
+def paired_delta_runs(runs_a: list[list[EpisodeScore]], runs_b: list[list[EpisodeScore]],
+                      metric: str = "driving_score", *, resamples: int = BOOTSTRAP_RESAMPLES,
+                      seed: int = BOOTSTRAP_SEED) -> dict:
+    """A minus B where each arm is several training runs of one recipe (seeds), each evaluated on the same episodes.
+
+    The estimate is the mean over A's runs and the episodes minus the same for B. Its interval comes from a
+    two-level percentile bootstrap: each resample draws the episodes with replacement (the same draw for both
+    arms, so the difference stays paired per episode) and, independently per arm, the runs with replacement, so
+    the spread between trainings counts as well as the spread between episodes. With one run per arm it is
+    `paired_delta` (the same episode draws, nothing to draw among runs). Episodes: those every run drove."""
+    common = set.intersection(*[{s.episode_id for s in r} for r in runs_a + runs_b])
+    ids = [s.episode_id for s in runs_a[0] if s.episode_id in common]  # A's first run's order, as paired_delta
+    mat = [np.array([[_value({s.episode_id: s for s in r}[i], metric) for i in ids] for r in runs])
+           for runs in (runs_a, runs_b)]
+    a, b = mat
+    n = len(ids)
+    if n == 0:
+        return {"episodes": 0, "runs": [len(runs_a), len(runs_b)], "mean": float("nan"),
+                "ci95": [float("nan"), float("nan")], "verdict": "inside noise", "per_run_means": [[], []]}
+    rng = np.random.default_rng(seed)
+    ep = rng.integers(0, n, size=(resamples, n))
+    ra = rng.integers(0, len(a), size=(resamples, len(a)))
+    rb = rng.integers(0, len(b), size=(resamples, len(b)))
+    deltas = np.empty(resamples)
+    for k in range(resamples):
+        deltas[k] = a[ra[k]][:, ep[k]].mean() - b[rb[k]][:, ep[k]].mean()
+    lo, hi = (float(np.quantile(deltas, 0.025)), float(np.quantile(deltas, 0.975)))
+    return {"episodes": n, "runs": [len(a), len(b)], "mean": float(a.mean() - b.mean()), "ci95": [lo, hi],
+            "verdict": _verdict(lo, hi), "per_run_means": [a.mean(1).tolist(), b.mean(1).tolist()]}
 
 
 def build_summary(rows: list[tuple[str, str, bool, list[EpisodeScore]]], meta: dict) -> dict:

@@ -3,6 +3,7 @@
 `collection`: the small real collection of helpers.training (highway-env episodes driven by a random teacher,
 into Zarr shards) and that teacher; made once per test run and shared, read-only, by the training, agent,
 open-loop, DDP and fault tests (a test that damages data copies it first).
+`tiny_run`: a tiny DriveAdapter run (4 steps) trained on it once, for the tests that drive or probe an agent.
 """
 import pytest
 
@@ -13,3 +14,14 @@ def collection(tmp_path_factory):
     from helpers.training import shared_collection
 
     return shared_collection(tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(collection, tmp_path_factory):
+    from distill.train import train
+    from helpers.training import tiny_config
+
+    out = tmp_path_factory.mktemp("tiny-run") / "run"
+    train(tiny_config(epochs=2), collection.root, collection.teacher, out, max_steps=4, workers=0, threads=1,
+          progress=False, val_fraction=0.0)
+    return out

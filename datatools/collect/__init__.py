@@ -2,4 +2,4 @@
 from datatools.sim.policy import Observation, Policy, PolicyOutput, sensor_only
 from .plan import EpisodePlan, plan_episodes, split_by_family
 from .collector import CollectConfig, EpisodeRunner, NullSink, COLLECTOR_VERSION
-from .run import collect, drive, CollectSummary, discard_temp_shards, episodes_present
+from .run import collect, drive, CollectSummary, discard_temp_shards, episodes_present, exit_with_parent

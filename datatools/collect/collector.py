@@ -36,6 +36,10 @@ class CollectConfig:
     max_steps: int | None = None  # None: the scenario's own duration
     noise_std: float = 0.0  # std of Gaussian noise on the applied native action (Roach/TCP style)
     noise_episode_fraction: float = 0.0  # share of episodes driven with noise (by a seeded draw)
+    # 0: the noise is drawn afresh every policy step; > 0: an Ornstein-Uhlenbeck process with this time constant
+    # in seconds (same per-step std), so the car drifts off its line for about that long and the policy's
+    # labels show how it recovers (DART-style data)
+    noise_correlation_s: float = 0.0
     label_with_expert: bool = False  # DAgger: the expert labels every stored state
     use_rule: bool = True
     sensors: bool = True  # False: privileged-only frames (no cameras / LiDAR) for fast teacher data
@@ -44,6 +48,8 @@ class CollectConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["schema"] = self.schema.to_dict()
+        if not d["noise_correlation_s"]:  # datasets collected before the option record no such key
+            del d["noise_correlation_s"]
         return d
 
 
@@ -135,6 +141,9 @@ class EpisodeRunner:
             step = 0
             collision_step, last_moving_step = -1, 0
             fired_steps = 0
+            # per-step decay of correlated noise (0: independent draws)
+            keep = float(np.exp(-1.0 / (sim.policy_hz * cfg.noise_correlation_s))) if cfg.noise_correlation_s > 0 else 0.0
+            noise = np.zeros(2, np.float32)
             while True:
                 history.push(scene)
                 store = step % cfg.store_every == 0
@@ -147,7 +156,9 @@ class EpisodeRunner:
                     final_native, fired, rule_id = policy_native, False, 0
                 final_native = np.asarray(final_native, np.float32)
                 fired_steps += bool(fired) and rule_changed_action(policy_native, final_native)
-                noise = (rng.normal(0, cfg.noise_std, 2).astype(np.float32) if noisy else np.zeros(2, np.float32))
+                if noisy:
+                    draw = rng.normal(0, cfg.noise_std, 2)
+                    noise = (draw if keep == 0.0 else keep * noise + np.sqrt(1.0 - keep * keep) * draw).astype(np.float32)
                 # a DAgger learner's action, when the policy drives with one (the labels stay the policy's own)
                 driven = final_native if out.applied_native is None else np.asarray(out.applied_native, np.float32)
                 applied = np.clip(driven + noise, -1, 1)
@@ -173,7 +184,10 @@ class EpisodeRunner:
             result = EpisodeOutcome(outcome=outcome, route_completion=float(scene.route_completion), num_steps=step,
                                     collision_step=collision_step, last_moving_step=last_moving_step,
                                     extras={"noisy": bool(noisy), "rule_fired_frac": fired_steps / max(1, step),
-                                            "collided_with": str(scene.extras.get("collided_with", "vehicle"))})
+                                            "collided_with": str(scene.extras.get("collided_with", "vehicle")),
+                                            # a policy's own per-episode figures (e.g. a probe's scores)
+                                            **(self.policy.episode_extras() if hasattr(self.policy, "episode_extras")
+                                               else {})})
             sink.end_episode(result)
             return result
         except BaseException:

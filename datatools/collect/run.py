@@ -12,6 +12,7 @@ import multiprocessing as mp
 import os
 import queue as queue_mod
 import sys
+import threading
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor
@@ -30,6 +31,25 @@ from datatools.store.formats import parse_shard_id
 log = logging.getLogger(__name__)
 
 PolicyFactory = Callable[[], object]
+
+
+def exit_with_parent(poll_s: float = 0.5) -> None:
+    """Make this process (a pool worker: a simulator, a study's training run) end when its parent is gone.
+
+    A collector, an evaluation or a study killed without cleanup (SIGKILL, or SIGTERM's default) leaves its
+    pool's workers orphaned. They would go on driving (a killed `collect --resume` would then have two writers
+    of the same episodes) or training into a study's OUT and mark their run done. A daemon thread watches the
+    parent pid and leaves the process (exit 1) once it has been handed to another parent; a collection
+    worker's temp shard stays for `--resume` or `drivekit repair`, as after any kill."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 @dataclass
@@ -234,7 +254,8 @@ def drive(plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFa
     # closed-loop evaluation (root None) stores no frame: its bar counts episodes and their outcomes
     bar = _Progress(len(plans), enabled=progress, label=label, count_frames=root is not None)
     try:
-        with bar, ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, max_tasks_per_child=1) as pool:
+        with bar, ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, max_tasks_per_child=1,
+                                       initializer=exit_with_parent) as pool:
             # worker indices continue after earlier runs' so shard names never collide
             base = _next_worker_index(root) if root is not None else 0
             futs = [pool.submit(_worker_task, base + i, t, cfg, root, fmt, policy_factory, expert_factory,

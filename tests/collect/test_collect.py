@@ -168,3 +168,29 @@ def test_ray_backend_writes_what_the_process_backend_writes_and_retries_a_killed
             if k == "t_unix_ns" or k.endswith("wall_ns"):
                 continue
             np.testing.assert_array_equal(a[eid][k], b[eid][k], err_msg=f"{eid} {k}")
+
+def _lag1(x: np.ndarray) -> float:
+    x = x - x.mean()
+    return float((x[1:] * x[:-1]).mean() / (x * x).mean())
+
+
+@pytest.mark.parametrize("tau", [0.0, 1.0])
+def test_action_noise_has_its_spread_and_its_correlation_time(tmp_path, tau):
+    # the expert corrects the drift, so the episode lasts; every step is stored
+    plans = plan_episodes([("highway", 3)])
+    collect(tmp_path / "ds", plans, small_cfg(max_steps=120, store_every=1, noise_std=0.05,
+                                              noise_episode_fraction=1.0, noise_correlation_s=tau),
+            functools.partial(RuleBasedExpert), workers=1, progress=False)
+    ds = open_dataset(tmp_path / "ds")
+    f = ds.read_fields(["action.noise", "action.final_native", "step"], np.arange(ds.index.num_rows))
+    noise = np.asarray(f["action.noise"], np.float64)
+    assert len(noise) >= 100 and np.all(np.diff(f["step"]) == 1)
+    # the marginal spread is noise_std either way (a 1 s OU process over 12 s: a loose band)
+    assert 0.025 < noise.std() < 0.075, noise.std()
+    lag1 = min(_lag1(noise[:, 0]), _lag1(noise[:, 1]))
+    if tau == 0.0:
+        assert abs(_lag1(noise[:, 0])) < 0.3 and abs(_lag1(noise[:, 1])) < 0.3
+    else:  # exp(-1 / (10 Hz x 1 s)) = 0.905
+        assert lag1 > 0.75, lag1
+    recorded = open_dataset(tmp_path / "ds").manifest.collector
+    assert recorded.get("noise_correlation_s") == (tau or None)

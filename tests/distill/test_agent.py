@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from datatools.collect import CollectConfig, EpisodeRunner, NullSink, Observation, plan_episodes, sensor_only
-from datatools.collect.baselines import ConstantPolicy
+from datatools.collect import CollectConfig, EpisodeRunner, Observation, plan_episodes, sensor_only
 from datatools.sim.policy import Policy
 from datatools.read import DriveDataset
 from datatools.store.writer import DatasetWriter, finalize_dataset
@@ -50,34 +49,6 @@ class GuardedObservation(Observation):
         if name in ("bev", "scene"):
             raise AssertionError(f"a sensor-only agent read obs.{name}")
         return super().__getattribute__(name)
-
-
-class Recorder(ConstantPolicy):
-    privileged = True  # sees the full observation, so tests can hand either form to an agent
-
-    def __init__(self):
-        super().__init__(0.3, 0.0)
-        self.observations = []
-
-    def act(self, obs):
-        self.observations.append(obs)
-        return super().act(obs)
-
-
-@pytest.fixture(scope="module")
-def run_dir(collection, tmp_path_factory):
-    out = tmp_path_factory.mktemp("agent") / "run"
-    train(tiny_config(epochs=2), collection.root, collection.teacher, out, max_steps=4, **FAST)
-    return out
-
-
-@pytest.fixture(scope="module")
-def observations():
-    rec = Recorder()
-    # store_every=1: a privileged policy gets sensor readings only on stored steps
-    EpisodeRunner(CollectConfig(schema=SMALL.with_(taps=()), max_steps=8, store_every=1, use_rule=False), rec) \
-        .run(plan_episodes([("merge", 11)])[0], NullSink())
-    return rec.observations
 
 
 def test_the_agent_drives_a_real_episode_without_privileged_input(run_dir, tmp_path):
@@ -173,3 +144,11 @@ def test_bad_input_gives_one_clear_line(run_dir, observations, tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(DistillCheckpointError, match="not a readable"):
         DistillAgent(tmp_path / "junk.pt")
+
+
+def test_a_runs_hash_without_loading_it_is_the_agents(run_dir):
+    from distill.checkpoint import agent_sha256
+
+    agent = DistillAgent(run_dir)
+    assert agent_sha256(run_dir) == agent.sha256 == agent_sha256(agent.path)
+    assert agent_sha256(Path(run_dir) / "last.pt") != "" and len(agent.sha256) == 64

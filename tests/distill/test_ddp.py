@@ -7,6 +7,7 @@ import sys
 
 from pathlib import Path
 
+import pytest
 import torch
 
 from distill.checkpoint import load_checkpoint, model_from_checkpoint
@@ -67,6 +68,9 @@ def test_two_process_ddp_ends_with_identical_weights_on_both_ranks(collection, t
     assert {e for rec in ranks for b in rec["val"] for e, _ in b} == set(summary["val_episodes"])
 
 
+# 35 s of three torchrun launches: under `-m slow`, to keep the default suite inside its 15 minutes (the two-process
+# run above still checks DDP's weights and data split by default; a single process's resume is in test_train.py)
+@pytest.mark.slow
 def test_a_ddp_run_stopped_and_resumed_ends_bit_identical_to_an_uninterrupted_one(collection, tmp_path):
     """2 ranks (gloo, CPU): 4 steps straight, against 2 steps then --resume to 4 (the cut falls mid-epoch: 3 steps
     an epoch). The weights of both ranks, every step's losses and the learning rate agree bit for bit."""

@@ -110,3 +110,29 @@ def test_student_dagger_section_defaults_and_rows_are_named():
     assert row_name("driveadapter+sdagger1") == "DriveAdapter + student DAgger (1 round)"
     assert row_name("driveadapter+sdagger2+rule") == "DriveAdapter + student DAgger (2 rounds) + Rule"
     assert row_name("driveadapter+rule") == "DriveAdapter + Rule"
+
+
+@pytest.mark.parametrize("noise, needle", [({"noise_std": -0.1}, "noise_std"),
+                                           ({"noise_episode_fraction": 1.5}, "noise_episode_fraction"),
+                                           ({"noise_correlation_s": "long"}, "must be numbers")])
+def test_bad_distillation_noise_is_refused_at_load(noise, needle):
+    from distill.pipeline import ExperimentConfig
+    from schemas.config_loader import build
+
+    exp = load_experiment("tiny")
+    with pytest.raises(ConfigError, match=needle):
+        build(ExperimentConfig, {**exp, "distill_data": {**exp["distill_data"], **noise}}, "x")
+
+
+def test_a_resumed_study_refuses_distillation_data_of_other_noise(collection):
+    from datatools.store import open_dataset
+    from distill.pipeline import StudyResumeError, _refuse_stale, distill_noise, recorded_noise
+
+    made = open_dataset(collection.root).manifest  # collected without noise, before the correlation option
+    have = {"teacher_sha256": "x", **recorded_noise(made.collector)}
+    _refuse_stale(collection.root, have, {"teacher_sha256": "x", **distill_noise({})})  # the same: reused
+    with pytest.raises(StudyResumeError, match="noise_std"):
+        _refuse_stale(collection.root, have, {"teacher_sha256": "x", **distill_noise({"noise_std": 0.05})})
+    with pytest.raises(StudyResumeError, match="noise_correlation_s"):
+        _refuse_stale(collection.root, {**have, "noise_std": 0.05},
+                      {"teacher_sha256": "x", **distill_noise({"noise_std": 0.05, "noise_correlation_s": 0.5})})

@@ -2,7 +2,7 @@
 import numpy as np
 
 from distill.metrics import EpisodeScore
-from distill.study_summary import bootstrap_ci, build_summary, paired_delta, results_markdown
+from distill.study_summary import bootstrap_ci, build_summary, paired_delta, paired_delta_runs, results_markdown
 
 
 def _ep(i, rc, outcome="timeout", scenario="highway"):
@@ -111,3 +111,23 @@ def test_student_dagger_rounds_are_paired_with_the_round_before_and_shared_of_te
     assert any(x.startswith("DA + sd1 against DriveAdapter: delta DS 20.0") and "(goal >= 90%: not met)" in x
                for x in f)
     assert "student DAgger for driveadapter: 2 round(s) of 36 train episodes each" in readme_section(s, "x")
+
+
+def test_several_training_runs_per_arm_count_the_spread_between_runs():
+    rng = np.random.default_rng(3)
+    a = [_ep(i, float(x)) for i, x in enumerate(rng.uniform(0.4, 1.0, 30))]
+    b = [_ep(i, float(x)) for i, x in enumerate(rng.uniform(0.2, 0.8, 30))]
+    # one run per arm: exactly the per-episode paired bootstrap
+    one, plain = paired_delta_runs([a], [b]), paired_delta(a, b)
+    assert one["episodes"] == plain["episodes"] == 30 and one["runs"] == [1, 1]
+    np.testing.assert_allclose([one["mean"], *one["ci95"]], [plain["mean"], *plain["ci95"]], atol=1e-12)
+    # two trainings of A that disagree (every episode 0.9, every episode 0.1) against two that agree (0.5):
+    # pooled per episode the difference is 0 with no spread; across runs it may be -0.4 ... +0.4
+    hi, lo, mid = ([_ep(i, v) for i in range(30)] for v in (0.9, 0.1, 0.5))
+    d = paired_delta_runs([hi, lo], [mid, mid])
+    assert abs(d["mean"]) < 1e-12 and d["verdict"] == "inside noise"
+    assert d["ci95"][0] <= -0.39 and d["ci95"][1] >= 0.39, d["ci95"]
+    np.testing.assert_allclose(d["per_run_means"], [[0.9, 0.1], [0.5, 0.5]])
+    # runs that agree and differ from B: the verdict holds; episodes are those every run drove
+    d = paired_delta_runs([hi, hi[:20]], [mid, mid])
+    assert d["episodes"] == 20 and d["verdict"] == "holds" and abs(d["mean"] - 0.4) < 1e-12

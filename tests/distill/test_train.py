@@ -315,3 +315,43 @@ def test_the_schedule_at_its_edges_warmup_end_constant_and_past_the_last_step():
     assert cosine_lr_factor(1, 1, 0) == pytest.approx(0.0)  # a one-step cosine is over after its step
     assert [cosine_lr_factor(s, 10, 0, schedule="constant") for s in (0, 5, 50)] == [1.0, 1.0, 1.0]
     assert cosine_lr_factor(1, 10, 4, schedule="constant") == pytest.approx(0.5)  # warmup holds for constant too
+
+
+def test_a_recipes_optim_section_reaches_the_schedule():
+    from distill.config import OptimConfig
+    from distill.runs import lr_factor
+
+    assert lr_factor(9, 10, OptimConfig(schedule="constant")) == 1.0
+    assert lr_factor(10, 10, OptimConfig(final_lr_fraction=0.1)) == pytest.approx(0.1)  # the teacher's floor
+    assert lr_factor(0, 10, OptimConfig(warmup_steps=4, final_lr_fraction=0.1)) == pytest.approx(0.25)
+    assert lr_factor(5, 10, OptimConfig()) == pytest.approx(0.5)
+
+
+def test_metrics_after_a_damaged_line_are_still_read(tmp_path):
+    p = tmp_path / "metrics.jsonl"
+    p.write_text('{"step": 1}\n{"step": 2, "loss\n{"step": 3}\n')  # a line cut by a kill, then a resumed run's
+    assert [m["step"] for m in read_metrics(p)] == [1, 3]
+
+
+def test_seeding_fixes_every_generator_training_draws_from():
+    import random
+
+    from distill.runs import seed_everything
+
+    draws = []
+    for _ in range(2):
+        seed_everything(5)
+        draws.append((torch.rand(1).item(), float(np.random.rand()), random.random()))
+    assert draws[0] == draws[1]
+    seed_everything(6)
+    assert (torch.rand(1).item(), float(np.random.rand()), random.random()) != draws[0]
+
+
+def test_a_run_folder_is_made_with_its_parents_and_keeps_the_recipes_key_order(tmp_path):
+    from distill.runs import RunFolder
+
+    run = RunFolder(tmp_path / "study" / "runs" / "da")
+    run.write_config({"name": "da", "batch_size": 8, "adapter": {"z": 1, "a": 2}})
+    text = run.config.read_text()
+    assert yaml.safe_load(text) == {"name": "da", "batch_size": 8, "adapter": {"z": 1, "a": 2}}
+    assert text.index("name:") < text.index("batch_size:") < text.index("adapter:") and text.index("z:") < text.index("a:")

@@ -83,3 +83,34 @@ def shared_collection(tmp_path_factory) -> Collection:
         frames = collect_small(base / "ds", base / "teacher.pt")
         done.write_text(str(frames))
     return Collection(base / "ds", base / "teacher.pt", FrameSchema(SMALL), int(done.read_text()))
+
+
+class ObservationRecorder:
+    """A privileged constant policy (0.3 throttle, straight) that keeps every observation it is handed, so
+    tests can hand the full or the sensor-only form of real observations to an agent."""
+
+    privileged = True
+    name = "recorder"
+
+    def __init__(self):
+        from datatools.collect.baselines import ConstantPolicy
+
+        self._policy = ConstantPolicy(0.3, 0.0)
+        self.observations = []
+
+    def reset(self, seed):
+        self._policy.reset(seed)
+
+    def act(self, obs):
+        self.observations.append(obs)
+        return self._policy.act(obs)
+
+
+def recorded_observations(scenario: str = "merge", seed: int = 11, steps: int = 8) -> list:
+    """Real observations of one episode (sensors at every step: store_every=1), no rule."""
+    from datatools.collect import NullSink
+
+    rec = ObservationRecorder()
+    EpisodeRunner(CollectConfig(schema=SMALL.with_(taps=()), max_steps=steps, store_every=1, use_rule=False), rec) \
+        .run(plan_episodes([(scenario, seed)])[0], NullSink())
+    return rec.observations

@@ -19,7 +19,8 @@ from helpers import ROOT
 TEXT_SUFFIXES = {".py", ".md", ".rst", ".txt", ".yaml", ".yml", ".toml", ".cfg", ".ini", ".sh", ".proto", ".json"}
 SKIP_DIRS = {".git", ".venv", "venv", "__pycache__", ".pytest_cache", "build", "dist", "node_modules"}
 # reports drivekit writes into an output folder: mentioned as names, not cited as documents
-OUTPUT_NAMES = {"openloop.md", "summary.md", "results.md", "compare.md"}  # compare.md: scripts/compare_eval.py
+OUTPUT_NAMES = {"openloop.md", "summary.md", "results.md", "compare.md",  # compare.md: scripts/compare_eval.py
+                "closed_loop_bev.md"}  # drivekit distill eval-bev
 
 CITATION = re.compile(
     r"(?<![\w/.:-])"                       # start of a path token (not inside a word, a path or a URL)

@@ -21,7 +21,8 @@ BLOCKS = ("## Using it", "## For scripts")
 CHEAP = ("source .venv/bin/activate", "drivekit info", "drivekit validate", "drivekit convert", "drivekit show",
          "drivekit video", "drivekit episodes", "drivekit --version")
 EXPENSIVE = ("drivekit sim preview", "drivekit collect", "drivekit teacher train", "drivekit teacher dagger",
-             "drivekit featurize", "drivekit distill train", "drivekit distill eval-open", "drivekit distill dagger",
+             "drivekit featurize", "drivekit distill train", "drivekit distill eval-open", "drivekit distill eval-bev",
+             "drivekit distill dagger",
              "drivekit eval")
 
 

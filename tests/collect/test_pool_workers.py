@@ -1,4 +1,4 @@
-"""A killed study takes its training workers with it (distill.pipeline.exit_with_parent), with a real SIGKILL."""
+"""A killed study, evaluation or collection takes its pool workers with it (exit_with_parent), with a real SIGKILL."""
 from __future__ import annotations
 
 import os
@@ -15,7 +15,7 @@ PARENT = textwrap.dedent('''
     import multiprocessing as mp, os, sys, time
     from concurrent.futures import ProcessPoolExecutor
     from pathlib import Path
-    from distill.pipeline import exit_with_parent
+    from datatools.collect import exit_with_parent
 
     def work(path):
         Path(path + ".tmp").write_text(str(os.getpid()))
@@ -68,3 +68,42 @@ def test_a_killed_study_takes_its_training_workers_with_it(tmp_path):
     finally:
         if alive:
             os.kill(worker, signal.SIGKILL)
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        if int(fields[1]) == pid:
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+def test_a_killed_evaluation_takes_its_simulator_workers_with_it(tmp_path):
+    # a real `drivekit eval` of the expert: its episodes run in a spawned pool worker, which must not outlive it
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cli = subprocess.Popen([sys.executable, "-m", "cli.main", "eval", "--agent", "expert", "--episodes", "9",
+                            "--max-steps", "450", "--workers", "1", "--quiet", "--out", str(tmp_path / "eval")],
+                           cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline, workers = time.time() + 120, []
+        while not workers:
+            assert time.time() < deadline and cli.poll() is None, "the evaluation never started a worker"
+            workers = [p for p in _children(cli.pid)
+                       if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()]
+            time.sleep(0.2)
+        time.sleep(3)  # into its episodes
+        assert _running(workers[0])
+    finally:
+        os.kill(cli.pid, signal.SIGKILL)
+        cli.wait()
+    deadline = time.time() + 10
+    while any(_running(w) for w in workers) and time.time() < deadline:
+        time.sleep(0.1)
+    alive = [w for w in workers if _running(w)]
+    for w in alive:
+        os.kill(w, signal.SIGKILL)
+    assert not alive, f"simulator worker(s) {alive} still ran 10 s after their evaluation was killed"
