@@ -74,9 +74,15 @@ def paired_delta(a: list[EpisodeScore], b: list[EpisodeScore], metric: str = "dr
     return {"episodes": len(d), "mean": mean, "ci95": [lo, hi], "verdict": _verdict(lo, hi)}
 
 
+# the tables print scores in per cent to one decimal: a whole interval within half of that (0.05 points) of zero is
+# a difference no table can show (two policies driving the same episodes a millimetre apart), not a finding
+MIN_EFFECT = 0.0005
+
+
 def _verdict(lo: float, hi: float) -> str:
-    """A delta's verdict from its 95% interval: above 0 holds, below 0 reversed, else inside the noise."""
-    return "holds" if lo > 0 else ("reversed" if hi < 0 else "inside noise")
+    """A delta's verdict from its 95% interval: above 0 holds, below 0 reversed, else inside the noise. An interval
+    that does not reach MIN_EFFECT away from zero is inside the noise whatever its sign."""
+    return "holds" if lo > MIN_EFFECT else ("reversed" if hi < -MIN_EFFECT else "inside noise")
 
 
 def paired_delta_runs(runs_a: list[list[EpisodeScore]], runs_b: list[list[EpisodeScore]],

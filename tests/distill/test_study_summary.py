@@ -39,6 +39,19 @@ def test_paired_delta_matches_episodes_by_id_and_says_which_way():
     assert paired_delta(a, b[:5])["episodes"] == 5
 
 
+def test_a_difference_below_the_tables_precision_is_no_finding():
+    # two policies that drive the same episodes a few millimetres apart: every per-episode difference has the same
+    # sign, so the bootstrap interval excludes zero, yet no table (one decimal of a per cent) can show it
+    a = [_ep(i, 0.4 + 0.01 * i) for i in range(10)]
+    b = [_ep(i, 0.4 + 0.01 * i + 2.5e-6) for i in range(10)]
+    d = paired_delta(a, b)
+    assert d["ci95"][1] < 0 and d["verdict"] == "inside noise"
+    assert paired_delta_runs([a], [b])["verdict"] == "inside noise"
+    # a tenth of a point is shown, and called
+    c = [_ep(i, 0.4 + 0.01 * i + 0.001) for i in range(10)]
+    assert paired_delta(c, a)["verdict"] == "holds" and paired_delta(a, c)["verdict"] == "reversed"
+
+
 def test_summary_rows_counts_and_table():
     da = [_ep(i, 0.9) for i in range(6)]
     bc = [_ep(i, 0.3, "collision" if i < 2 else "off_road") for i in range(6)]
