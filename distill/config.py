@@ -113,6 +113,13 @@ class DistillConfig:
     # predicted BEV and F enter the adapters detached, so the student learns perception alone, as the student +
     # frozen teacher's does, and the adapters learn on top of it)
     student_gradient: str = "all"
+    # a distillation run (its folder: best.pt, else last.pt) or checkpoint whose trained student this recipe's
+    # student starts from, e.g. a student + frozen teacher run: its weights are copied in before the first step
+    # (the architectures must match; the teacher and adapters start as usual)
+    student_checkpoint: str | None = None
+    # the student is not trained at all: no gradient, its BatchNorm statistics kept, run without autograd. With a
+    # student_checkpoint, several recipes then share one trained perception (a study's shared student stage)
+    freeze_student: bool = False
     teacher_checkpoint: str | None = None
     optim: OptimConfig = field(default_factory=OptimConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -138,6 +145,9 @@ class DistillConfig:
         if self.student_gradient == "seg" and not (self.target == "bev" and self.seg_loss):
             raise ConfigError(f"config {self.name!r}: student_gradient: seg trains the student by its segmentation "
                               f"loss alone; it needs target: bev and seg_loss: true")
+        if self.freeze_student and not self.student_checkpoint:
+            raise ConfigError(f"config {self.name!r}: freeze_student keeps the student as it starts; it needs a "
+                              f"student_checkpoint (a trained student) to start from")
         if len(self.adapter.raw_stack_channels) != len(CONV_TAPS):
             raise ConfigError(f"config {self.name!r}: adapter.raw_stack_channels needs {len(CONV_TAPS)} entries")
         if not (self.student.use_lidar or self.student.use_cameras):
@@ -177,6 +187,14 @@ class DistillConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         return _plain(d)
+
+    def same_recipe(self, stored: dict) -> bool:
+        """Whether a config dict stored by a run (its checkpoint) is this recipe. Fields added to the recipe after
+        the run was made are read at their defaults, so a run from an older drivekit still matches."""
+        try:
+            return DistillConfig.from_dict(stored).to_dict() == self.to_dict()
+        except ConfigError:
+            return False
 
     @staticmethod
     def from_dict(d: dict, source: str = "config") -> "DistillConfig":

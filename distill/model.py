@@ -4,9 +4,14 @@
     H_0         = merge(seg) with the drawn route        (target bev only; straight-through hard masks)
     alpha, beta = DriveAdapter(H_0, measurements, F, route)  (H_0 and F detached with student_gradient: seg)
 
+With freeze_student the student runs without autograd and stays in eval mode (its weights come from
+student_checkpoint, loaded by the training before its first step).
+
 `build_distill_model(config, teacher, schema)` builds any recipe of configs/distill/*.yaml.
 """
 from __future__ import annotations
+
+import contextlib
 
 import torch
 import torch.nn as nn
@@ -30,6 +35,14 @@ class DistillModel(nn.Module):
         self.layout = schema.layout
         self.student = StudentBEV(config.student, schema)
         self.drive = DriveAdapter(teacher, self.student.raw_channels, config)
+        if config.freeze_student:
+            self.student.requires_grad_(False)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.config.freeze_student:  # a frozen student keeps the BatchNorm statistics it was trained with
+            self.student.eval()
+        return self
 
     @property
     def teacher(self) -> RoachNet:
@@ -37,12 +50,13 @@ class DistillModel(nn.Module):
 
     def forward(self, inputs: dict) -> dict:
         """inputs: student sensor fields (B, T, ...), "measurements" (B, 6) or (B, T, 6), "route_mask" (B, S, S)."""
-        s = self.student(inputs)
         route = torch.as_tensor(inputs["route_mask"])
         meas = torch.as_tensor(inputs["measurements"])
         if meas.ndim == 3:
             meas = meas[:, -1]
-        bev = seg_to_teacher_bev(s["seg_logits"], route, self.layout) if self.config.target == "bev" else None
+        with torch.no_grad() if self.config.freeze_student else contextlib.nullcontext():
+            s = self.student(inputs)
+            bev = seg_to_teacher_bev(s["seg_logits"], route, self.layout) if self.config.target == "bev" else None
         raw = s["raw_feature"]
         if self.config.student_gradient == "seg":  # the adapters' losses stop here: the student learns perception
             bev, raw = bev.detach(), raw.detach()

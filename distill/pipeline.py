@@ -96,6 +96,27 @@ def student_dagger_section(sd: dict, agents: list, name: str) -> dict:
     return out
 
 
+def shared_student_section(ss: dict, agents: list, name: str) -> dict:
+    """The experiment's `train.shared_student:` section, checked: agent (an agent of this experiment whose student
+    the others share; trained first) and max_steps (its own run's length)."""
+    known = {"agent", "max_steps"}
+    stray = set(ss) - known
+    if stray:
+        raise ConfigError(f"experiment {name!r}: train.shared_student has unknown key(s) {', '.join(sorted(stray))} "
+                          f"(known: {', '.join(sorted(known))})")
+    if ss.get("agent") not in agents:
+        raise ConfigError(f"experiment {name!r}: train.shared_student.agent must name an agent of the experiment "
+                          f"(got {ss.get('agent')!r})")
+    try:
+        steps = int(ss.get("max_steps", 0))
+    except (TypeError, ValueError):
+        steps = 0
+    if steps < 1:
+        raise ConfigError(f"experiment {name!r}: train.shared_student.max_steps must be an integer >= 1 "
+                          f"(got {ss.get('max_steps')!r})")
+    return {"agent": str(ss["agent"]), "max_steps": steps}
+
+
 @dataclass
 class ExperimentConfig:
     """configs/experiments/<name>.yaml: what the study runs. Each section is handed to the stage that reads it
@@ -128,6 +149,8 @@ class ExperimentConfig:
             raise ConfigError(f"experiment {self.name!r}: train.per_agent names {', '.join(sorted(stray))}, "
                               f"not in agents")
         distill_noise(self.distill_data)  # refused at load, before any work
+        if self.train.get("shared_student"):
+            self.train["shared_student"] = shared_student_section(self.train["shared_student"], self.agents, self.name)
         if self.student_dagger:
             self.student_dagger = student_dagger_section(self.student_dagger, self.agents, self.name)
 
@@ -221,6 +244,19 @@ def recorded_noise(collector: dict) -> dict:
 
 def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int | None = None, progress: bool = True,
               log=print, results_dir=None) -> StudyResult:
+    """Every stage of the study into OUT, each resumed or reused where OUT already holds it (see the module doc)."""
+    clocks: list[StageClock] = []
+    try:
+        return _run_study(experiment, out, scale=scale, workers=workers, progress=progress, log=log,
+                          results_dir=results_dir, clocks=clocks)
+    finally:
+        # a run that fails or is refused stops its stage clock too: in a process that goes on (a notebook, a
+        # test) the clock would otherwise keep adding the stage it was in to OUT/stages.json
+        for clock in clocks:
+            clock.stop()
+
+
+def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, clocks: list) -> StudyResult:
     t_start = time.perf_counter()
     exp = load_experiment(experiment) if isinstance(experiment, str) else experiment
     out = Path(out)
@@ -233,6 +269,7 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     bench = exp["benchmark"]
     # seconds per stage, summed over every run into OUT, killed ones included (a stage skipped on resume adds ~0)
     clock = StageClock(out / "stages.json")
+    clocks.append(clock)
     clock.stage("teacher")
 
     # 1-2. teacher: expert data, BC, DAgger rounds --------------------------------------------------------------
@@ -296,20 +333,27 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
     # 4. agents ------------------------------------------------------------------------------------------------
     tr = exp["train"]
     runs = {name: str(out / "runs" / name) for name in exp["agents"]}
-    steps = _scaled(tr["max_steps"], scale)
-    todo = []
-    for name in exp["agents"]:
-        if _trained(out / "runs" / name, name, tr, steps, sha, zarr_root):
-            reused.append(f"trained agent {runs[name]}")
-        else:
-            todo.append(name)
-    jobs = [dict(name=name, zarr_root=str(zarr_root), teacher=str(teacher), run_dir=runs[name], tr=tr, scale=scale,
-                 progress=progress) for name in todo]
-    parallel = max(1, min(int(tr.get("parallel", 1)), len(jobs)))
-    for name in todo:
-        log(f"[3/5] training {name} ({exp['agents'].index(name) + 1}/{len(exp['agents'])}) -> {runs[name]}"
-            + (f", {parallel} at a time" if parallel > 1 else ""))
-    _train_agents(jobs, parallel, log, t_start)
+    # with train.shared_student, that agent's run is trained first and every recipe that trains its student by
+    # the segmentation loss alone starts from its student, frozen (shared_students); the others wait for it
+    student_from = shared_students(exp, out)
+    # the agents that need no other's run first, then those sharing its student
+    for phase in ([n for n in exp["agents"] if n not in student_from], [n for n in exp["agents"] if n in student_from]):
+        todo = []
+        for name in phase:
+            if _trained(out / "runs" / name, name, tr, agent_steps(exp, name, scale), sha, zarr_root,
+                        student_from.get(name)):
+                reused.append(f"trained agent {runs[name]}")
+            else:
+                todo.append(name)
+        jobs = [dict(name=name, zarr_root=str(zarr_root), teacher=str(teacher), run_dir=runs[name], tr=tr,
+                     steps=agent_steps(exp, name, scale), progress=progress, student_from=student_from.get(name))
+                for name in todo]
+        parallel = max(1, min(int(tr.get("parallel", 1)), len(jobs)))
+        for name in todo:
+            log(f"[3/5] training {name} ({exp['agents'].index(name) + 1}/{len(exp['agents'])}) -> {runs[name]}"
+                + (f", {parallel} at a time" if parallel > 1 else "")
+                + (f", its student {Path(student_from[name]).name}'s, frozen" if name in student_from else ""))
+        _train_agents(jobs, parallel, log, t_start)
     clock.stage("student_dagger" if exp.get("student_dagger") else "eval")
 
     # 4b. student DAgger: the listed agents drive, the teacher labels, each is trained again ---------------------
@@ -373,7 +417,10 @@ def run_study(experiment: str | dict, out, *, scale: float = 1.0, workers: int |
             "git_sha": _git_sha(), "machine": _machine(), "wall_time_s": round(sum(stages.values()), 1),
             "stage_seconds": {k: round(v, 1) for k, v in stages.items()},
             "episodes_per_agent": n_eval, "max_steps": ev.get("max_steps"), "bev_layout": exp.get("bev_layout", "roach15"),
-            "train": {"max_steps": _scaled(tr["max_steps"], scale), "batch_size": tr.get("batch_size")},
+            "train": {"max_steps": _scaled(tr["max_steps"], scale), "batch_size": tr.get("batch_size"),
+                      "shared_student": ({"agent": tr["shared_student"]["agent"],
+                                          "max_steps": agent_steps(exp, tr["shared_student"]["agent"], scale),
+                                          "sharing": sorted(student_from)} if tr.get("shared_student") else None)},
             "student_dagger_config": ({**exp["student_dagger"], "episodes": _scaled(exp["student_dagger"]["episodes"], scale)}
                                if exp.get("student_dagger") else None),
             "note": exp.get("note", "")}
@@ -417,14 +464,43 @@ def _train_agents(jobs: list[dict], parallel: int, log, t_start: float) -> None:
                 "into this run)")
 
 
-def _trained(run_dir: Path, name: str, tr: dict, steps: int, sha: str, data: Path) -> bool:
+def agent_steps(exp: dict, name: str, scale: float) -> int:
+    """Training steps of agent `name`'s run: train.max_steps, or train.shared_student.max_steps for the agent whose
+    student the others share."""
+    ss = exp["train"].get("shared_student") or {}
+    return _scaled(ss["max_steps"] if ss.get("agent") == name else exp["train"]["max_steps"], scale)
+
+
+def shared_students(exp: dict, out: Path) -> dict:
+    """{agent: run folder whose student it starts from, frozen}: with train.shared_student, every other agent whose
+    study recipe predicts the BEV and trains its student by the segmentation loss alone (student_gradient: seg),
+    so the student it would train is trained the same way, once, in the shared agent's (longer) run."""
+    ss = exp["train"].get("shared_student")
+    if not ss:
+        return {}
+    out_runs = {}
+    for name in exp["agents"]:
+        if name == ss["agent"]:
+            continue
+        cfg = study_agent_config(name, exp["train"], 1)
+        if cfg.target == "bev" and cfg.seg_loss and cfg.student_gradient == "seg" and not cfg.freeze_student:
+            out_runs[name] = str(out / "runs" / ss["agent"])
+    return out_runs
+
+
+def _trained(run_dir: Path, name: str, tr: dict, steps: int, sha: str, data: Path,
+             student_from: str | None = None) -> bool:
     """Whether run_dir holds a finished run of agent `name`'s study recipe on this teacher and on every episode of
     `data` (refused, exit 2, when another experiment made it)."""
     if not ((run_dir / "last.pt").exists() and (run_dir / "done").exists()):
         return False
     ckpt = load_checkpoint(run_dir / "last.pt")
-    _refuse_stale(run_dir, {**ckpt["config"], "teacher_sha256": ckpt["teacher_sha256"]},
-                  {**study_agent_config(name, tr, steps).to_dict(), "teacher_sha256": sha})
+    # read through the recipe, so a field added since the run was made counts at its default
+    _refuse_stale(run_dir, {**DistillConfig.from_dict(ckpt["config"]).to_dict(), "teacher_sha256": ckpt["teacher_sha256"]},
+                  {**study_agent_config(name, tr, steps, student_from).to_dict(), "teacher_sha256": sha})
+    if student_from is not None and ckpt.get("student_init", {}).get("sha256") != agent_sha256(student_from):
+        raise StudyResumeError(f"{run_dir} started from another student than {student_from} holds now; remove it "
+                               "or choose another --out")
     seen = set(ckpt["dataset"]["train_episodes"]) | set(ckpt["dataset"]["val_episodes"])
     held = set(open_dataset(data).episodes["episode_id"].to_pylist())
     if seen != held:
@@ -441,7 +517,8 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
     (OUT/data/sdagger-NAME-rK-zarr, round 0: the distillation data); NAME's study recipe is then trained from
     scratch on that copy into OUT/runs/NAME+sdaggerK, a results row of its own. Returns {row: run folder}."""
     sd, tr, bench = exp["student_dagger"], exp["train"], exp["benchmark"]
-    episodes, steps = _scaled(sd["episodes"], scale), _scaled(tr["max_steps"], scale)
+    student_from = shared_students(exp, out)  # a round's run starts from the shared student as its agent's did
+    episodes = _scaled(sd["episodes"], scale)
     n_base = open_dataset(zarr_root).episodes.num_rows
 
     def where(name: str, k: int) -> tuple[Path, Path]:
@@ -485,14 +562,16 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
                 s = collect_student_dagger(data, student, teacher, episodes=episodes, teacher_prob=sd["teacher_prob"],
                                            benchmark=bench, workers=workers, prefix=f"sdagger{k}-", progress=progress)
                 log(f"      {s.done} episode(s) added in {s.seconds:.0f} s; outcomes {s.outcomes}")
-            if _trained(run_dir, name, tr, steps, sha, data):
+            steps = agent_steps(exp, name, scale)
+            if _trained(run_dir, name, tr, steps, sha, data, student_from.get(name)):
                 reused.append(f"trained agent {run_dir}")
             else:
                 log(f"[3/5] training {name} on the distillation data + {k} student-DAgger round(s) -> {run_dir}")
                 run_dir.mkdir(parents=True, exist_ok=True)
                 (run_dir / "student_dagger.json").write_text(json.dumps(record(k)) + "\n")
                 _train_agents([dict(name=name, zarr_root=str(data), teacher=str(teacher), run_dir=str(run_dir), tr=tr,
-                                    scale=scale, progress=progress)], 1, log, t_start)
+                                    steps=steps, progress=progress, student_from=student_from.get(name))],
+                              1, log, t_start)
             made[run_dir.name] = str(run_dir)
             student, data_prev = run_dir, data
     return made
@@ -501,27 +580,29 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
 STUDY_RECIPE_SECTIONS = ("student", "adapter", "loss", "sampler", "optim")  # train.<section> overrides the recipe's
 
 
-def study_agent_config(name: str, tr: dict, steps: int) -> DistillConfig:
+def study_agent_config(name: str, tr: dict, steps: int, student_from: str | None = None) -> DistillConfig:
     """An agent's recipe (configs/distill/NAME.yaml) with the experiment's `train.student`, `train.adapter`,
     `train.loss`, `train.sampler`, `train.optim` and `train.batch_size` merged in field by field, then
     `train.recipe` (any recipe fields, for every agent), then `train.per_agent.NAME` (for this agent only) and built like any recipe (an
     unknown key or a mistyped value is refused). The cosine spans the run's own `steps`: the recipe's 60 epochs
-    would leave the lr at its peak throughout."""
+    would leave the lr at its peak throughout. student_from: a run whose trained student this one starts from,
+    frozen (`student_checkpoint`, `freeze_student`)."""
     recipe = DistillConfig.from_yaml(configs_dir() / "distill" / f"{name}.yaml").to_dict()
     over = {k: tr[k] for k in STUDY_RECIPE_SECTIONS + ("batch_size",) if tr.get(k)}
     over = merge(over, tr.get("recipe") or {})
     over = merge(over, (tr.get("per_agent") or {}).get(name) or {})
     over["optim"] = {"schedule_steps": steps, **over.get("optim", {})}
+    if student_from is not None:
+        over.update(student_checkpoint=str(student_from), freeze_student=True)
     cfg = DistillConfig.from_dict(merge(recipe, over), f"experiment train section, agent {name}")
     cfg.validate()
     return cfg
 
 
-def _train_agent(name: str, zarr_root: str, teacher: str, run_dir: str, tr: dict, scale: float,
-                 progress: bool) -> str:
-    """Train one study agent (study_agent_config); writes `done` beside the checkpoints when finished."""
-    steps = _scaled(tr["max_steps"], scale)
-    cfg_a = study_agent_config(name, tr, steps)
+def _train_agent(name: str, zarr_root: str, teacher: str, run_dir: str, tr: dict, steps: int,
+                 progress: bool, student_from: str | None = None) -> str:
+    """Train one study agent (study_agent_config) for `steps`; writes `done` beside the checkpoints when finished."""
+    cfg_a = study_agent_config(name, tr, steps, student_from)
     train(cfg_a, zarr_root, teacher, run_dir, max_steps=steps,
           batch_size=cfg_a.batch_size, resume=True, progress=progress,
           workers=int(tr.get("loader_workers", 1)), threads=tr.get("threads"), device=tr.get("device", "cpu"))
@@ -541,7 +622,8 @@ class StageClock:
         self._lock = threading.Lock()
         self._stopped = threading.Event()
         self._every = every_s
-        threading.Thread(target=self._run, name="study-stage-clock", daemon=True).start()
+        self._thread = threading.Thread(target=self._run, name="study-stage-clock", daemon=True)
+        self._thread.start()
 
     def _tick(self) -> None:  # under the lock
         now = time.perf_counter()
@@ -570,6 +652,7 @@ class StageClock:
     def stop(self) -> None:
         self.stage(None)
         self._stopped.set()
+        self._thread.join(timeout=5.0)
 
 
 def _rounds_seconds(rounds_json: Path) -> float:

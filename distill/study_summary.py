@@ -147,6 +147,19 @@ def build_summary(rows: list[tuple[str, str, bool, list[EpisodeScore]]], meta: d
             "driveadapter_vs_teacher_rule_ds": ratio, "student_dagger": sdagger}
 
 
+def _shared_student_text(summary: dict) -> str:
+    ss = (summary.get("train") or {}).get("shared_student")
+    if not ss:
+        return ""
+
+    def name(key: str) -> str:
+        return summary.get("agents", {}).get(key, {}).get("name", key)
+
+    return (f"; {name(ss['agent'])} trained {ss['max_steps']} steps first, and its student, frozen, is the student "
+            f"of {', '.join(name(n) for n in ss.get('sharing', [])) or 'no other row'} (their adapters and heads "
+            f"trained on top, and their student-DAgger rounds likewise)")
+
+
 def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
@@ -313,6 +326,7 @@ def readme_section(summary: dict, command: str, results_dir: str = "results/stud
               f"{summary.get('episodes_per_agent')} episodes per agent (5 seeds of each of the 9 scenarios), at "
               f"most {summary.get('max_steps')} steps. Each student trained {summary.get('train', {}).get('max_steps')}"
               f" steps of batch {summary.get('train', {}).get('batch_size')}"
+              + _shared_student_text(summary)
               + _student_dagger_text(summary.get("student_dagger_config"))
               + f". `{results_dir}/` holds summary.json, results.md and ds.png.", "", f"![driving score per agent]({results_dir}/ds.png)", "",
               results_markdown(summary), "What does and does not reproduce (generated from summary.json):", ""]

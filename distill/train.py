@@ -48,7 +48,7 @@ from .losses import distill_loss
 from .model import DistillModel, build_distill_model
 from .runs import (MetricsLog, RunFolder, StepProgress, cosine_lr_factor, lr_factor, plot_curves, rng_state,
                    seed_everything, set_rng_state, split_episodes, torch_threads)
-from .teacher.checkpoint import check_teacher_matches, load_teacher
+from .teacher.checkpoint import check_teacher_matches, checkpoint_sha256, load_teacher
 
 __all__ = ["EpochBatches", "TrainError", "TrainSummary", "cosine_lr_factor", "split_episodes", "train",
            "weights_sha256"]
@@ -105,6 +105,26 @@ def parameters_without_gradient(model: DistillModel, batch: dict, config: Distil
     model.zero_grad(set_to_none=True)
     model.train(was_training)
     return unused
+
+
+def init_student(model: DistillModel, config: DistillConfig) -> dict | None:
+    """Copy the trained student of `config.student_checkpoint` (a run folder or checkpoint) into `model.student`;
+    returns what was loaded ({path, sha256, step}) for the run's checkpoints, or None without one. One line
+    (TrainError) when it is missing, unreadable or of another student architecture."""
+    if not config.student_checkpoint:
+        return None
+    try:
+        src = load_checkpoint(config.student_checkpoint)
+    except DrivekitError as e:
+        raise TrainError(f"student_checkpoint: {e}") from None
+    prefix = "student."
+    weights = {k[len(prefix):]: v for k, v in src["model"].items() if k.startswith(prefix)}
+    try:
+        model.student.load_state_dict(weights)
+    except RuntimeError as e:
+        raise TrainError(f"student_checkpoint {src['path']}: its student does not fit this recipe's "
+                         f"({str(e).splitlines()[0]}); the student settings must be the same") from None
+    return {"path": src["path"], "sha256": checkpoint_sha256(src["path"]), "step": int(src.get("step", 0))}
 
 
 class EpochBatches(Sampler[list[int]]):
@@ -294,7 +314,7 @@ def resumable_checkpoint(run: RunFolder, config: DistillConfig, teacher_sha: str
         raise TrainError(f"{out} already holds a training run ({run.LAST}); pass --resume to continue it or "
                          "choose another --out")
     ckpt = load_checkpoint(run.last)
-    if ckpt["config"] != config.to_dict():
+    if not config.same_recipe(ckpt["config"]):
         diff = differing_keys(ckpt["config"], config.to_dict())
         raise TrainError(f"{out} holds a run of another config (differs in {', '.join(diff)}); resume with "
                          "the same config and --epochs, or choose another --out")
@@ -321,6 +341,10 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
     # ----------------------------------------------------------------- model and data
     seed_everything(config.seed)
     model = build_distill_model(config, loaded.model, schema).to(dev)
+    student_init = init_student(model, config)
+    if ckpt is not None and ckpt.get("student_init", {}).get("sha256") != (student_init or {}).get("sha256"):
+        raise TrainError(f"{out} started its student from another checkpoint than {config.student_checkpoint} holds "
+                         f"now; resume with that one, or choose another --out")
     fields = input_fields(model.student.fields)
     fields += [n for n in target_fields(config, trained_taps(model), schema) if n not in fields]
     history = model.student.history_request()
@@ -385,6 +409,8 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
              "frame_schema": schema.to_dict(), "world_size": world, "run": knobs,
              "dataset": {"root": str(data), "fps": float(dataset.manifest.fps), "train_episodes": train_eps,
                          "val_episodes": val_eps}}
+    if student_init is not None:
+        fixed["student_init"] = student_init
 
     def save(best: bool) -> None:
         state = {"step": step, "epoch": step // steps_per_epoch, **fixed, "best_val": best_val,

@@ -21,7 +21,10 @@ train:
   batch_size: 4
   student: {use_cameras: true}
   loss: {seg_dice_classes: present}
-agents: [driveadapter]
+  recipe: {student_gradient: seg}
+  # the student + frozen teacher's run first (its own length), then DriveAdapter on its student, frozen
+  shared_student: {agent: student_frozen_teacher, max_steps: 4}
+agents: [student_frozen_teacher, driveadapter]
 student_dagger: {agents: [driveadapter], episodes: 1, rounds: 2}
 eval:
   split: eval

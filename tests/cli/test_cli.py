@@ -157,6 +157,8 @@ def test_verbose_shows_the_librarys_log_quiet_hides_it(ds):
 
 def test_shell_completion_is_on():
     assert "--install-completion" in run("--help")
-    r = shell(f"{DRIVEKIT} --show-completion bash", columns=200)
+    # typer finds the user's shell among the process's ancestors (shellingham); under a detached runner there may
+    # be none, so the shell is named, through typer's own switch for that
+    r = shell(f"_TYPER_COMPLETE_TEST_DISABLE_SHELL_DETECTION=1 {DRIVEKIT} --show-completion bash", columns=200)
     # typer names the completion after the program; here it is `python -m cli.main`
     assert r.returncode == 0 and "complete" in r.stdout, r.stdout + r.stderr

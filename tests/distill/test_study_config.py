@@ -4,6 +4,7 @@ import pytest
 from distill.pipeline import load_experiment, study_teacher_config
 from distill.teacher.config import TeacherTrainConfig
 from schemas.config_loader import ConfigError
+from helpers import ROOT
 
 
 def test_teacher_section_overrides_the_recipe_field_by_field():
@@ -136,3 +137,40 @@ def test_a_resumed_study_refuses_distillation_data_of_other_noise(collection):
     with pytest.raises(StudyResumeError, match="noise_correlation_s"):
         _refuse_stale(collection.root, {**have, "noise_std": 0.05},
                       {"teacher_sha256": "x", **distill_noise({"noise_std": 0.05, "noise_correlation_s": 0.5})})
+
+
+def test_a_shared_student_goes_to_every_row_that_trains_its_student_by_segmentation_alone(tmp_path):
+    from distill.pipeline import agent_steps, shared_students, study_agent_config
+
+    exp = load_experiment("study")
+    assert shared_students(exp, tmp_path) == {}  # the section is optional
+    exp["train"]["shared_student"] = {"agent": "student_frozen_teacher", "max_steps": 1000}
+    got = shared_students(exp, tmp_path)
+    src = str(tmp_path / "runs" / "student_frozen_teacher")
+    # the BC student predicts actions and trains its student by the action loss: it keeps its own
+    assert set(got) == set(exp["agents"]) - {"student_frozen_teacher", "bc_student"}
+    assert set(got.values()) == {src}
+    assert agent_steps(exp, "student_frozen_teacher", 1.0) == 1000 and agent_steps(exp, "driveadapter", 1.0) == 240
+    assert agent_steps(exp, "student_frozen_teacher", 0.5) == 500
+    cfg = study_agent_config("driveadapter", exp["train"], 240, got["driveadapter"])
+    assert cfg.student_checkpoint == src and cfg.freeze_student and cfg.optim.schedule_steps == 240
+    # everything else of the recipe as without the section
+    plain = study_agent_config("driveadapter", exp["train"], 240).to_dict()
+    assert {k: v for k, v in cfg.to_dict().items() if plain[k] != v} == {"student_checkpoint": src,
+                                                                        "freeze_student": True}
+
+
+@pytest.mark.parametrize("section,needle", [({"agent": "driveadapterx", "max_steps": 5}, "must name an agent"),
+                                            ({"agent": "driveadapter", "max_steps": 0}, "max_steps must be"),
+                                            ({"agent": "driveadapter", "max_steps": "long"}, "max_steps must be"),
+                                            ({"agent": "driveadapter", "steps": 5}, "unknown key")])
+def test_a_bad_shared_student_section_is_refused_at_load(tmp_path, section, needle):
+    import yaml
+
+    from distill.pipeline import load_experiment as load
+
+    p = tmp_path / "x.yaml"
+    p.write_text(yaml.safe_dump({"base": str(ROOT / "configs" / "experiments" / "tiny.yaml"),
+                                 "train": {"shared_student": section}}))
+    with pytest.raises(ConfigError, match=needle):
+        load(str(p))

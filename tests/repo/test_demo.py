@@ -4,12 +4,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
+from typer.testing import CliRunner
+
+from cli.main import app
 from datatools.store import open_dataset, validate_dataset
 
 from helpers import ROOT
 
 
-ROWS = ["Teacher + Rule", "DriveAdapter", "DriveAdapter + student DAgger (1 round)",
+ROWS = ["Teacher + Rule", "Student + frozen teacher", "DriveAdapter", "DriveAdapter + student DAgger (1 round)",
         "DriveAdapter + student DAgger (2 rounds)", "DriveAdapter + student DAgger (2 rounds) + Rule"]
 
 
@@ -42,9 +47,17 @@ def test_tiny_study_end_to_end(tmp_path):
     assert saved["loss"]["seg_dice_classes"] == "present" and saved["loss"]["seg_weight"] == 1.0
     steps = [rec["step"] for rec in read_metrics(run / "metrics.jsonl") if rec["split"] == "train"]
     assert steps == list(range(1, ckpt["step"] + 1))
+    # the shared student: the student + frozen teacher's run trained first, for its own 4 steps; DriveAdapter's
+    # 3 steps started from its student (best.pt) and left it as it was
+    shared = out / "runs" / "student_frozen_teacher"
+    assert load_checkpoint(shared / "last.pt")["step"] == 4 and ckpt["step"] == 3
+    assert ckpt["config"]["freeze_student"] and ckpt["config"]["student_checkpoint"] == str(shared)
+    src = load_checkpoint(shared)
+    assert ckpt["student_init"] == {"path": src["path"], "sha256": checkpoint_sha256(src["path"]), "step": src["step"]}
+    student = {k: v for k, v in src["model"].items() if k.startswith("student.")}
+    assert student and all(np.array_equal(ckpt["model"][k].numpy(), v.numpy()) for k, v in student.items())
     # the pictures are pictures: a video of several distinct frames, a frame grid that is not blank
     import imageio.v2 as imageio
-    import numpy as np
 
     preview = imageio.get_reader(str(out / "preview.mp4"))
     first, last = preview.get_data(0), preview.get_data(preview.count_frames() - 1)
@@ -56,8 +69,8 @@ def test_tiny_study_end_to_end(tmp_path):
     assert [row["agent"] for row in rows] == ROWS
     assert all(row["summary"]["episodes"] == 2 for row in rows)
     # the trained agent's first eval episode as a video, driven again the same way as in the evaluation
-    assert rows[0]["videos"] == [] and len(rows[1]["videos"]) == 1
-    video = Path(rows[1]["videos"][0])
+    assert rows[0]["videos"] == [] and len(rows[1]["videos"]) == len(rows[2]["videos"]) == 1
+    video = Path(rows[2]["videos"][0])
     assert video.parent == out / "eval" / "driveadapter" / "videos" and str(video) in r.stdout
     meta = json.loads((video.parent / "videos.json").read_text())[0]
     assert meta["same_as_eval"], meta
@@ -71,7 +84,9 @@ def test_tiny_study_end_to_end(tmp_path):
                 "paired_deltas_vs_driveadapter", "bootstrap"):
         assert key in s, key
     assert set(s["stage_seconds"]) == {"teacher", "distill_data", "train", "student_dagger", "eval"}
-    assert list(s["agents"]) == ["teacher+rule", "driveadapter", "driveadapter+sdagger1", "driveadapter+sdagger2",
+    assert s["train"]["shared_student"] == {"agent": "student_frozen_teacher", "max_steps": 4,
+                                            "sharing": ["driveadapter"]}
+    assert list(s["agents"]) == ["teacher+rule", "student_frozen_teacher", "driveadapter", "driveadapter+sdagger1", "driveadapter+sdagger2",
                                  "driveadapter+sdagger2+rule"]
     for a in s["agents"].values():
         assert a["episodes"] == 2
@@ -100,7 +115,8 @@ def test_tiny_study_end_to_end(tmp_path):
         assert drove == students[:k]  # round 2 was driven by round 1's student, on top of round 1's episodes
         c = load_checkpoint(out / "runs" / f"driveadapter+sdagger{k}" / "last.pt")
         assert sorted(c["dataset"]["train_episodes"] + c["dataset"]["val_episodes"]) == sorted(ids)
-        assert c["config"] == ckpt["config"]  # the same recipe, from scratch
+        assert c["config"] == ckpt["config"]  # the same recipe, from scratch (on the same shared student)
+        assert c["student_init"] == ckpt["student_init"]
         sd = s["student_dagger"][f"driveadapter+sdagger{k}"]
         assert sd["before"] == ("driveadapter" if k == 1 else "driveadapter+sdagger1")
         delta = sd["paired_delta"]["driving_score"]
@@ -118,8 +134,8 @@ def test_tiny_study_end_to_end(tmp_path):
     summary = json.loads(again.stdout)
     assert summary["out"] == str(out) and [row["agent"] for row in summary["rows"]] == ROWS
     kinds = [x.split(" ")[0] for x in summary["reused"]]
-    assert kinds == ["teacher", "distillation", "MCAP", "trained", "student-DAgger", "trained", "student-DAgger",
-                     "trained"] + ["closed-loop"] * 5, summary["reused"]
+    assert kinds == ["teacher", "distillation", "MCAP", "trained", "trained", "student-DAgger", "trained",
+                     "student-DAgger", "trained"] + ["closed-loop"] * 6, summary["reused"]
     assert (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns == before  # nothing trained again
     assert json.loads((out / "study" / "summary.json").read_text())["agents"] == s["agents"]
 
@@ -134,17 +150,23 @@ def test_tiny_study_end_to_end(tmp_path):
     for args, where, key in [
             (["--experiment", variant("epochs", "teacher: {epochs: 2}")], "teacher", "epochs"),
             (["--experiment", "tiny", "--scale", "2"], "teacher", "scale"),
-            (["--experiment", variant("loss", "train: {loss: {seg_dice_classes: all}}")], "runs/driveadapter", "loss"),
+            (["--experiment", variant("loss", "train: {loss: {seg_dice_classes: all}}")], "runs/student_frozen_teacher",
+             "loss"),
             (["--experiment", variant("prob", "student_dagger: {agents: [driveadapter], episodes: 1, rounds: 2, "
                                               "teacher_prob: 0.5}")], "data/sdagger-driveadapter-r1-zarr", "teacher_prob"),
             (["--experiment", variant("more", "student_dagger: {agents: [driveadapter], episodes: 2, rounds: 2}")],
              "runs/driveadapter+sdagger1", "episodes")]:
-        r = subprocess.run([sys.executable, "-m", "cli.main", "study", *args, "--out", str(out), "--quiet"],
-                           capture_output=True, text=True, timeout=900, cwd=ROOT)
-        assert r.returncode == 2, (args, r.stdout[-2000:], r.stderr[-2000:])
+        # in this process: the refusal comes before any work, so nothing is spawned for it to run in
+        r = CliRunner().invoke(app, ["study", *args, "--out", str(out), "--quiet"])
+        assert r.exit_code == 2, (args, r.stdout[-2000:], r.stderr[-2000:])
         lines = [x for x in r.stderr.splitlines() if x.strip()]
         assert len(lines) == 1 and f"{out / where} was made by another experiment" in lines[0] and key in lines[0], \
             (args, r.stderr)
+    # a refused run stops its stage clock: nothing goes on adding to OUT/stages.json in this process
+    import threading
+
+    assert not [t for t in threading.enumerate() if t.name == "study-stage-clock"]
     assert (out / "teacher" / "teacher.pt").stat().st_mtime_ns == teacher_mtime
     assert (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns == before
     assert json.loads((out / "experiment.json").read_text())["scale"] == 1.0
+

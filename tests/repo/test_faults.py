@@ -842,17 +842,24 @@ def test_damaged_checkpoint_is_one_line(pristine, tmp_path, how, cmd):
 # ------------------------------------------------------------------- a foreign shard under a shard's name (12)
 @pytest.fixture(scope="module", params=["zarr", "mcap"])
 def train_and_eval(request, tmp_path_factory):
-    """Two real collections with the same config (so the same frame schema): a "train" and an "eval" one."""
-    import functools
-    from datatools.collect import CollectConfig, collect, plan_episodes
+    """Two real collections with the same config (so the same frame schema): a "train" and an "eval" one. Driven
+    in this process (the collector's own runner and writer, no worker processes to start: highway and merge share
+    one env family)."""
+    from datatools.collect import CollectConfig, EpisodeRunner, plan_episodes
     from datatools.sim.expert import RuleBasedExpert
+    from datatools.store.writer import DatasetWriter, finalize_dataset
     from schemas import CameraConfig, FrameSchemaConfig
     small = FrameSchemaConfig(cameras=(CameraConfig("front", width=32, height=24, x=1.5),), lidar_max_points=16,
                               taps=())
     base = tmp_path_factory.mktemp(f"foreign-{request.param}")
+    cfg = CollectConfig(max_steps=8, schema=small)
+    runner = EpisodeRunner(cfg, RuleBasedExpert())
     for name, seeds in (("train", [("highway", 3), ("merge", 4)]), ("eval", [("highway", 11)])):
-        collect(base / name, plan_episodes(seeds, prefix=f"{name}-"), CollectConfig(max_steps=8, schema=small),
-                functools.partial(RuleBasedExpert), fmt=request.param, max_shard_frames=1, progress=False)
+        with DatasetWriter(base / name, runner.schema, format=request.param, max_shard_frames=1,
+                           fps=10.0 / cfg.store_every, collector=cfg.to_dict(), finalize_on_close=False) as w:
+            for plan in plan_episodes(seeds, prefix=f"{name}-"):
+                runner.run(plan, w)
+        finalize_dataset(base / name)
     return base, request.param
 
 
