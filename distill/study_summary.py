@@ -155,9 +155,10 @@ def _shared_student_text(summary: dict) -> str:
     def name(key: str) -> str:
         return summary.get("agents", {}).get(key, {}).get("name", key)
 
+    rounds = ", as in their student-DAgger rounds" if summary.get("student_dagger_config") else ""
     return (f"; {name(ss['agent'])} trained {ss['max_steps']} steps first, and its student, frozen, is the student "
-            f"of {', '.join(name(n) for n in ss.get('sharing', [])) or 'no other row'} (their adapters and heads "
-            f"trained on top, and their student-DAgger rounds likewise)")
+            f"of {', '.join(name(n) for n in ss.get('sharing', [])) or 'no other row'} (only their adapters and "
+            f"heads trained{rounds})")
 
 
 def _pct(x: float) -> str:

@@ -94,6 +94,12 @@ def test_readme_section_states_goals_from_the_numbers():
     assert "`abc`" in text and "10 minutes" in text
     assert "![driving score per agent](results/study/ds.png)" in text
     assert "(results/study-levers/ds.png)" in readme_section(s, "drivekit study", "results/study-levers")
+    assert "first, and its student" not in text  # no shared student: nothing said about one
+    s["train"] = {"max_steps": 240, "batch_size": 8,
+                  "shared_student": {"agent": "teacher", "max_steps": 1000, "sharing": ["driveadapter"]}}
+    text = readme_section(s, "drivekit study")
+    assert ("Each student trained 240 steps of batch 8; Teacher trained 1000 steps first, and its student, frozen, is "
+            "the student of DriveAdapter (only their adapters and heads trained)") in text
 
 
 def test_student_dagger_rounds_are_paired_with_the_round_before_and_shared_of_teacher_rule():
