@@ -19,7 +19,9 @@ distill_data:
 train:
   max_steps: 3
   batch_size: 4
-  student: {use_cameras: true}
+  # the study profile's sizes (configs/experiments/study.yaml): a coarse student grid, a narrow raw feature
+  student: {use_cameras: true, bev_res_m: 0.8, raw_channels: 16}
+  adapter: {raw_stack_channels: [16, 16, 32, 32, 64, 64], raw_proj_dim: 256}
   loss: {seg_dice_classes: present}
   recipe: {student_gradient: seg}
   # the student + frozen teacher's run first (its own length), then DriveAdapter on its student, frozen

@@ -3,7 +3,7 @@
 # starts from that student, frozen, training only its adapters and heads for the study's 240 steps. In the study
 # each BEV row trains its own student for 240 steps, and after 240 steps that student sees no vehicle (closed-loop
 # IoU 0.00-0.01), after 1000 steps it does (0.49; results/study-pilots/closed-loop-bev)
-# (results/study-pilots/shared-student-*).
+# (results/study-pilots/shared-student-*). Its teacher: the study's recipe stopped after 3 of its 6 DAgger rounds.
 name: study-shared-student
 benchmark: default
 workers: 2
@@ -16,7 +16,8 @@ teacher:                      # the recipe of configs/teacher/default.yaml with 
   # 81.4, +15.8 [4.5, 26.8]; with the rule 84.1 -> 93.8, +9.7 [0.8, 18.8]
   # (results/study-pilots/teacher-dagger6-vs-study-teacher*). About 44 min on 2 cores
   expert_episodes: 144        # 16 per scenario
-  dagger_rounds: 6
+  dagger_rounds: 3             # the study's 6, cut for this pilot's time: its teacher is a study teacher stopped
+                              # after its round 3 (the rounds are the study's own; a 6-round run's first 3)
   dagger_episodes: 54
   epochs: 10                  # round 0, from scratch
   dagger_epochs: 4            # each DAgger round, warm-started at the lower dagger_lr
