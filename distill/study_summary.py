@@ -142,9 +142,25 @@ def build_summary(rows: list[tuple[str, str, bool, list[EpisodeScore]]], meta: d
             sdagger[key] = {"before": before, "round": k,
                             "paired_delta": {mt: paired_delta(by_key[key], by_key[before], mt) for mt, _ in METRICS},
                             "share_of_teacher_rule_ds": (ds / ref) if ref else None}
+    # the episodes per scenario the first row drove (every row drives the same ones)
+    scenarios: dict = {}
+    for s in (rows[0][3] if rows else []):
+        scenarios[s.scenario] = scenarios.get(s.scenario, 0) + 1
     return {**meta, "bootstrap": {"resamples": BOOTSTRAP_RESAMPLES, "seed": BOOTSTRAP_SEED, "level": 0.95},
+            "episodes_per_scenario": dict(sorted(scenarios.items())),
             "agents": agents, "paired_deltas_vs_driveadapter": deltas,
             "driveadapter_vs_teacher_rule_ds": ratio, "student_dagger": sdagger}
+
+
+def _scenario_text(summary: dict) -> str:
+    per = summary.get("episodes_per_scenario") or {}
+    if not per:
+        return ""
+    counts = set(per.values())
+    if len(counts) == 1:
+        k = counts.pop()
+        return f" ({k} seed{'s' if k > 1 else ''} of each of the {len(per)} scenario{'s' if len(per) > 1 else ''})"
+    return f" (over {len(per)} scenarios, {min(counts)}-{max(counts)} seeds each)"
 
 
 def _shared_student_text(summary: dict) -> str:
@@ -324,7 +340,7 @@ def readme_section(summary: dict, command: str, results_dir: str = "results/stud
     if summary.get("note"):
         lines.append(summary["note"])
     lines += ["", f"Closed loop on `{summary.get('benchmark')}`/{summary.get('split')} (held-out seeds), "
-              f"{summary.get('episodes_per_agent')} episodes per agent (5 seeds of each of the 9 scenarios), at "
+              f"{summary.get('episodes_per_agent')} episodes per agent{_scenario_text(summary)}, at "
               f"most {summary.get('max_steps')} steps. Each student trained {summary.get('train', {}).get('max_steps')}"
               f" steps of batch {summary.get('train', {}).get('batch_size')}"
               + _shared_student_text(summary)

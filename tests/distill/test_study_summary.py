@@ -95,6 +95,7 @@ def test_readme_section_states_goals_from_the_numbers():
     assert "![driving score per agent](results/study/ds.png)" in text
     assert "(results/study-levers/ds.png)" in readme_section(s, "drivekit study", "results/study-levers")
     assert "first, and its student" not in text  # no shared student: nothing said about one
+    assert s["episodes_per_scenario"] == {"highway": 6} and "(6 seeds of each of the 1 scenario)" in text
     s["train"] = {"max_steps": 240, "batch_size": 8,
                   "shared_student": {"agent": "teacher", "max_steps": 1000, "sharing": ["driveadapter"]}}
     text = readme_section(s, "drivekit study")
