@@ -61,14 +61,9 @@ train:
   # has no other loss, so this changes nothing for it
   recipe: {student_gradient: seg}
   shared_student: {agent: student_frozen_teacher, max_steps: 1000}
-agents:                       # run first with the first two, then again into the same OUT with all (the two reused)
+agents:
   - student_frozen_teacher
   - driveadapter
-  - wo_feature_alignment
-  - wo_mask
-  - wo_action_loss
-  - wo_raw_bev_feature
-  - unfrozen_teacher
 eval:
   split: eval
   episodes: 45                # 5 seeds of each of the 9 scenarios
