@@ -358,8 +358,8 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
 
     # 4b. student DAgger: the listed agents drive, the teacher labels, each is trained again ---------------------
     if exp.get("student_dagger"):
-        runs.update(_student_dagger_stage(exp, out, runs, zarr_root, teacher, sha, scale=scale, workers=workers,
-                                          progress=progress, log=log, reused=reused, t_start=t_start))
+        runs.update(_student_dagger_stage(exp, out, runs, zarr_root, teacher, sha, student_from, scale=scale,
+                                          workers=workers, progress=progress, log=log, reused=reused, t_start=t_start))
         clock.stage("eval")
 
     # 5. closed loop -------------------------------------------------------------------------------------------
@@ -509,15 +509,16 @@ def _trained(run_dir: Path, name: str, tr: dict, steps: int, sha: str, data: Pat
     return True
 
 
-def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, teacher: Path, sha: str, *,
-                          scale: float, workers: int, progress: bool, log, reused: list, t_start: float) -> dict:
+def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, teacher: Path, sha: str,
+                          student_from: dict, *, scale: float, workers: int, progress: bool, log, reused: list,
+                          t_start: float) -> dict:
     """Rounds of DAgger for trained students (distill/student_dagger.py). Round k of agent NAME: the run of round
     k - 1 (round 0: the agent itself) drives `episodes` train-split episodes (the teacher + rule on `teacher_prob`
     of the steps), the teacher labels them, and they join a copy of round k - 1's dataset
     (OUT/data/sdagger-NAME-rK-zarr, round 0: the distillation data); NAME's study recipe is then trained from
-    scratch on that copy into OUT/runs/NAME+sdaggerK, a results row of its own. Returns {row: run folder}."""
+    scratch on that copy into OUT/runs/NAME+sdaggerK, a results row of its own; with a shared student
+    (`student_from`, shared_students) a round's run starts from it, as its agent's did. Returns {row: run folder}."""
     sd, tr, bench = exp["student_dagger"], exp["train"], exp["benchmark"]
-    student_from = shared_students(exp, out)  # a round's run starts from the shared student as its agent's did
     episodes = _scaled(sd["episodes"], scale)
     n_base = open_dataset(zarr_root).episodes.num_rows
 
