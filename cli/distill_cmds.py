@@ -27,6 +27,9 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(2, min=0, help="data loader worker processes per training process"),
         val_fraction: float = typer.Option(0.1, "--val-fraction", min=0.0, max=0.9, help="share of episodes held out for validation"),
         eval_every: Optional[int] = typer.Option(None, "--eval-every", min=1, help="validate every N steps (default: epoch)"),
+        keep_every: Optional[int] = typer.Option(None, "--keep-every", min=1,
+                                                 help="also keep the weights of every N-th step as OUT/steps/step-NNNNNN.pt "
+                                                 "(drive any with --agent distill:PATH)"),
         trim: bool = typer.Option(True, "--trim/--no-trim",
                                   help="train on outcome-trimmed frames (docs/reference.md#episode-trimming)"),
         device: str = typer.Option("cpu", help="cpu or cuda"),
@@ -48,7 +51,7 @@ def register(app: typer.Typer) -> None:
             raise typer.BadParameter(f"must be stop or skip, not {nan!r}", param_hint="--nan")
         s = train(DistillConfig.from_yaml(config), data, teacher, out, epochs=epochs, max_steps=max_steps,
                   resume=resume, workers=workers, batch_size=batch_size, val_fraction=val_fraction,
-                  eval_every=eval_every, trimmed=trim, device=device, threads=threads,
+                  eval_every=eval_every, keep_every=keep_every, trimmed=trim, device=device, threads=threads,
                   progress=show_progress(quiet), nonfinite=nan)
         import os
 

@@ -11,6 +11,8 @@ they compute:
     RUN/curves/<name>.png one PNG per plotted key: train per step (raw and a running mean) and validation
     RUN/last.pt          the resumable state (weights, optimizer, step, RNG states, ...), written atomically
     RUN/best.pt          distillation: the lowest validation loss (weights only)
+    RUN/steps/step-NNNNNN.pt distillation with keep_every: the weights at every K-th step (weights only), kept
+                         for choosing a checkpoint afterwards, e.g. by driving each closed loop
     RUN/teacher.pt       teacher BC: the teacher checkpoint the other commands read
     RUN/summary.json     distillation: the run's summary
     RUN/tensorboard/     distillation, with TensorBoard installed
@@ -52,6 +54,11 @@ class RunFolder:
     curves = property(lambda self: self.root / "curves")
     summary = property(lambda self: self.root / "summary.json")
     tensorboard = property(lambda self: self.root / "tensorboard")
+    steps = property(lambda self: self.root / "steps")
+
+    def kept(self, step: int) -> Path:
+        """The weights-only checkpoint kept at `step` (train's keep_every)."""
+        return self.steps / f"step-{step:06d}.pt"
 
     def write_config(self, config: dict) -> None:
         self.root.mkdir(parents=True, exist_ok=True)

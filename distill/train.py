@@ -159,8 +159,9 @@ def trained_taps(model: DistillModel) -> list[str]:
 def train(config: DistillConfig, data: str | os.PathLike, teacher: str | os.PathLike, out: str | os.PathLike, *,
           epochs: int | None = None, max_steps: int | None = None, resume: bool = False, workers: int = 2,
           batch_size: int | None = None, val_fraction: float = 0.1, eval_every: int | None = None,
-          checkpoint_every: int | None = None, trimmed: bool = True, device: str = "cpu",
-          threads: int | None = None, progress: bool = True, nonfinite: str = "stop") -> TrainSummary:
+          checkpoint_every: int | None = None, keep_every: int | None = None, trimmed: bool = True,
+          device: str = "cpu", threads: int | None = None, progress: bool = True,
+          nonfinite: str = "stop") -> TrainSummary:
     """Train `config` on the dataset at `data` with the frozen `teacher` checkpoint; write into `out`.
 
     Under torchrun (WORLD_SIZE > 1) every rank runs this function; the global batch (config.batch_size) is
@@ -168,9 +169,13 @@ def train(config: DistillConfig, data: str | os.PathLike, teacher: str | os.Path
     shared or oversubscribed CPU, 1 per process is often several times faster than the default).
     `nonfinite`: a batch holding NaN/inf stops the run ("stop": NonFiniteValueError naming the field, the
     episode and the frame, after saying which checkpoint is kept) or is dropped ("skip": the step is counted,
-    the weights are not updated; validation leaves it out); under DDP every rank takes the same decision."""
+    the weights are not updated; validation leaves it out); under DDP every rank takes the same decision.
+    `keep_every`: also keep the weights of every K-th step as RUN/steps/step-NNNNNN.pt (weights only, as best.pt;
+    an agent drives any of them), to choose a checkpoint afterwards by something other than validation loss."""
     if nonfinite not in ("stop", "skip"):
         raise TrainError(f"nonfinite must be 'stop' or 'skip', got {nonfinite!r}")
+    if keep_every is not None and keep_every < 1:
+        raise TrainError(f"keep_every must be >= 1, got {keep_every}")
     if epochs is not None:
         config = replace(config, epochs=epochs)
     if batch_size is not None:
@@ -190,7 +195,8 @@ def train(config: DistillConfig, data: str | os.PathLike, teacher: str | os.Path
         with torch_threads(threads):
             return _train(config, os.fspath(data), Path(teacher), out, epochs=config.epochs, max_steps=max_steps,
                           resume=resume, workers=workers, val_fraction=val_fraction, eval_every=eval_every,
-                          checkpoint_every=checkpoint_every, trimmed=trimmed, dev=dev, progress=progress and main,
+                          checkpoint_every=checkpoint_every, keep_every=keep_every, trimmed=trimmed, dev=dev,
+                          progress=progress and main,
                           world=world, rank=rank, nonfinite=nonfinite)
     finally:
         if own_group and dist.is_initialized():
@@ -328,7 +334,8 @@ def resumable_checkpoint(run: RunFolder, config: DistillConfig, teacher_sha: str
 
 
 def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_steps, resume, workers, val_fraction,
-           eval_every, checkpoint_every, trimmed, dev, progress, world, rank, nonfinite="stop") -> TrainSummary:
+           eval_every, checkpoint_every, trimmed, dev, progress, world, rank, nonfinite="stop",
+           keep_every=None) -> TrainSummary:
     run, ranks = RunFolder(out), _Ranks(world, rank)
 
     # ----------------------------------------------------------------- refuse what cannot work, before writing
@@ -412,15 +419,19 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
     if student_init is not None:
         fixed["student_init"] = student_init
 
-    def save(best: bool) -> None:
+    def save(best: bool, keep: bool = False) -> None:
         state = {"step": step, "epoch": step // steps_per_epoch, **fixed, "best_val": best_val,
                  "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
                  "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                  "rng": ranks.gather(rng_state()) if world > 1 else rng_state()}  # a collective: every rank
         if ranks.main:
             save_checkpoint(run.last, state)
+            weights = {k: v for k, v in state.items() if k not in RESUME_ONLY}
             if best:
-                save_checkpoint(run.best, {k: v for k, v in state.items() if k not in RESUME_ONLY})
+                save_checkpoint(run.best, weights)
+            if keep:
+                run.steps.mkdir(exist_ok=True)
+                save_checkpoint(run.kept(step), weights)
         nan.saved_step = step
 
     # ----------------------------------------------------------------- the loop
@@ -486,8 +497,9 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
                         improved = math.isfinite(last_val["total"]) and (best_val is None
                                                                          or last_val["total"] < best_val)
                         best_val = last_val["total"] if improved else best_val
-                if step % checkpoint_every == 0 or end_of_epoch or finished or improved:
-                    save(best=improved)
+                keep = keep_every is not None and step % keep_every == 0
+                if step % checkpoint_every == 0 or end_of_epoch or finished or improved or keep:
+                    save(best=improved, keep=keep)
                     # plotting costs about a second: at the end, and at checkpoints a minute apart
                     if ranks.main and (finished or time.monotonic() - plotted_at > 60):
                         plot_curves(run.metrics, run.curves)

@@ -128,6 +128,27 @@ def test_resume_takes_the_same_next_step_as_an_uninterrupted_run(collection, tmp
     assert [e.step for e in _tensorboard_scalars(tmp_path / "cut" / "tensorboard", "train/loss/total")] == [1, 2, 3, 4]
 
 
+def test_keep_every_keeps_each_kth_steps_weights_and_an_agent_drives_them(collection, tmp_path):
+    from distill.agent import DistillAgent
+
+    out = tmp_path / "run"
+    train(tiny_config(epochs=4, batch_size=2), collection.root, collection.teacher, out, max_steps=5,
+          keep_every=2, val_fraction=0.0, **FAST)
+    kept = sorted(p.name for p in (out / "steps").iterdir())
+    assert kept == ["step-000002.pt", "step-000004.pt"]  # step 5 (the end) is last.pt's, not a multiple of 2
+    ckpts = {n: load_checkpoint(out / "steps" / n) for n in kept}
+    assert [c["step"] for c in ckpts.values()] == [2, 4]
+    assert all("optimizer" not in c and "rng" not in c for c in ckpts.values())  # weights only
+    last = load_checkpoint(out / "last.pt")
+    changed = [k for k, v in last["model"].items() if not torch.equal(v, ckpts["step-000004.pt"]["model"][k])]
+    assert changed  # step 5 trained on after the kept step 4
+    assert any(not torch.equal(v, ckpts["step-000004.pt"]["model"][k])
+               for k, v in ckpts["step-000002.pt"]["model"].items())
+    DistillAgent(str(out / "steps" / "step-000002.pt"))  # drivable as distill:PATH
+    with pytest.raises(TrainError, match="keep_every"):
+        train(tiny_config(), collection.root, collection.teacher, tmp_path / "bad", max_steps=1, keep_every=0, **FAST)
+
+
 def test_a_teacher_other_than_the_datasets_is_refused_with_the_featurize_command(collection, tmp_path):
     other = tmp_path / "other.pt"
     random_teacher(other, seed=1)
@@ -163,9 +184,10 @@ def test_cli_trains_and_prints_a_summary(collection, tmp_path):
     cfg = write_tiny_yaml(tmp_path / "tiny.yaml", name="tiny_cli")
     r = CliRunner().invoke(app, ["distill", "train", str(cfg), "--data", str(collection.root), "--teacher",
                                  str(collection.teacher), "--out", str(tmp_path / "run"), "--max-steps", "2",
-                                 "--workers", "0", "--threads", "1", "--quiet"])
+                                 "--workers", "0", "--threads", "1", "--quiet", "--keep-every", "1"])
     assert r.exit_code == 0, r.output
     assert "trained 2 steps" in r.output
+    assert sorted(p.name for p in (tmp_path / "run" / "steps").iterdir()) == ["step-000001.pt", "step-000002.pt"]
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["step"] == 2 and load_checkpoint(tmp_path / "run")["config"]["name"] == "tiny_cli"
 
