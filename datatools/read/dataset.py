@@ -118,65 +118,35 @@ class DriveDataset(TorchDataset):
     def global_rows(self, indices) -> np.ndarray:
         return self.anchors[np.asarray(indices, dtype=np.int64)]
 
-    def _read(self, indices) -> tuple[dict, dict, int, "_Arena | None"]:
+    def _read(self, indices) -> tuple[dict, dict, int]:
         """Read every needed frame once, in storage order (whole-chunk copies), and say where each sample's
-        frames are: returns (values of the unique rows, per-field row positions per sample, batch size, the
-        shared-memory arena or None).
+        frames are: returns (values of the unique rows, per-field row positions per sample, batch size).
 
-        In a DataLoader worker the arrays are read straight into shared memory, so handing the batch to the
-        main process copies nothing more (torch would otherwise copy every tensor into shared memory)."""
+        The read goes to private memory. In a DataLoader worker the batch reaches the main process through
+        shared memory, whose pages the kernel allocates and zeroes when it is made (about 0.6 ms per MB here,
+        as much as the read itself): so it is made once per batch, at the batch's own size, by whichever
+        collate function builds the batch (torch's default stacks into shared memory; `drive_collate`
+        gathers into one arena)."""
         g = self.global_rows(indices)
         vals: dict = {}
         where: dict = {}
-        shared: dict = {}  # id of a numpy view -> its shared-memory tensor
-        empty = np.empty
-        arena = None
-        if get_worker_info() is not None:
-            arena = _Arena(self._batch_nbytes(g))
-
-            def empty(shape, dtype):
-                if np.dtype(dtype) not in _TORCH_DTYPES:  # no torch twin (uint16, ...): an ordinary array
-                    return np.empty(shape, dtype)
-                t = arena.take(shape, _TORCH_DTYPES[np.dtype(dtype)])
-                a = t.numpy()
-                shared[id(a)] = (a, t)
-                return a
         for deltas, names in self._groups.items():
             d = np.asarray(deltas)
             want = g[:, None] + d[None, :]
             rows = np.clip(want, self._first[g][:, None], self._last[g][:, None])
             unique, inverse = np.unique(rows.reshape(-1), return_inverse=True)
-            got = self.ds.read_fields(names, unique, keep_float16=self.keep_float16, empty=empty)
+            got = self.ds.read_fields(names, unique, keep_float16=self.keep_float16)
             _check_finite(self.ds, got, unique)
             windowed = deltas != (0,) or any(n in self.history for n in names)
             inv = inverse.reshape(rows.shape) if windowed else inverse.reshape(-1)
             for n in names:
                 v = got[n]
                 where[n] = inv
-                if isinstance(v, list):
-                    vals[n] = v
-                elif id(v) in shared and shared[id(v)][0] is v:
-                    vals[n] = shared[id(v)][1]
-                else:
-                    vals[n] = torch.from_numpy(v)
+                vals[n] = v if isinstance(v, list) else torch.from_numpy(v)
                 if windowed:
                     vals[n + PAD_SUFFIX] = torch.from_numpy(rows != want)
                     where[n + PAD_SUFFIX] = None
-        return vals, where, len(g), arena
-
-    def _batch_nbytes(self, g: np.ndarray) -> int:
-        """Bytes of the arrays one batched read of global rows `g` returns (history windows included): the
-        shared-memory arena is made that size once instead of a fixed segment."""
-        total = 0
-        for deltas, names in self._groups.items():
-            rows = np.clip(g[:, None] + np.asarray(deltas)[None, :], self._first[g][:, None], self._last[g][:, None])
-            k = len(np.unique(rows)) + rows.size  # the rows read, then (drive_collate, out of order) gathered
-            for n in names:
-                spec = self.ds.schema[n]
-                if spec.dtype != "str":
-                    item = 2 if self.keep_float16 and spec.codec == "f16" else np.dtype(spec.np_dtype).itemsize
-                    total += k * (int(np.prod(spec.shape, dtype=np.int64)) * item + 64)
-        return total
+        return vals, where, len(g)
 
     @staticmethod
     def _sample(vals: dict, where: dict, i: int) -> dict:
@@ -188,51 +158,62 @@ class DriveDataset(TorchDataset):
             elif isinstance(v, list):
                 out[k] = [v[j] for j in w[i]] if np.ndim(w[i]) else v[w[i]]
             elif np.ndim(w[i]):
-                out[k] = v[torch.from_numpy(w[i])]
+                out[k] = _take(v, w[i])
             else:
                 out[k] = v[int(w[i])]  # a view: the collate function makes the only copy
         return out
 
     @staticmethod
-    def _collated(vals: dict, where: dict, arena: "_Arena | None" = None) -> dict:
-        """The batch in the order asked. Rows asked out of storage order (uniform batches) or history windows
-        are gathered; with an arena (a DataLoader worker) into its shared memory too, or the gather would make
-        a private tensor that torch copies once more into a shared-memory file of its own."""
-        out = {}
+    def _collated(vals: dict, where: dict, shared: bool = False) -> dict:
+        """The batch in the order asked: rows asked out of storage order (uniform batches) and history windows
+        are gathered. `shared` (a DataLoader worker): every tensor of the batch goes into one shared-memory
+        arena of the batch's size, made once (torch would otherwise make a shared-memory file per tensor)."""
+        plan = {}  # name -> the row positions to gather (None: the value as it is)
         for k, v in vals.items():
             w = where[k]
-            if w is None:
-                out[k] = v
-            elif isinstance(v, list):
-                out[k] = [[v[j] for j in row] if np.ndim(row) else v[row] for row in w]
-            elif _in_storage_order(w, len(v)):
-                out[k] = v  # rows asked in storage order: the read is the batch, no gather
-            elif arena is not None:
-                w = np.asarray(w)
-                flat = torch.from_numpy(w.reshape(-1))
-                dst = arena.take((flat.numel(),) + tuple(v.shape[1:]), v.dtype)
-                torch.index_select(v, 0, flat, out=dst)
-                out[k] = dst.view(tuple(w.shape) + tuple(v.shape[1:]))
+            if w is None or isinstance(v, list) or _in_storage_order(w, len(v)):
+                plan[k] = None  # pad masks, values already in batch order, strings, reads that are the batch
             else:
-                out[k] = v[torch.from_numpy(np.asarray(w))]
+                plan[k] = np.asarray(w)
+        out = {}
+        for k, v in vals.items():
+            if isinstance(v, list):
+                w = where[k]
+                out[k] = v if w is None else [[v[j] for j in row] if np.ndim(row) else v[row] for row in w]
+        tensors = [k for k in vals if k not in out]
+        if not shared:
+            for k in tensors:
+                out[k] = vals[k] if plan[k] is None else _take(vals[k], plan[k])
+            return out
+        shapes = {k: tuple(vals[k].shape) if plan[k] is None else tuple(plan[k].shape) + tuple(vals[k].shape[1:])
+                  for k in tensors}
+        arena = _Arena(sum(_Arena.nbytes(shapes[k], vals[k].dtype) for k in tensors))
+        for k in tensors:
+            v, dst = vals[k], arena.take(shapes[k], vals[k].dtype)
+            if plan[k] is None:
+                dst.copy_(v)
+            else:
+                rows = torch.from_numpy(plan[k].reshape(-1).astype(np.int64, copy=False))
+                torch.index_select(v, 0, rows, out=dst.view((rows.numel(),) + tuple(v.shape[1:])))
+            out[k] = dst
         return out
 
     def read_batch(self, indices) -> dict:
         """A collated batch: tensors with a leading batch axis (lists for strings), in the order asked."""
-        vals, where, _, arena = self._read(indices)
-        return self._collated(vals, where, arena)
+        vals, where, _ = self._read(indices)
+        return self._collated(vals, where)
 
     def __getitems__(self, indices) -> "Samples":
-        # the DataLoader path: one batched read; `drive_collate` takes the batch as read (gathered in the
-        # arena when out of order), the default collate function gets per-sample views of the read (and makes
-        # the only copy, so nothing is gathered for it first)
+        # the DataLoader path: one batched read; `drive_collate` takes the batch as read (gathered, in a
+        # worker into one shared-memory arena), the default collate function gets per-sample views of the read
+        # (and makes the only copy, into shared memory in a worker)
         try:
-            vals, where, n, arena = self._read(indices)
+            vals, where, n = self._read(indices)
         except NonFiniteValueError as e:
             if self.nonfinite != "skip":
                 raise
             return SkippedBatch(str(e), len(indices))
-        return Samples(vals, where, n, arena)
+        return Samples(vals, where, n)
 
     def loader(self, batch_size: int, num_workers: int = 0, shuffle: bool = True, seed: int = 0, **kw):
         """A DataLoader over this dataset with a ChunkBatchSampler and drive_collate."""
@@ -247,6 +228,15 @@ class DriveDataset(TorchDataset):
         if isinstance(got, SkippedBatch):
             raise NonFiniteValueError(got.reason)
         return got[0]
+
+
+def _take(v: torch.Tensor, rows) -> torch.Tensor:
+    """v's rows at `rows` (any shape of row positions; the result has that shape in front of v's own rows).
+    index_select copies whole rows: indexing with a tensor (v[idx]) gathers element by element, 2-10x slower
+    for the big uint8 and float fields."""
+    rows = np.asarray(rows)
+    flat = torch.index_select(v, 0, torch.from_numpy(rows.reshape(-1).astype(np.int64, copy=False)))
+    return flat.view(tuple(rows.shape) + tuple(v.shape[1:]))
 
 
 class _Arena:
@@ -267,6 +257,12 @@ class _Arena:
         empty = torch.empty(0, dtype=torch.uint8)
         return empty.new(empty._typed_storage()._new_shared(nbytes))
 
+    @staticmethod
+    def nbytes(shape, dtype: torch.dtype) -> int:
+        """Bytes `take` uses for a tensor of this shape (64-byte aligned)."""
+        n = int(np.prod(shape, dtype=np.int64)) * torch.empty((), dtype=dtype).element_size()
+        return (n + 63) // 64 * 64
+
     def take(self, shape, dtype: torch.dtype) -> torch.Tensor:
         n = int(np.prod(shape, dtype=np.int64)) * torch.empty((), dtype=dtype).element_size()
         if self.buf is None or self.off + n > len(self.buf):
@@ -281,8 +277,8 @@ class Samples(Sequence):
     """The samples of one batched read: per-sample dicts (views, built on first use) for any collate
     function, or the whole batch at once through `drive_collate`."""
 
-    def __init__(self, vals: dict, where: dict, n: int, arena: "_Arena | None" = None):
-        self._vals, self._where, self._n, self._arena = vals, where, n, arena
+    def __init__(self, vals: dict, where: dict, n: int):
+        self._vals, self._where, self._n = vals, where, n
         self._items: list[dict] | None = None
 
     def __len__(self) -> int:
@@ -294,7 +290,7 @@ class Samples(Sequence):
         return self._items[i]
 
     def collated(self) -> dict:
-        return DriveDataset._collated(self._vals, self._where, self._arena)
+        return DriveDataset._collated(self._vals, self._where, shared=get_worker_info() is not None)
 
 
 def drive_collate(batch):

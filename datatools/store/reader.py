@@ -123,12 +123,11 @@ class DatasetReader:
             raise IndexError(f"row out of range for a dataset of {n} frames")
         return np.where(rows < 0, rows + n, rows)
 
-    def read_fields(self, names, rows, *, keep_float16: bool = False, empty=np.empty) -> dict:
+    def read_fields(self, names, rows, *, keep_float16: bool = False) -> dict:
         """{name: values for `rows`}; arrays stacked on a leading axis, strings as lists, in row order.
 
         keep_float16: f16 fields come back as stored (float16) instead of cast to float32, which halves
-        their bytes on the way to the GPU; the values are identical. empty(shape, dtype): the allocator of
-        the output arrays (numpy's by default)."""
+        their bytes on the way to the GPU; the values are identical."""
         names = list(names)
         specs = [self.schema[n] for n in names]  # SchemaError for an unknown field
         rows = self._check_rows(rows)
@@ -138,7 +137,7 @@ class DatasetReader:
         for s, pos in groups:
             tasks += self.reader(s).chunk_tasks(names, self.row[rows[pos]])
         run_tasks(tasks)  # every shard's missing chunks, decoded concurrently
-        out = {spec.name: alloc_output(spec, len(rows), keep_float16=keep_float16, empty=empty) for spec in specs}
+        out = {spec.name: alloc_output(spec, len(rows), keep_float16=keep_float16) for spec in specs}
         for s, pos in groups:
             self.reader(s).read_fields(names, self.row[rows[pos]], out=out, out_pos=pos)
         return out

@@ -254,7 +254,7 @@ def test_uniform_batches_from_workers_arrive_in_a_few_shared_segments(root):
     for batch in loader:
         tensors = [v for k, v in batch.items() if isinstance(v, torch.Tensor) and not k.endswith("_is_pad")]
         assert len(tensors) == len(fields) - 1
-        assert len({t.untyped_storage().data_ptr() for t in tensors}) <= 2
+        assert len({t.untyped_storage().data_ptr() for t in tensors}) == 1  # one arena, made at the batch size
         assert all(t.is_shared() for t in tensors)
         for k, ep_id in enumerate(batch["episode_id"]):
             want = frames[(ep_id, int(batch["step"][k]))]

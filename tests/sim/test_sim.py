@@ -245,8 +245,10 @@ def test_idm_constants_do_not_leak_between_families():
 
 def test_benchmarks_load_and_reject_overlap():
     b = load_benchmark("default")
-    train, ev = set(b.split("train")), set(b.split("eval"))
+    train, ev, val = set(b.split("train")), set(b.split("eval")), set(b.split("val"))
     assert train and ev and not train & ev
+    # the val split (choices made by driving) shares no episode with either, and covers every scenario
+    assert val and not val & train and not val & ev and {s for s, _ in val} == {s for s, _ in ev}
     assert set(b.families.values()) == set(FAMILIES)
     smoke = load_benchmark("smoke")
     assert {load_scenario(s).family for s, _ in smoke.split("train")} == set(FAMILIES)
