@@ -44,21 +44,42 @@ def _layout(spec: FieldSpec) -> str:
     return "last_axis"
 
 
-def _as_cm(spec: FieldSpec, layout: str, a: np.ndarray, frame: dict) -> np.ndarray:
-    """The values of one frame as (channels, samples)."""
+def _as_channels(layout: str, a: np.ndarray, frame: dict) -> np.ndarray:
+    """The values of one frame as a C-contiguous (channels, samples) array: every reduction below then reads
+    memory in order (reducing an (N, 3) image or an (N, 5) point cloud along N directly is 10x slower)."""
     if layout == "scalar":
         return a.reshape(1, 1)
-    if layout == "channel":
-        return a.reshape(-1, a.shape[-1]).T
     if layout == "column":
         k = frame.get("lidar.num_points")
         k = a.shape[0] if k is None else int(np.clip(int(np.asarray(k)), 0, a.shape[0]))
-        return a[:k].T
+        return np.ascontiguousarray(a[:k].T)
     if layout == "channel_first":
-        return a.reshape(a.shape[0], -1)
+        return np.ascontiguousarray(a.reshape(a.shape[0], -1))
     if layout == "element":
         return a.reshape(-1, 1)
-    return a.reshape(-1, a.shape[-1]).T
+    return np.ascontiguousarray(a.reshape(-1, a.shape[-1]).T)  # "channel" (H, W, 3) and "last_axis"
+
+
+def _moments(v: np.ndarray) -> tuple:
+    """(sum, sum of squares, min, max) per row of a (channels, samples) array, as float64 and exactly as a
+    float64 pass gives them. Booleans and uint8 (masks, images) are summed as integers (exact), without a float64
+    copy; min and max of those are taken in the stored dtype (exact in float64)."""
+    if v.dtype == np.bool_:
+        v = v.view(np.uint8)
+    if v.dtype == np.uint8:
+        lo, hi = v.min(1), v.max(1)
+        if int(hi.max()) <= 1:  # 0/1 (every mask): the sum and the sum of squares are the nonzero count
+            s = ss = _nonzero_per_row(v)
+        else:  # 255**2 still fits in uint16
+            s, ss = v.sum(1, dtype=np.int64), np.square(v, dtype=np.uint16).sum(1, dtype=np.int64)
+        return s.astype(np.float64), ss.astype(np.float64), lo.astype(np.float64), hi.astype(np.float64)
+    f = v.astype(np.float64)
+    return f.sum(1), np.einsum("ij,ij->i", f, f), f.min(1), f.max(1)
+
+
+def _nonzero_per_row(v: np.ndarray) -> np.ndarray:
+    # row by row: count_nonzero of a whole contiguous row is several times faster than with axis=1
+    return np.array([np.count_nonzero(row) for row in v], np.int64)
 
 
 class _Acc:
@@ -70,23 +91,23 @@ class _Acc:
         self.count = self.sum = self.sumsq = self.min = self.max = self.nonzero = None
 
     def add(self, a: np.ndarray, frame: dict) -> None:
-        v = _as_cm(self.spec, self.layout, a, frame)
+        v = _as_channels(self.layout, a, frame)
         self.frames += 1
         if v.shape[1] == 0:
             return
-        f = v.astype(np.float64)
-        s, ss = f.sum(1), np.einsum("ij,ij->i", f, f)
-        lo, hi = f.min(1), f.max(1)
+        s, ss, lo, hi = _moments(v)
         n = np.full(v.shape[0], v.shape[1], np.int64)
+        nz = None
+        if self.occupancy:  # values of 0/1 only: the nonzero count is the sum
+            nz = s.astype(np.int64) if v.dtype in (np.uint8, np.bool_) and hi.max() <= 1 else _nonzero_per_row(v)
         if self.count is None:
-            self.count, self.sum, self.sumsq, self.min, self.max = n, s, ss, lo, hi
-            self.nonzero = np.count_nonzero(v, axis=1).astype(np.int64) if self.occupancy else None
+            self.count, self.sum, self.sumsq, self.min, self.max, self.nonzero = n, s, ss, lo, hi, nz
             return
         self.count = self.count + n
         self.sum, self.sumsq = self.sum + s, self.sumsq + ss
         self.min, self.max = np.minimum(self.min, lo), np.maximum(self.max, hi)
         if self.occupancy:
-            self.nonzero = self.nonzero + np.count_nonzero(v, axis=1)
+            self.nonzero = self.nonzero + nz
 
     def to_dict(self) -> dict:
         d = {"layout": self.layout, "frames": self.frames}
