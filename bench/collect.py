@@ -3,11 +3,15 @@
     python bench/collect.py [--episodes 6] [--steps 200] [--json results.json]
     python bench/collect.py --quick          (toy sizes: a smoke run)
 
-Two collections, each measured against its own baseline in the same run:
+Collections, each measured against its own baseline in the same run:
   expert   the rule-based expert, no feature taps (what `drivekit collect --policy expert` stores)
-  distill  the distillation collection: a teacher policy (RoachNet, random weights: the cost does not depend
-           on them) with every feature tap stored and all sensors (4 cameras, LiDAR), what `drivekit collect
-           --policy teacher.pt --features` stores for distillation
+  distill  the distillation collection, as a trained teacher gives it: every frame carries a teacher policy's
+           forward (RoachNet, random weights: the cost does not depend on them) with every feature tap, all
+           sensors (4 cameras, LiDAR), what `drivekit collect --policy teacher.pt --features` stores; the expert
+           drives (the stored action and labels stay the teacher's, as in a DAgger round), so episodes run
+           their full length as a trained teacher's do
+  distill-short  the same frames with the random teacher driving: it leaves the road within 2 s (4-17 stored
+           frames an episode), so per-episode and per-run fixed costs weigh far more than in any real collection
 1. Logging overhead: the same episodes through EpisodeRunner into a DatasetWriter vs a NullSink, in this
    process; the writer encodes in a child process (what `collect` uses), and for comparison on a thread.
    Goal: at most 10% slower.
@@ -20,6 +24,7 @@ Two collections, each measured against its own baseline in the same run:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import os
@@ -28,6 +33,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -59,10 +66,31 @@ class Collection:
         torch.manual_seed(0)
         ckpt = work / "teacher.pt"
         save_teacher(ckpt, RoachNet(layout), layout, {"data": "random init (bench/collect.py)"})
-        self.factory, self.taps = functools.partial(TeacherPolicy, str(ckpt), num_threads=1), ALL_TAPS
+        teacher = functools.partial(TeacherPolicy, str(ckpt), num_threads=1)
+        self.factory = teacher if kind == "distill-short" else functools.partial(ExpertDriven, teacher)
+        self.taps = ALL_TAPS
 
     def cfg(self, steps: int):
         return _cfg(steps, self.taps)
+
+
+class ExpertDriven:
+    """A teacher whose every output (action, Beta, taps) is computed and stored while the rule-based expert
+    drives: the simulator applies the expert's action (PolicyOutput.applied_native, the student-DAgger path)."""
+
+    privileged = True
+
+    def __init__(self, teacher_factory):
+        self.teacher, self.expert = teacher_factory(), RuleBasedExpert()
+        self.name = self.teacher.name
+
+    def reset(self, seed: int) -> None:
+        self.teacher.reset(seed)
+        self.expert.reset(seed)
+
+    def act(self, obs):
+        out = self.teacher.act(obs)
+        return dataclasses.replace(out, applied_native=np.asarray(self.expert.act(obs).native, np.float32))
 
 
 def _plans(n: int, families=("highway", "merge")):
@@ -140,6 +168,9 @@ def memory(steps: int) -> dict:
             "writer_growth": res[50]["writer_peak_rss_mib"] / res[10]["writer_peak_rss_mib"] - 1}
 
 
+KINDS = {"expert": "expert, no taps",
+         "distill": "distillation: teacher, every tap, all sensors (the expert drives)",
+         "distill-short": "the same, the random teacher driving (4-17 frames an episode)"}
 QUICK = dict(episodes=1, steps=20, memory_steps=5)
 
 
@@ -148,7 +179,8 @@ def main(argv=None) -> None:
     ap.add_argument("--episodes", type=int, default=6)
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--memory-steps", type=int, default=20)
-    ap.add_argument("--skip", nargs="*", default=[], help="any of: overhead scaling memory expert distill")
+    ap.add_argument("--skip", nargs="*", default=[],
+                    help="any of: overhead scaling memory expert distill distill-short")
     ap.add_argument("--json", default=None, help="write every figure to this JSON file (for scripts/bench_tables.py)")
     a = parse_args_with_quick(ap, QUICK, argv)
     t_start = time.perf_counter()
@@ -156,12 +188,11 @@ def main(argv=None) -> None:
                  "load_before": os.getloadavg()[0], "episodes": a.episodes, "steps": a.steps}
     rows = []
     with tempfile.TemporaryDirectory() as work:
-        for kind in ("expert", "distill"):
+        for kind in KINDS:
             if kind in a.skip:
                 continue
             col = Collection(kind, Path(work))
-            what = ("expert, no taps" if kind == "expert"
-                    else "distillation: teacher, every tap, all sensors")
+            what = KINDS[kind]
             r = res[kind] = {}
             if "overhead" not in a.skip:
                 o = r["overhead"] = logging_overhead(col, a.episodes, a.steps)

@@ -105,8 +105,12 @@ def storage_table(res: dict) -> str:
 def collect_table(res: dict) -> str:
     out = [f"Measured by {_conditions(res)} ({res['episodes']} episodes of {res['steps']} steps; scaling on "
            f"{2 * res['episodes']}).", "", "| collection | measure | figures | ratio | goal |", "|---|---|---|---|---|"]
-    names = {"expert": "expert, no taps", "distill": "distillation: teacher, every tap, all sensors"}
-    for kind in ("expert", "distill"):
+    names = {"expert": "expert, no taps",
+             "distill": "distillation: teacher, every tap, all sensors (full-length episodes: the expert drives, "
+                        "the teacher's outputs are stored)",
+             "distill-short": "distillation, the random teacher driving (it leaves the road within 2 s: 4-17 "
+                              "stored frames an episode)"}
+    for kind in names:
         r = res.get(kind)
         if not r:
             continue

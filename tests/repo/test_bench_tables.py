@@ -100,13 +100,15 @@ def test_collect_quick_prints_the_distillation_row_beside_the_experts(tmp_path):
     out = _run([str(ROOT / "bench" / "collect.py"), "--quick", "--skip", "memory", "--json", str(tmp_path / "c.json")],
                tmp_path)
     res = json.loads((tmp_path / "c.json").read_text())
-    assert "expert, no taps: logging overhead" in out and "distillation: teacher, every tap, all sensors: 2 workers" in out
-    for kind in ("expert", "distill"):
+    assert "expert, no taps: logging overhead" in out
+    assert "distillation: teacher, every tap, all sensors (the expert drives): 2 workers" in out
+    for kind in ("expert", "distill", "distill-short"):
         o, s = res[kind]["overhead"], res[kind]["scaling"]
         assert o["null_s"] > 0 and o["writer_s"] > 0 and s["one_worker_thread_s"] > 0 and s["two_workers_s"] > 0
     assert res["distill"]["overhead"]["null_s"] > res["expert"]["overhead"]["null_s"]  # the teacher's forward costs
     table = bench_tables.collect_table(res)
-    assert table.count("| distillation: teacher, every tap, all sensors |") == 4
+    assert table.count("| distillation: teacher, every tap, all sensors (full-length episodes") == 4
+    assert table.count("| distillation, the random teacher driving") == 4
 
 
 def test_the_rendered_command_shows_output_paths_by_file_name():
