@@ -51,11 +51,8 @@ class SkippedBatch:
     def __len__(self) -> int:
         return self.size
 
+
 PAD_SUFFIX = "_is_pad"
-_TORCH_DTYPES = {np.dtype(k): v for k, v in (("bool", torch.bool), ("uint8", torch.uint8), ("int8", torch.int8),
-                                             ("int16", torch.int16), ("int32", torch.int32), ("int64", torch.int64),
-                                             ("float16", torch.float16), ("float32", torch.float32),
-                                             ("float64", torch.float64))}
 
 
 class DriveDataset(TorchDataset):
