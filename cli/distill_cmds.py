@@ -119,6 +119,33 @@ def register(app: typer.Typer) -> None:
         if res.files:
             console.print(f"wrote {', '.join(res.files)}", highlight=False, soft_wrap=True)
 
+    @distill.command("choose")
+    @handle_errors
+    def choose_cmd(
+        run: str = typer.Argument(..., help="run folder of `drivekit distill train --keep-every K`"),
+        benchmark: str = typer.Option("default", help="benchmark name (configs/benchmarks/NAME.yaml)"),
+        split: str = typer.Option("val", help="benchmark split to choose on (never the one you report: eval)"),
+        episodes: int = typer.Option(27, min=1, help="episodes per kept checkpoint"),
+        max_steps: Optional[int] = typer.Option(450, "--max-steps", min=1, help="cap on policy steps per episode"),
+        rule: bool = typer.Option(False, "--rule/--no-rule", help="apply the safety rule while choosing"),
+        workers: int = typer.Option(1, min=1, help="simulator processes"),
+        quiet: bool = typer.Option(False, help="no progress bar"),
+    ) -> None:
+        """Drive every kept checkpoint of RUN closed loop and copy the best (mean DS) to RUN/chosen.pt."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
+        from distill.choose import choose_checkpoint
+
+        res = choose_checkpoint(run, benchmark=benchmark, split=split, episodes=episodes, max_steps=max_steps,
+                                use_rule=rule, workers=workers, progress=show_progress(quiet))
+        for r in res["steps"]:
+            ds = r["driving_score"]
+            mark = "  <- chosen" if r["step"] == res["chosen"]["step"] else ""
+            console.print(f"step {r['step']:>6}: DS {100 * ds['mean']:5.1f} [{100 * ds['ci95'][0]:.1f}, "
+                          f"{100 * ds['ci95'][1]:.1f}] over {r['episodes']} episodes{mark}", highlight=False)
+        console.print(f"chose step {res['chosen']['step']} of {run} on {benchmark}/{split}: {run}/chosen.pt "
+                      f"(drive it as distill:{run}/chosen.pt); {run}/choice.json, {run}/choice.png",
+                      highlight=False, soft_wrap=True)
+
     @distill.command("eval-open")
     @handle_errors
     def eval_open_cmd(
