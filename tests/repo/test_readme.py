@@ -22,7 +22,7 @@ CHEAP = ("source .venv/bin/activate", "drivekit info", "drivekit validate", "dri
          "drivekit video", "drivekit episodes", "drivekit --version")
 EXPENSIVE = ("drivekit sim preview", "drivekit collect", "drivekit teacher train", "drivekit teacher dagger",
              "drivekit featurize", "drivekit distill train", "drivekit distill eval-open", "drivekit distill eval-bev",
-             "drivekit distill dagger",
+             "drivekit distill dagger", "drivekit distill choose",
              "drivekit eval")
 
 
