@@ -28,8 +28,8 @@ def register(app: typer.Typer) -> None:
         val_fraction: float = typer.Option(0.1, "--val-fraction", min=0.0, max=0.9, help="share of episodes held out for validation"),
         eval_every: Optional[int] = typer.Option(None, "--eval-every", min=1, help="validate every N steps (default: epoch)"),
         keep_every: Optional[int] = typer.Option(None, "--keep-every", min=1,
-                                                 help="also keep the weights of every N-th step as OUT/steps/step-NNNNNN.pt "
-                                                 "(drive any with --agent distill:PATH)"),
+                                                 help="also keep the weights of every N-th step and of the last as "
+                                                 "OUT/steps/step-NNNNNN.pt (drive any with --agent distill:PATH)"),
         trim: bool = typer.Option(True, "--trim/--no-trim",
                                   help="train on outcome-trimmed frames (docs/reference.md#episode-trimming)"),
         device: str = typer.Option("cpu", help="cpu or cuda"),

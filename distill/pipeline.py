@@ -26,6 +26,7 @@ from datatools.store.convert import convert_dataset
 from datatools.store.location import DatasetLocation
 from distill.agents import agent_factory  # the same agent specs as `drivekit eval`
 from distill.checkpoint import agent_sha256, load_checkpoint
+from distill.choose import choose_checkpoint, kept_checkpoints
 from distill.config import DistillConfig
 from distill.evaluate import EvalResult, evaluate_policy, markdown_table
 from distill.student_dagger import collect_student_dagger, student_dagger_runs
@@ -117,6 +118,33 @@ def shared_student_section(ss: dict, agents: list, name: str) -> dict:
     return {"agent": str(ss["agent"]), "max_steps": steps}
 
 
+def choose_section(c: dict, name: str, eval_split: str) -> dict:
+    """The experiment's `train.choose:` section, checked: every study run keeps `checkpoints` evenly spaced
+    checkpoints (its last among them), each is driven on `episodes` episodes of `split` (default val), and the
+    row is evaluated with the best (distill/choose.py). The split the study reports on is refused."""
+    known = {"checkpoints", "episodes", "split"}
+    stray = set(c) - known
+    if stray:
+        raise ConfigError(f"experiment {name!r}: train.choose has unknown key(s) {', '.join(sorted(stray))} "
+                          f"(known: {', '.join(sorted(known))})")
+    out = {"split": str(c.get("split", "val"))}
+    for key in ("checkpoints", "episodes"):
+        v = c.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"experiment {name!r}: train.choose.{key} must be an integer >= 1 (got {v!r})")
+        out[key] = v
+    if out["split"] == eval_split:
+        raise ConfigError(f"experiment {name!r}: train.choose.split is {eval_split!r}, the split the study reports "
+                          "on; a checkpoint chosen there makes the table optimistic (use val)")
+    return out
+
+
+def keep_every(steps: int, checkpoints: int) -> int:
+    """The keep_every that gives a run of `steps` about `checkpoints` evenly spaced kept checkpoints, the last
+    among them (train keeps the last step too)."""
+    return max(1, -(-steps // checkpoints))
+
+
 @dataclass
 class ExperimentConfig:
     """configs/experiments/<name>.yaml: what the study runs. Each section is handed to the stage that reads it
@@ -153,6 +181,8 @@ class ExperimentConfig:
             self.train["shared_student"] = shared_student_section(self.train["shared_student"], self.agents, self.name)
         if self.student_dagger:
             self.student_dagger = student_dagger_section(self.student_dagger, self.agents, self.name)
+        if self.train.get("choose"):
+            self.train["choose"] = choose_section(self.train["choose"], self.name, self.eval.get("split", "eval"))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -362,8 +392,24 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
                                           workers=workers, progress=progress, log=log, reused=reused, t_start=t_start))
         clock.stage("eval")
 
-    # 5. closed loop -------------------------------------------------------------------------------------------
+    # 4c. each run's checkpoint chosen by driving on another split (train.choose) --------------------------------
     ev = exp["eval"]
+    choose = tr.get("choose")
+    chosen: dict = {}
+    if choose:
+        clock.stage("choose")
+        for name, run in runs.items():
+            n_kept = len(kept_checkpoints(run))
+            log(f"[4/5] choosing {row_name(name)}'s checkpoint: {n_kept} kept, each driven on "
+                f"{_scaled(choose['episodes'], scale)} {bench}/{choose['split']} episodes")
+            c = choose_checkpoint(run, benchmark=bench, split=choose["split"],
+                                  episodes=_scaled(choose["episodes"], scale), max_steps=ev.get("max_steps"),
+                                  use_rule=False, workers=workers, progress=progress)
+            chosen[name] = c["chosen"]["step"]
+            log(f"      chose step {chosen[name]} of {Path(run).name}")
+        clock.stage("eval")
+
+    # 5. closed loop -------------------------------------------------------------------------------------------
     eval_dir = out / "eval"
     results = []
     n_eval = _scaled(ev["episodes"], scale)
@@ -377,9 +423,11 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
         elif ref == "teacher+rule":
             specs.append(("teacher+rule", f"teacher:{teacher}", True))
     agent_rule = bool(ev.get("agent_rule", False))
-    specs += [(name, f"distill:{runs[name]}", agent_rule) for name in runs]
+    # with train.choose a row drives its chosen checkpoint, else the run's own (best.pt, else last.pt)
+    drives = {name: str(Path(run) / "chosen.pt") if choose else run for name, run in runs.items()}
+    specs += [(name, f"distill:{drives[name]}", agent_rule) for name in runs]
     # agents also evaluated with the rule on top (row NAME+rule), e.g. DriveAdapter + rule as in the paper's Table 1
-    specs += [(f"{name}+rule", f"distill:{runs[name]}", True) for name in ev.get("agents_with_rule", [])
+    specs += [(f"{name}+rule", f"distill:{drives[name]}", True) for name in ev.get("agents_with_rule", [])
               if name in runs]
 
     for row, spec, rule in specs:
@@ -420,7 +468,9 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
             "train": {"max_steps": _scaled(tr["max_steps"], scale), "batch_size": tr.get("batch_size"),
                       "shared_student": ({"agent": tr["shared_student"]["agent"],
                                           "max_steps": agent_steps(exp, tr["shared_student"]["agent"], scale),
-                                          "sharing": sorted(student_from)} if tr.get("shared_student") else None)},
+                                          "sharing": sorted(student_from)} if tr.get("shared_student") else None),
+                      "choose": ({**choose, "episodes": _scaled(choose["episodes"], scale), "chosen_step": chosen}
+                                 if choose else None)},
             "student_dagger_config": ({**exp["student_dagger"], "episodes": _scaled(exp["student_dagger"]["episodes"], scale)}
                                if exp.get("student_dagger") else None),
             "note": exp.get("note", "")}
@@ -501,6 +551,9 @@ def _trained(run_dir: Path, name: str, tr: dict, steps: int, sha: str, data: Pat
     if student_from is not None and ckpt.get("student_init", {}).get("sha256") != agent_sha256(student_from):
         raise StudyResumeError(f"{run_dir} started from another student than {student_from} holds now; remove it "
                                "or choose another --out")
+    if tr.get("choose") and not kept_checkpoints(run_dir):
+        raise StudyResumeError(f"{run_dir} was trained without kept checkpoints, which train.choose drives; remove "
+                               "it or choose another --out")
     seen = set(ckpt["dataset"]["train_episodes"]) | set(ckpt["dataset"]["val_episodes"])
     held = set(open_dataset(data).episodes["episode_id"].to_pylist())
     if seen != held:
@@ -604,9 +657,11 @@ def _train_agent(name: str, zarr_root: str, teacher: str, run_dir: str, tr: dict
                  progress: bool, student_from: str | None = None) -> str:
     """Train one study agent (study_agent_config) for `steps`; writes `done` beside the checkpoints when finished."""
     cfg_a = study_agent_config(name, tr, steps, student_from)
+    choose = tr.get("choose")
     train(cfg_a, zarr_root, teacher, run_dir, max_steps=steps,
           batch_size=cfg_a.batch_size, resume=True, progress=progress,
-          workers=int(tr.get("loader_workers", 1)), threads=tr.get("threads"), device=tr.get("device", "cpu"))
+          workers=int(tr.get("loader_workers", 1)), threads=tr.get("threads"), device=tr.get("device", "cpu"),
+          keep_every=keep_every(steps, choose["checkpoints"]) if choose else None)
     (Path(run_dir) / "done").write_text("trained\n")
     return run_dir
 

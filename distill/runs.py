@@ -11,7 +11,7 @@ they compute:
     RUN/curves/<name>.png one PNG per plotted key: train per step (raw and a running mean) and validation
     RUN/last.pt          the resumable state (weights, optimizer, step, RNG states, ...), written atomically
     RUN/best.pt          distillation: the lowest validation loss (weights only)
-    RUN/steps/step-NNNNNN.pt distillation with keep_every: the weights at every K-th step (weights only), kept
+    RUN/steps/step-NNNNNN.pt distillation with keep_every: the weights at every K-th step and the last (weights only), kept
                          for choosing a checkpoint afterwards, e.g. by driving each closed loop
     RUN/teacher.pt       teacher BC: the teacher checkpoint the other commands read
     RUN/summary.json     distillation: the run's summary

@@ -170,8 +170,9 @@ def train(config: DistillConfig, data: str | os.PathLike, teacher: str | os.Path
     `nonfinite`: a batch holding NaN/inf stops the run ("stop": NonFiniteValueError naming the field, the
     episode and the frame, after saying which checkpoint is kept) or is dropped ("skip": the step is counted,
     the weights are not updated; validation leaves it out); under DDP every rank takes the same decision.
-    `keep_every`: also keep the weights of every K-th step as RUN/steps/step-NNNNNN.pt (weights only, as best.pt;
-    an agent drives any of them), to choose a checkpoint afterwards by something other than validation loss."""
+    `keep_every`: also keep the weights of every K-th step and of the last as RUN/steps/step-NNNNNN.pt (weights
+    only, as best.pt; an agent drives any of them), to choose a checkpoint afterwards by something other than
+    validation loss."""
     if nonfinite not in ("stop", "skip"):
         raise TrainError(f"nonfinite must be 'stop' or 'skip', got {nonfinite!r}")
     if keep_every is not None and keep_every < 1:
@@ -497,7 +498,7 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
                         improved = math.isfinite(last_val["total"]) and (best_val is None
                                                                          or last_val["total"] < best_val)
                         best_val = last_val["total"] if improved else best_val
-                keep = keep_every is not None and step % keep_every == 0
+                keep = keep_every is not None and (step % keep_every == 0 or finished)
                 if step % checkpoint_every == 0 or end_of_epoch or finished or improved or keep:
                     save(best=improved, keep=keep)
                     # plotting costs about a second: at the end, and at checkpoints a minute apart

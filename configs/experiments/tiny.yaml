@@ -26,6 +26,7 @@ train:
   recipe: {student_gradient: seg}
   # the student + frozen teacher's run first (its own length), then DriveAdapter on its student, frozen
   shared_student: {agent: student_frozen_teacher, max_steps: 4}
+  choose: {checkpoints: 2, episodes: 1}  # each run keeps 2 checkpoints; the better on 1 val episode is evaluated
 agents: [student_frozen_teacher, driveadapter]
 student_dagger: {agents: [driveadapter], episodes: 1, rounds: 2}
 eval:

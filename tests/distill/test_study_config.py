@@ -174,3 +174,28 @@ def test_a_bad_shared_student_section_is_refused_at_load(tmp_path, section, need
                                  "train": {"shared_student": section}}))
     with pytest.raises(ConfigError, match=needle):
         load(str(p))
+
+
+@pytest.mark.parametrize("section, needle", [({"checkpoints": 3, "episodes": 2, "every": 4}, "unknown key.*every"),
+                                             ({"checkpoints": 0, "episodes": 2}, "checkpoints must be an integer"),
+                                             ({"checkpoints": 3, "episodes": True}, "episodes must be an integer"),
+                                             ({"checkpoints": 3}, "episodes must be an integer"),
+                                             ({"checkpoints": 3, "episodes": 2, "split": "eval"},
+                                              "the split the study reports on")])
+def test_a_bad_choose_section_is_refused_in_one_line(section, needle):
+    exp = load_experiment("tiny")
+    from distill.pipeline import ExperimentConfig
+    from schemas.config_loader import build
+
+    with pytest.raises(ConfigError, match=needle):
+        build(ExperimentConfig, {**exp, "train": {**exp["train"], "choose": section}}, "x")
+
+
+def test_choose_keeps_evenly_spaced_checkpoints_the_last_among_them():
+    from distill.pipeline import keep_every
+
+    assert load_experiment("tiny")["train"]["choose"] == {"checkpoints": 2, "episodes": 1, "split": "val"}
+    for steps, n, kept in ((240, 6, [40, 80, 120, 160, 200, 240]), (1000, 6, [167, 334, 501, 668, 835, 1000]),
+                           (3, 2, [2, 3]), (4, 2, [2, 4]), (2, 5, [1, 2])):
+        k = keep_every(steps, n)
+        assert sorted({s for s in range(1, steps + 1) if s % k == 0} | {steps}) == kept, (steps, n)

@@ -135,11 +135,12 @@ def test_keep_every_keeps_each_kth_steps_weights_and_an_agent_drives_them(collec
     train(tiny_config(epochs=4, batch_size=2), collection.root, collection.teacher, out, max_steps=5,
           keep_every=2, val_fraction=0.0, **FAST)
     kept = sorted(p.name for p in (out / "steps").iterdir())
-    assert kept == ["step-000002.pt", "step-000004.pt"]  # step 5 (the end) is last.pt's, not a multiple of 2
+    assert kept == ["step-000002.pt", "step-000004.pt", "step-000005.pt"]  # every 2nd, and the last
     ckpts = {n: load_checkpoint(out / "steps" / n) for n in kept}
-    assert [c["step"] for c in ckpts.values()] == [2, 4]
+    assert [c["step"] for c in ckpts.values()] == [2, 4, 5]
     assert all("optimizer" not in c and "rng" not in c for c in ckpts.values())  # weights only
     last = load_checkpoint(out / "last.pt")
+    assert all(torch.equal(v, ckpts["step-000005.pt"]["model"][k]) for k, v in last["model"].items())
     changed = [k for k, v in last["model"].items() if not torch.equal(v, ckpts["step-000004.pt"]["model"][k])]
     assert changed  # step 5 trained on after the kept step 4
     assert any(not torch.equal(v, ckpts["step-000004.pt"]["model"][k])

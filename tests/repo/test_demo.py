@@ -83,9 +83,23 @@ def test_tiny_study_end_to_end(tmp_path):
     for key in ("git_sha", "wall_time_s", "machine", "stage_seconds", "episodes_per_agent", "agents",
                 "paired_deltas_vs_driveadapter", "bootstrap"):
         assert key in s, key
-    assert set(s["stage_seconds"]) == {"teacher", "distill_data", "train", "student_dagger", "eval"}
+    assert set(s["stage_seconds"]) == {"teacher", "distill_data", "train", "student_dagger", "choose", "eval"}
     assert s["train"]["shared_student"] == {"agent": "student_frozen_teacher", "max_steps": 4,
                                             "sharing": ["driveadapter"]}
+    # train.choose: every run kept 2 checkpoints (its last among them), each drove 1 val episode, and the row
+    # drove the better one (chosen.pt, a copy of it) on eval
+    chosen = s["train"]["choose"].pop("chosen_step")
+    assert s["train"]["choose"] == {"checkpoints": 2, "episodes": 1, "split": "val"}
+    assert sorted(chosen) == ["driveadapter", "driveadapter+sdagger1", "driveadapter+sdagger2", "student_frozen_teacher"]
+    for name, step in chosen.items():
+        run_dir = out / "runs" / name
+        kept = sorted(p.name for p in (run_dir / "steps").iterdir())
+        assert kept == (["step-000002.pt", "step-000004.pt"] if name == "student_frozen_teacher"
+                        else ["step-000002.pt", "step-000003.pt"]), (name, kept)
+        choice = json.loads((run_dir / "choice.json").read_text())
+        assert choice["settings"]["split"] == "val" and [r["episodes"] for r in choice["steps"]] == [1, 1]
+        assert choice["chosen"]["step"] == step
+        assert checkpoint_sha256(run_dir / "chosen.pt") == checkpoint_sha256(run_dir / "steps" / f"step-{step:06d}.pt")
     assert list(s["agents"]) == ["teacher+rule", "student_frozen_teacher", "driveadapter", "driveadapter+sdagger1", "driveadapter+sdagger2",
                                  "driveadapter+sdagger2+rule"]
     for a in s["agents"].values():
