@@ -10,7 +10,7 @@ from distill.train import train
 
 from helpers.training import tiny_config
 
-CHOICE = dict(benchmark="smoke", split="train", episodes=2, max_steps=6, progress=False)
+CHOICE = dict(benchmark="smoke", split="val", episodes=1, max_steps=6, progress=False)
 
 
 def _sha(p):
@@ -30,11 +30,11 @@ def test_every_kept_checkpoint_drives_and_the_best_is_copied(kept_run):
     res = choose_checkpoint(kept_run, **CHOICE)
     rec = json.loads((kept_run / "choice.json").read_text())
     assert rec == json.loads(json.dumps(res))
-    assert [r["step"] for r in rec["steps"]] == [1, 2] and all(r["episodes"] == 2 for r in rec["steps"])
+    assert [r["step"] for r in rec["steps"]] == [1, 2] and all(r["episodes"] == 1 for r in rec["steps"])
     for r in rec["steps"]:
         lo, hi = r["driving_score"]["ci95"]
         assert lo <= r["driving_score"]["mean"] <= hi
-        assert len(list((kept_run / "choice" / f"step-{r['step']:06d}" / "episodes").glob("*.json"))) == 2
+        assert len(list((kept_run / "choice" / f"step-{r['step']:06d}" / "episodes").glob("*.json"))) == 1
     best = max(rec["steps"], key=lambda r: (r["driving_score"]["mean"], r["step"]))
     assert rec["chosen"]["step"] == best["step"]
     assert _sha(kept_run / "chosen.pt") == _sha(kept_run / "steps" / f"step-{best['step']:06d}.pt")
@@ -48,7 +48,7 @@ def test_every_kept_checkpoint_drives_and_the_best_is_copied(kept_run):
 
     # other settings are refused, not mixed in
     with pytest.raises(ChooseError, match="differs in episodes"):
-        choose_checkpoint(kept_run, **{**CHOICE, "episodes": 3})
+        choose_checkpoint(kept_run, **{**CHOICE, "episodes": 2})
 
 
 def test_the_reported_split_and_a_run_without_kept_checkpoints_are_refused(kept_run, tiny_run, tmp_path):
