@@ -22,7 +22,6 @@ import functools
 import json
 import os
 import re
-import shutil
 from pathlib import Path
 
 from schemas.errors import DrivekitError, NotFoundError
@@ -98,9 +97,7 @@ def choose_checkpoint(run: str | os.PathLike, *, benchmark: str = "default", spl
                                               indent=2).encode())
     best = max(steps, key=lambda r: (r["driving_score"]["mean"], r["step"]))
     chosen = root / "chosen.pt"
-    tmp = chosen.with_name(chosen.name + ".partial")
-    shutil.copyfile(root / best["checkpoint"], tmp)
-    os.replace(tmp, chosen)
+    atomic_write_bytes(chosen, (root / best["checkpoint"]).read_bytes())
     result = {"settings": settings, "steps": steps, "chosen": {"step": best["step"], "checkpoint": best["checkpoint"],
                                                                "path": chosen.name}}
     atomic_write_bytes(record, json.dumps(result, indent=2).encode())

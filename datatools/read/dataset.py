@@ -165,34 +165,26 @@ class DriveDataset(TorchDataset):
         """The batch in the order asked: rows asked out of storage order (uniform batches) and history windows
         are gathered. `shared` (a DataLoader worker): every tensor of the batch goes into one shared-memory
         arena of the batch's size, made once (torch would otherwise make a shared-memory file per tensor)."""
-        plan = {}  # name -> the row positions to gather (None: the value as it is)
+        out = dict.fromkeys(vals)  # the batch's keys in the read's order
+        plan = {}  # tensor name -> the row positions to gather (None: the value as it is)
         for k, v in vals.items():
             w = where[k]
-            if w is None or isinstance(v, list) or _in_storage_order(w, len(v)):
-                plan[k] = None  # pad masks, values already in batch order, strings, reads that are the batch
+            if isinstance(v, list):  # strings
+                out[k] = v if w is None else [[v[j] for j in row] if np.ndim(row) else v[row] for row in w]
+            elif w is None or _in_storage_order(w, len(v)):
+                plan[k] = None  # pad masks, values already in batch order, reads that are the batch
             else:
                 plan[k] = np.asarray(w)
-        out = {}
-        for k, v in vals.items():
-            if isinstance(v, list):
-                w = where[k]
-                out[k] = v if w is None else [[v[j] for j in row] if np.ndim(row) else v[row] for row in w]
-        tensors = [k for k in vals if k not in out]
         if not shared:
-            for k in tensors:
-                out[k] = vals[k] if plan[k] is None else _take(vals[k], plan[k])
+            for k, rows in plan.items():
+                out[k] = vals[k] if rows is None else _take(vals[k], rows)
             return out
-        shapes = {k: tuple(vals[k].shape) if plan[k] is None else tuple(plan[k].shape) + tuple(vals[k].shape[1:])
-                  for k in tensors}
-        arena = _Arena(sum(_Arena.nbytes(shapes[k], vals[k].dtype) for k in tensors))
-        for k in tensors:
-            v, dst = vals[k], arena.take(shapes[k], vals[k].dtype)
-            if plan[k] is None:
-                dst.copy_(v)
-            else:
-                rows = torch.from_numpy(plan[k].reshape(-1).astype(np.int64, copy=False))
-                torch.index_select(v, 0, rows, out=dst.view((rows.numel(),) + tuple(v.shape[1:])))
-            out[k] = dst
+        shapes = {k: tuple(vals[k].shape) if rows is None else tuple(rows.shape) + tuple(vals[k].shape[1:])
+                  for k, rows in plan.items()}
+        arena = _Arena(sum(_Arena.nbytes(shapes[k], vals[k].dtype) for k in plan))
+        for k, rows in plan.items():
+            dst = arena.take(shapes[k], vals[k].dtype)
+            out[k] = dst.copy_(vals[k]) if rows is None else _take(vals[k], rows, out=dst)
         return out
 
     def read_batch(self, indices) -> dict:
@@ -227,46 +219,45 @@ class DriveDataset(TorchDataset):
         return got[0]
 
 
-def _take(v: torch.Tensor, rows) -> torch.Tensor:
-    """v's rows at `rows` (any shape of row positions; the result has that shape in front of v's own rows).
-    index_select copies whole rows: indexing with a tensor (v[idx]) gathers element by element, 2-10x slower
-    for the big uint8 and float fields."""
+def _take(v: torch.Tensor, rows, out: torch.Tensor | None = None) -> torch.Tensor:
+    """v's rows at `rows` (any shape of row positions; the result has that shape in front of v's own rows), into
+    `out` when given. index_select copies whole rows: indexing with a tensor (v[idx]) gathers element by element,
+    2-10x slower for the big uint8 and float fields."""
     rows = np.asarray(rows)
-    flat = torch.index_select(v, 0, torch.from_numpy(rows.reshape(-1).astype(np.int64, copy=False)))
-    return flat.view(tuple(rows.shape) + tuple(v.shape[1:]))
+    flat = torch.from_numpy(rows.reshape(-1).astype(np.int64, copy=False))
+    shape = tuple(rows.shape) + tuple(v.shape[1:])
+    if out is None:
+        return torch.index_select(v, 0, flat).view(shape)
+    torch.index_select(v, 0, flat, out=out.view((flat.numel(),) + tuple(v.shape[1:])))
+    return out
 
 
 class _Arena:
-    """Shared-memory tensors for one batch carved out of a few big segments: one shared-memory file and
-    mapping per batch (its size hinted by the caller) instead of one per field (torch's per-tensor cost on
-    the way to the main process). A segment is created in shared memory directly, as torch's own collate
+    """Shared-memory tensors for one batch carved out of one segment of the batch's size (`nbytes` summed over
+    its tensors): one shared-memory file and mapping per batch instead of one per field (torch's per-tensor cost
+    on the way to the main process). The segment is created in shared memory directly, as torch's own collate
     does: `tensor.share_memory_()` would allocate it privately first and copy it over (about 3x the CPU)."""
 
-    SEGMENT = 64 << 20
+    ALIGN = 64
 
-    def __init__(self, hint: int = 0):
-        self.buf: torch.Tensor | None = None
-        self.off = 0
-        self.hint = int(hint)
-
-    @staticmethod
-    def _segment(nbytes: int) -> torch.Tensor:
+    def __init__(self, nbytes: int):
         empty = torch.empty(0, dtype=torch.uint8)
-        return empty.new(empty._typed_storage()._new_shared(nbytes))
+        self.buf = empty.new(empty._typed_storage()._new_shared(max(int(nbytes), self.ALIGN)))
+        self.off = 0
 
     @staticmethod
-    def nbytes(shape, dtype: torch.dtype) -> int:
-        """Bytes `take` uses for a tensor of this shape (64-byte aligned)."""
-        n = int(np.prod(shape, dtype=np.int64)) * torch.empty((), dtype=dtype).element_size()
-        return (n + 63) // 64 * 64
+    def _raw(shape, dtype: torch.dtype) -> int:
+        return int(np.prod(shape, dtype=np.int64)) * torch.empty((), dtype=dtype).element_size()
+
+    @classmethod
+    def nbytes(cls, shape, dtype: torch.dtype) -> int:
+        """Bytes `take` uses for a tensor of this shape (aligned, so every tensor starts on a 64-byte boundary)."""
+        return -(-cls._raw(shape, dtype) // cls.ALIGN) * cls.ALIGN
 
     def take(self, shape, dtype: torch.dtype) -> torch.Tensor:
-        n = int(np.prod(shape, dtype=np.int64)) * torch.empty((), dtype=dtype).element_size()
-        if self.buf is None or self.off + n > len(self.buf):
-            self.buf = self._segment(max(self.hint if self.buf is None else self.SEGMENT, n, 64))
-            self.off = 0
-        t = self.buf[self.off:self.off + n].view(dtype).view(shape)
-        self.off += (n + 63) // 64 * 64
+        n = self._raw(shape, dtype)
+        t = self.buf[self.off:self.off + n].view(dtype).view(shape)  # a segment too small fails here, loudly
+        self.off += self.nbytes(shape, dtype)
         return t
 
 

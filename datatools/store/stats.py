@@ -97,9 +97,7 @@ class _Acc:
             return
         s, ss, lo, hi = _moments(v)
         n = np.full(v.shape[0], v.shape[1], np.int64)
-        nz = None
-        if self.occupancy:  # values of 0/1 only: the nonzero count is the sum
-            nz = s.astype(np.int64) if v.dtype in (np.uint8, np.bool_) and hi.max() <= 1 else _nonzero_per_row(v)
+        nz = _nonzero_per_row(v) if self.occupancy else None
         if self.count is None:
             self.count, self.sum, self.sumsq, self.min, self.max, self.nonzero = n, s, ss, lo, hi, nz
             return

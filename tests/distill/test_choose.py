@@ -1,20 +1,16 @@
 """distill.choose: every kept checkpoint of a real tiny run drives real highway-env episodes; the best is copied."""
-import hashlib
 import json
 
 import pytest
 from typer.testing import CliRunner
 
 from distill.choose import ChooseError, choose_checkpoint, kept_checkpoints
+from distill.teacher.checkpoint import checkpoint_sha256
 from distill.train import train
 
 from helpers.training import tiny_config
 
 CHOICE = dict(benchmark="smoke", split="val", episodes=1, max_steps=6, progress=False)
-
-
-def _sha(p):
-    return hashlib.sha256(p.read_bytes()).hexdigest()
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +33,8 @@ def test_every_kept_checkpoint_drives_and_the_best_is_copied(kept_run):
         assert len(list((kept_run / "choice" / f"step-{r['step']:06d}" / "episodes").glob("*.json"))) == 1
     best = max(rec["steps"], key=lambda r: (r["driving_score"]["mean"], r["step"]))
     assert rec["chosen"]["step"] == best["step"]
-    assert _sha(kept_run / "chosen.pt") == _sha(kept_run / "steps" / f"step-{best['step']:06d}.pt")
+    kept = kept_run / "steps" / f"step-{best['step']:06d}.pt"
+    assert checkpoint_sha256(kept_run / "chosen.pt") == checkpoint_sha256(kept)
     assert (kept_run / "choice.png").stat().st_size > 0
 
     # again with the same settings: nothing is driven again, the same choice comes back
