@@ -74,14 +74,18 @@ def row_name(row: str) -> str:
     return ROW_NAMES.get(row, row)
 
 
+def _refuse_unknown_keys(section: str, d: dict, known: set, name: str) -> None:
+    """One line naming the keys of experiment `name`'s `section` that no stage reads."""
+    stray = set(d) - known
+    if stray:
+        raise ConfigError(f"experiment {name!r}: {section} has unknown key(s) {', '.join(sorted(stray))} "
+                          f"(known: {', '.join(sorted(known))})")
+
+
 def student_dagger_section(sd: dict, agents: list, name: str) -> dict:
     """The experiment's `student_dagger:` section, checked: agents (trained agents of this experiment that drive
     and are trained again), episodes per round, teacher_prob, rounds."""
-    known = {"agents", "episodes", "teacher_prob", "rounds"}
-    stray = set(sd) - known
-    if stray:
-        raise ConfigError(f"experiment {name!r}: student_dagger has unknown key(s) {', '.join(sorted(stray))} "
-                          f"(known: {', '.join(sorted(known))})")
+    _refuse_unknown_keys("student_dagger", sd, {"agents", "episodes", "teacher_prob", "rounds"}, name)
     try:
         out = {"agents": [str(a) for a in sd.get("agents") or []], "episodes": int(sd.get("episodes", 36)),
                "teacher_prob": float(sd.get("teacher_prob", 0.3)), "rounds": int(sd.get("rounds", 1))}
@@ -100,11 +104,7 @@ def student_dagger_section(sd: dict, agents: list, name: str) -> dict:
 def shared_student_section(ss: dict, agents: list, name: str) -> dict:
     """The experiment's `train.shared_student:` section, checked: agent (an agent of this experiment whose student
     the others share; trained first) and max_steps (its own run's length)."""
-    known = {"agent", "max_steps"}
-    stray = set(ss) - known
-    if stray:
-        raise ConfigError(f"experiment {name!r}: train.shared_student has unknown key(s) {', '.join(sorted(stray))} "
-                          f"(known: {', '.join(sorted(known))})")
+    _refuse_unknown_keys("train.shared_student", ss, {"agent", "max_steps"}, name)
     if ss.get("agent") not in agents:
         raise ConfigError(f"experiment {name!r}: train.shared_student.agent must name an agent of the experiment "
                           f"(got {ss.get('agent')!r})")
@@ -122,11 +122,7 @@ def choose_section(c: dict, name: str, eval_split: str) -> dict:
     """The experiment's `train.choose:` section, checked: every study run keeps `checkpoints` evenly spaced
     checkpoints (its last among them), each is driven on `episodes` episodes of `split` (default val), and the
     row is evaluated with the best (distill/choose.py). The split the study reports on is refused."""
-    known = {"checkpoints", "episodes", "split"}
-    stray = set(c) - known
-    if stray:
-        raise ConfigError(f"experiment {name!r}: train.choose has unknown key(s) {', '.join(sorted(stray))} "
-                          f"(known: {', '.join(sorted(known))})")
+    _refuse_unknown_keys("train.choose", c, {"checkpoints", "episodes", "split"}, name)
     out = {"split": str(c.get("split", "val"))}
     for key in ("checkpoints", "episodes"):
         v = c.get(key)
@@ -395,16 +391,15 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
     # 4c. each run's checkpoint chosen by driving on another split (train.choose) --------------------------------
     ev = exp["eval"]
     choose = tr.get("choose")
+    n_choose = _scaled(choose["episodes"], scale) if choose else 0
     chosen: dict = {}
     if choose:
         clock.stage("choose")
         for name, run in runs.items():
-            n_kept = len(kept_checkpoints(run))
-            log(f"[4/5] choosing {row_name(name)}'s checkpoint: {n_kept} kept, each driven on "
-                f"{_scaled(choose['episodes'], scale)} {bench}/{choose['split']} episodes")
-            c = choose_checkpoint(run, benchmark=bench, split=choose["split"],
-                                  episodes=_scaled(choose["episodes"], scale), max_steps=ev.get("max_steps"),
-                                  use_rule=False, workers=workers, progress=progress)
+            log(f"[4/5] choosing {row_name(name)}'s checkpoint: {len(kept_checkpoints(run))} kept, each driven on "
+                f"{n_choose} {bench}/{choose['split']} episodes")
+            c = choose_checkpoint(run, benchmark=bench, split=choose["split"], episodes=n_choose,
+                                  max_steps=ev.get("max_steps"), use_rule=False, workers=workers, progress=progress)
             chosen[name] = c["chosen"]["step"]
             log(f"      chose step {chosen[name]} of {Path(run).name}")
         clock.stage("eval")
@@ -469,7 +464,7 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
                       "shared_student": ({"agent": tr["shared_student"]["agent"],
                                           "max_steps": agent_steps(exp, tr["shared_student"]["agent"], scale),
                                           "sharing": sorted(student_from)} if tr.get("shared_student") else None),
-                      "choose": ({**choose, "episodes": _scaled(choose["episodes"], scale), "chosen_step": chosen}
+                      "choose": ({**choose, "episodes": n_choose, "chosen_step": chosen}
                                  if choose else None)},
             "student_dagger_config": ({**exp["student_dagger"], "episodes": _scaled(exp["student_dagger"]["episodes"], scale)}
                                if exp.get("student_dagger") else None),
