@@ -10,6 +10,10 @@
 #                                       ones killed now move to its killed count, the rest of it stays
 #                                       (RECHECK_UNJUDGED=1 as well: only those results/mutation/why.json
 #                                       does not judge)
+#   SAMPLE=60 scripts/mutation.sh train a seeded random sample of 60 of the module's mutants (SEED, default 0),
+#                                       for a module too slow to run whole here; its summary is
+#                                       results/mutation/train-sample.json, scored with a 95% interval
+#                                       (with RECHECK=1: that sample's survivors again)
 #
 # Env: PYTHON   the interpreter with drivekit's stack and mutmut (default .venv/bin/python;
 #               pip install -c constraints.txt -e ".[mutation]")
@@ -67,15 +71,27 @@ for name in "${names[@]}"; do
     echo "use_git_change_detection = false"
   } > "$work/setup.cfg"
   mkdir -p "$OUT/$name"
-  only=(); recheck=()
+  only=(); recheck=(); sample=(); label=$name
+  [ -n "${SAMPLE:-}" ] && label="$name-sample"
   if [ -n "${RECHECK:-}" ]; then
-    mapfile -t only < <("$PY" "$ROOT/scripts/mutation_report.py" survivors "$SUMMARY/$name.json" \
+    mapfile -t only < <("$PY" "$ROOT/scripts/mutation_report.py" survivors "$SUMMARY/$label.json" \
                         ${RECHECK_UNJUDGED:+--unjudged})
-    recheck=(--recheck-into "$SUMMARY/$name.json")
-    echo "== $name: rechecking the ${#only[@]} survivors of $SUMMARY/$name.json"
+    recheck=(--recheck-into "$SUMMARY/$label.json")
+    echo "== $name: rechecking the ${#only[@]} survivors of $SUMMARY/$label.json"
+  fi
+  start=$(date +%s)
+  if [ -n "${SAMPLE:-}" ] && [ -z "${RECHECK:-}" ]; then
+    # first generate every mutant and record which tests reach which function, running none (no name
+    # matches, so mutmut stops after that with an error of its own); then draw the sample from the names
+    (cd "$work" && env PYTHONPATH="$work" MPLBACKEND=Agg OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 \
+        "$MUTMUT" run --max-children "$JOBS" "generate-only-no-such-mutant") > "$OUT/$name/generate.log" 2>&1 || true
+    meta="$work/mutants/${MODULE[$name]}.meta"
+    [ -f "$meta" ] || { echo "error: $name: mutmut made no mutants (see $OUT/$name/generate.log)" >&2; exit 1; }
+    mapfile -t only < <("$PY" "$ROOT/scripts/mutation_report.py" sample "$meta" --n "$SAMPLE" --seed "${SEED:-0}")
+    sample=(--sample "$SAMPLE" --seed "${SEED:-0}")
+    echo "== $name: a random sample of ${#only[@]} mutants (seed ${SEED:-0})"
   fi
   echo "== $name: ${MODULE[$name]} against ${TESTS[$name]} ($JOBS at once)"
-  start=$(date +%s)
   rc=0
   (cd "$work" && env PYTHONPATH="$work" MPLBACKEND=Agg OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 \
       "$MUTMUT" run --max-children "$JOBS" "${only[@]}") > "$OUT/$name/run.log" 2>&1 || rc=$?
@@ -83,8 +99,8 @@ for name in "${names[@]}"; do
   [ -d "$work/mutants" ] || { echo "error: $name: mutmut made no mutants (see $OUT/$name/run.log)" >&2; exit 1; }
   rm -rf "$OUT/$name/mutants"; mkdir -p "$OUT/$name/mutants"
   (cd "$work/mutants" && find . \( -name '*.meta' -o -name mutmut-stats.json \) -print0 | xargs -0 cp --parents -t "$OUT/$name/mutants")
-  (cd "$work" && "$PY" "$ROOT/scripts/mutation_report.py" summarize --name "$name" --module "${MODULE[$name]}" \
+  (cd "$work" && "$PY" "$ROOT/scripts/mutation_report.py" summarize --name "$label" --module "${MODULE[$name]}" \
       --tests "${TESTS[$name]}" --elapsed "$elapsed" --jobs "$JOBS" --exit-code "$rc" \
-      --out "$SUMMARY/$name.json" "${recheck[@]}")
+      --out "$SUMMARY/$label.json" "${recheck[@]}" "${sample[@]}")
   rm -rf "$work"
 done

@@ -3,6 +3,10 @@
     python scripts/mutation_report.py summarize --name N --module M --tests T ... --out results/mutation/N.json
         (run by scripts/mutation.sh inside the run's scratch copy: it reads mutmut's own mutants/*.meta)
     python scripts/mutation_report.py survivors results/mutation/N.json [--unjudged]   (names, one a line)
+    python scripts/mutation_report.py sample mutants/M.meta --n 60 --seed 0
+        (a seeded random sample of the module's mutant names, one a line: scripts/mutation.sh's SAMPLE mode)
+    python scripts/mutation_report.py summarize ... --sample 60 --seed 0
+        (the summary of such a run: the score is over the sample, with its 95% Wilson interval)
     python scripts/mutation_report.py summarize ... --recheck-into results/mutation/N.json
         (a run of only that summary's survivors, after new tests: each one the rerun kills leaves the
         survivors and counts as killed; everything else of the summary stays as it was)
@@ -16,7 +20,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import random
 import sys
 from collections import Counter
 from datetime import datetime, timezone
@@ -38,6 +44,27 @@ def changed_line(diff: str) -> str:
     if old and not new:
         return f"`{old[0]}` removed"
     return f"`{old[0] if old else ''}` -> `{new[0] if new else ''}`"
+
+
+def wilson_interval(caught: int, n: int, z: float = 1.96) -> list[float]:
+    """The 95% Wilson score interval of a proportion caught/n, in per cent (a sample's score as an estimate of the
+    whole module's)."""
+    if n == 0:
+        return [0.0, 100.0]
+    p = caught / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [round(100 * max(0.0, centre - half), 1), round(100 * min(1.0, centre + half), 1)]
+
+
+def sample(args) -> None:
+    """A seeded random sample of the mutant names in a mutmut .meta file (sorted first, so the draw depends only
+    on the names and the seed)."""
+    names = sorted(json.loads(Path(args.meta).read_text())["exit_code_by_key"])
+    if not names:
+        sys.exit(f"error: {args.meta}: no mutants")
+    for name in random.Random(args.seed).sample(names, min(args.n, len(names))):
+        print(name)
 
 
 def summarize(args) -> None:
@@ -77,6 +104,9 @@ def summarize(args) -> None:
         "finished_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
         "survivors": survivors,
     }
+    if args.sample:
+        summary["sample"] = {"drawn": tested, "of": total, "seed": args.seed,
+                             "score_ci95_pct": wilson_interval(caught, tested)}
     if args.recheck_into:
         summary = recheck(json.loads(Path(args.recheck_into).read_text()), status, args.elapsed)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -106,6 +136,8 @@ def recheck(old: dict, status: dict, elapsed: int) -> dict:
         out[key[now]] += n
     tested = out["mutants"] - out["not_checked"] - out.get("other", {}).get("skipped", 0)
     out["score_pct"] = round(100.0 * (out["killed"] + out["timeout"]) / tested, 1) if tested else None
+    if "sample" in out:
+        out["sample"] = {**out["sample"], "score_ci95_pct": wilson_interval(out["killed"] + out["timeout"], tested)}
     out["survivors"] = keep
     out["rechecks"] = [*old.get("rechecks", []), {
         "finished_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"), "survivors_run": sum(status.get(m["name"], "not checked") != "not checked" for m in old["survivors"]),
@@ -131,7 +163,13 @@ def readme_section(summaries: list[dict], why: dict) -> str:
                      f" {s['tests_seconds']} s ({s['tests_run']} tests) | {s['wall_seconds']} s | {s['finished_utc']} |")
     runs = sorted({(s["tool"], s["jobs"], s["cpus"]) for s in summaries})
     for s in summaries:
-        if s["not_checked"]:
+        if "sample" in s:
+            lo, hi = s["sample"]["score_ci95_pct"]
+            lines += ["", f"{s['name']}: a seeded random sample of {s['sample']['drawn']} of the {s['mutants']} mutants"
+                          f" (`SAMPLE={s['sample']['drawn']} SEED={s['sample']['seed']} scripts/mutation.sh"
+                          f" {s['name'].removesuffix('-sample')}`), every one run; as an estimate of the whole"
+                          f" module's score: {s['score_pct']}% [{lo}, {hi}] (95% Wilson interval)."]
+        elif s["not_checked"]:
             lines += ["", f"{s['name']}: the run was stopped with {s['not_checked']} of {s['mutants']} mutants not run;"
                           " mutmut runs the mutants with the fastest tests first, so the score covers those, not a"
                           " random sample."]
@@ -140,7 +178,7 @@ def readme_section(summaries: list[dict], why: dict) -> str:
             lines += ["", f"{s['name']}: {r['survivors_run']} of its survivors were run again on {r['finished_utc']} UTC"
                           f" after new tests (`RECHECK=1 scripts/mutation.sh {s['name']}`): {r['now_caught']} now caught,"
                           " counted as killed above."]
-    missing = [n for n in ORDER if n not in {s["name"] for s in summaries}]
+    missing = [n for n in ORDER if n not in {s["name"].removesuffix("-sample") for s in summaries}]
     if missing:
         lines += ["", f"Not measured yet: {', '.join(missing)} (`scripts/mutation.sh {' '.join(missing)}`)."]
     lines.append("")
@@ -167,7 +205,8 @@ def readme(args) -> None:
         sys.exit(f"error: {folder}: no summaries (run scripts/mutation.sh first)")
     why_file = folder / "why.json"
     why = json.loads(why_file.read_text()) if why_file.exists() else {}
-    summaries = [found[n] for n in ORDER if n in found] + [v for k, v in sorted(found.items()) if k not in ORDER]
+    order = [m for n in ORDER for m in (n, f"{n}-sample")]
+    summaries = [found[n] for n in order if n in found] + [v for k, v in sorted(found.items()) if k not in order]
     text = Path(args.readme).read_text()
     if BEGIN not in text or END not in text:
         sys.exit(f"error: {args.readme}: no mutation markers ({BEGIN} ... {END})")
@@ -188,16 +227,22 @@ def main() -> None:
     s.add_argument("--jobs", type=int, required=True)
     s.add_argument("--exit-code", type=int, default=0)
     s.add_argument("--out", required=True)
+    s.add_argument("--sample", type=int, default=None, help="the run was a random sample of this many mutants")
+    s.add_argument("--seed", type=int, default=0)
     s.add_argument("--recheck-into", default=None,
                    help="this run was only that summary's survivors: update it (see the module docstring)")
     v = sub.add_parser("survivors")
     v.add_argument("summary")
     v.add_argument("--unjudged", action="store_true", help="only those why.json says nothing of")
+    d = sub.add_parser("sample")
+    d.add_argument("meta")
+    d.add_argument("--n", type=int, required=True)
+    d.add_argument("--seed", type=int, default=0)
     r = sub.add_parser("readme")
     r.add_argument("--summaries", default="results/mutation")
     r.add_argument("--readme", default="README.md")
     args = ap.parse_args()
-    {"summarize": summarize, "survivors": survivors, "readme": readme}[args.cmd](args)
+    {"summarize": summarize, "survivors": survivors, "sample": sample, "readme": readme}[args.cmd](args)
 
 
 if __name__ == "__main__":
