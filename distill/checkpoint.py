@@ -26,7 +26,7 @@ CHECKPOINT_FORMAT = "drivekit.distill"
 CHECKPOINT_VERSION = 1
 LAST, BEST = RunFolder.LAST, RunFolder.BEST
 # what only a resume needs: kept in last.pt, left out of best.pt (the optimizer state is twice the weights)
-RESUME_ONLY = ("optimizer", "scheduler", "rng")
+RESUME_ONLY = ("optimizer", "scheduler", "rng", "trained_model", "weight_average")
 
 
 class DistillCheckpointError(DrivekitError):

@@ -36,6 +36,11 @@ class OptimConfig:
     # the schedule's (and the run's) length in optimizer steps; 0: the recipe's epochs x steps per epoch. A short
     # run (the study's) sets it, so that its cosine reaches the end instead of stopping near the peak lr
     schedule_steps: int = 0
+    # an exponential moving average of the weights (parameters and buffers, e.g. BatchNorm's statistics), updated
+    # after every optimizer step; 0: off. With it on, validation, best.pt, the kept steps and the weights an agent
+    # loads from last.pt are the average; last.pt keeps the trained weights too, for a resume. The first update
+    # copies the weights, so after n steps the first step's weights weigh ema_decay^(n-1) (0.98 over 240: 0.8%)
+    ema_decay: float = 0.0
 
 
 @dataclass
@@ -175,6 +180,8 @@ class DistillConfig:
             raise ConfigError(f"config {self.name!r}: optim.lr must be > 0")
         if not 0.0 <= self.optim.final_lr_fraction <= 1.0:
             raise ConfigError(f"config {self.name!r}: optim.final_lr_fraction must lie in [0, 1]")
+        if not 0.0 <= self.optim.ema_decay < 1.0:
+            raise ConfigError(f"config {self.name!r}: optim.ema_decay must lie in [0, 1) (0: off)")
         for k in ("warmup_steps", "schedule_steps"):
             if getattr(self.optim, k) < 0:
                 raise ConfigError(f"config {self.name!r}: optim.{k} must be >= 0")

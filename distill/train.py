@@ -33,6 +33,7 @@ from pathlib import Path
 
 import torch
 import torch.distributed as dist
+from torch.optim.swa_utils import AveragedModel
 from torch.utils.data import DataLoader, Sampler
 
 from datatools.read import DriveDataset
@@ -309,6 +310,21 @@ def validate(model: DistillModel, loader, config: DistillConfig, dev, term_names
     return {k: v / n for k, v in sums.items()} if n else {}
 
 
+def weight_average(model: torch.nn.Module, decay: float) -> AveragedModel | None:
+    """The exponential moving average of `model`'s weights (parameters and buffers; torch's AveragedModel): the
+    first update copies the weights, each later one moves the average by (1 - decay) towards them. None when
+    `decay` is 0 (off). Integer buffers (BatchNorm's batch counts) take the trained model's value."""
+    if not decay:
+        return None
+
+    def ema(avg: torch.Tensor, new: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+        if not avg.is_floating_point():
+            return new
+        return avg + (new - avg) * (1.0 - decay)
+
+    return AveragedModel(model, avg_fn=ema, use_buffers=True)
+
+
 def resumable_checkpoint(run: RunFolder, config: DistillConfig, teacher_sha: str, teacher_path: Path, world: int,
                          resume: bool, main: bool) -> dict | None:
     """The run's last.pt to continue from (None: a new run); refuses one of another config, teacher or world."""
@@ -386,6 +402,7 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
     optimizer = torch.optim.AdamW(params, lr=config.optim.lr, weight_decay=config.optim.weight_decay)
     total_steps = config.optim.schedule_steps or epochs * steps_per_epoch
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, total_steps, config.optim))
+    averaged = weight_average(model, config.optim.ema_decay)
     net = model
     if world > 1:
         probe = collate(train_ds.__getitems__(next(iter(sampler))))
@@ -393,7 +410,9 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
             model, find_unused_parameters=bool(parameters_without_gradient(model, batch_to(probe, dev), config)))
     step, best_val = 0, None
     if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
+        model.load_state_dict(ckpt.get("trained_model", ckpt["model"]))
+        if averaged is not None:
+            averaged.load_state_dict(ckpt["weight_average"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         set_rng_state(ckpt["rng"][rank] if isinstance(ckpt["rng"], list) else ckpt["rng"])
@@ -421,10 +440,13 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
         fixed["student_init"] = student_init
 
     def save(best: bool, keep: bool = False) -> None:
+        trained = {k: v.detach().cpu() for k, v in model.state_dict().items()}
         state = {"step": step, "epoch": step // steps_per_epoch, **fixed, "best_val": best_val,
-                 "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-                 "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                 "model": trained, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                  "rng": ranks.gather(rng_state()) if world > 1 else rng_state()}  # a collective: every rank
+        if averaged is not None:  # what drives is the average; the trained weights stay for a resume
+            state.update(model={k: v.detach().cpu() for k, v in averaged.module.state_dict().items()},
+                         trained_model=trained, weight_average=averaged.state_dict())
         if ranks.main:
             save_checkpoint(run.last, state)
             weights = {k: v for k, v in state.items() if k not in RESUME_ONLY}
@@ -470,6 +492,8 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
                                  else torch.zeros(()))
                     lr = scheduler.get_last_lr()[0]
                     optimizer.step()
+                    if averaged is not None:
+                        averaged.update_parameters(model)
                     scheduler.step()
                     step += 1
                     t_done = time.perf_counter()
@@ -490,7 +514,8 @@ def _train(config, data: str, teacher_path: Path, out: Path, *, epochs, max_step
                 finished = step >= stop
                 improved = False
                 if (step % eval_every == 0 or end_of_epoch or finished) and term_names is not None:
-                    last_val = validate(model, val_loader, config, dev, term_names, ranks, nan, step)
+                    last_val = validate(model if averaged is None else averaged.module, val_loader, config, dev,
+                                        term_names, ranks, nan, step)
                     if last_val:
                         log.write({"split": "val", "step": step, "epoch": epoch,
                                    **{f"loss/{k}": v for k, v in last_val.items()}})

@@ -150,6 +150,45 @@ def test_keep_every_keeps_each_kth_steps_weights_and_an_agent_drives_them(collec
         train(tiny_config(), collection.root, collection.teacher, tmp_path / "bad", max_steps=1, keep_every=0, **FAST)
 
 
+def test_the_weight_average_follows_the_trained_steps_drives_and_resumes_without_changing_training(
+        collection, tmp_path):
+    """optim.ema_decay: the average of the trained weights by its formula (from a plain run's every step), the
+    trained weights themselves untouched by it, the average in best.pt, the kept steps and last.pt's `model`, and
+    a resumed run ending on the uninterrupted one's average."""
+    kw = dict(val_fraction=0.4, **FAST)
+    plain = tmp_path / "plain"
+    train(tiny_config(epochs=4, batch_size=2), collection.root, collection.teacher, plain, max_steps=4, keep_every=1,
+          **kw)
+    steps = [load_checkpoint(plain / "steps" / f"step-{k:06d}.pt")["model"] for k in (1, 2, 3, 4)]
+    cfg = tiny_config(epochs=4, batch_size=2, optim={"lr": 1e-3, "ema_decay": 0.5})
+    avg = tmp_path / "avg"
+    train(cfg, collection.root, collection.teacher, avg, max_steps=4, keep_every=2, **kw)
+    last = load_checkpoint(avg / "last.pt")
+    for k, v in steps[-1].items():
+        assert torch.equal(last["trained_model"][k], v), k  # the average does not feed back into training
+    expect = {k: v.clone() for k, v in steps[0].items()}  # the first update copies, each later one moves by 0.5
+    for w in steps[1:]:
+        expect = {k: (e + (w[k] - e) * 0.5) if e.is_floating_point() else w[k] for k, e in expect.items()}
+    moved = [k for k in expect if not torch.equal(steps[-1][k], expect[k])]
+    assert moved  # the average differs from the last step's weights
+    for k, e in expect.items():
+        torch.testing.assert_close(last["model"][k], e, rtol=1e-5, atol=1e-6, msg=k)
+    kept = load_checkpoint(avg / "steps" / "step-000004.pt")
+    assert "trained_model" not in kept and "weight_average" not in kept
+    assert all(torch.equal(kept["model"][k], v) for k, v in last["model"].items())
+    assert "trained_model" not in load_checkpoint(avg / "best.pt")
+    val = [r for r in read_metrics(avg / "metrics.jsonl") if r["split"] == "val"]
+    plain_val = [r for r in read_metrics(plain / "metrics.jsonl") if r["split"] == "val"]
+    assert val[-1]["loss/total"] != plain_val[-1]["loss/total"]  # validation scores the average
+    cut = tmp_path / "cut"
+    train(cfg, collection.root, collection.teacher, cut, max_steps=3, **kw)
+    train(cfg, collection.root, collection.teacher, cut, max_steps=4, resume=True, **kw)
+    resumed = load_checkpoint(cut / "last.pt")
+    assert all(torch.equal(resumed["model"][k], v) for k, v in last["model"].items())
+    with pytest.raises(Exception, match="ema_decay"):
+        tiny_config(optim={"ema_decay": 1.0})
+
+
 def test_a_teacher_other_than_the_datasets_is_refused_with_the_featurize_command(collection, tmp_path):
     other = tmp_path / "other.pt"
     random_teacher(other, seed=1)
