@@ -32,6 +32,10 @@ def register(app: typer.Typer) -> None:
                                                  "OUT/steps/step-NNNNNN.pt (drive any with --agent distill:PATH)"),
         trim: bool = typer.Option(True, "--trim/--no-trim",
                                   help="train on outcome-trimmed frames (docs/reference.md#episode-trimming)"),
+        ema_decay: Optional[float] = typer.Option(None, "--ema-decay",
+                                                  help="keep a moving average of the weights with this decay "
+                                                  "(the recipe's optim.ema_decay; 0: off): it is what validation "
+                                                  "scores and the checkpoints drive"),
         device: str = typer.Option("cpu", help="cpu or cuda"),
         threads: Optional[int] = typer.Option(None, min=1, help="torch threads per process (default: torch's own)"),
         quiet: bool = typer.Option(False, help="no progress bar"),
@@ -49,7 +53,12 @@ def register(app: typer.Typer) -> None:
             raise typer.BadParameter("must be in [0, 1)", param_hint="--val-fraction")
         if nan not in ("stop", "skip"):
             raise typer.BadParameter(f"must be stop or skip, not {nan!r}", param_hint="--nan")
-        s = train(DistillConfig.from_yaml(config), data, teacher, out, epochs=epochs, max_steps=max_steps,
+        cfg = DistillConfig.from_yaml(config)
+        if ema_decay is not None:
+            d = cfg.to_dict()
+            cfg = DistillConfig.from_dict({**d, "optim": {**d["optim"], "ema_decay": ema_decay}},
+                                          source=f"{config} with --ema-decay {ema_decay}")
+        s = train(cfg, data, teacher, out, epochs=epochs, max_steps=max_steps,
                   resume=resume, workers=workers, batch_size=batch_size, val_fraction=val_fraction,
                   eval_every=eval_every, keep_every=keep_every, trimmed=trim, device=device, threads=threads,
                   progress=show_progress(quiet), nonfinite=nan)

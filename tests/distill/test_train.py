@@ -230,6 +230,15 @@ def test_cli_trains_and_prints_a_summary(collection, tmp_path):
     assert sorted(p.name for p in (tmp_path / "run" / "steps").iterdir()) == ["step-000001.pt", "step-000002.pt"]
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["step"] == 2 and load_checkpoint(tmp_path / "run")["config"]["name"] == "tiny_cli"
+    base = ["distill", "train", str(cfg), "--data", str(collection.root), "--teacher", str(collection.teacher),
+            "--max-steps", "1", "--workers", "0", "--threads", "1", "--quiet"]
+    r = CliRunner().invoke(app, [*base, "--out", str(tmp_path / "avg"), "--ema-decay", "0.9"])
+    assert r.exit_code == 0, r.output
+    last = load_checkpoint(tmp_path / "avg" / "last.pt")
+    assert last["config"]["optim"]["ema_decay"] == 0.9 and "trained_model" in last
+    r = CliRunner().invoke(app, [*base, "--out", str(tmp_path / "bad"), "--ema-decay", "1.5"])
+    assert r.exit_code == 2 and "ema_decay must lie in [0, 1)" in r.output and "Traceback" not in r.output
+    assert len(r.output.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
 
 
 def test_training_never_reads_a_validation_episode_and_the_split_covers_every_episode(collection, tmp_path,
