@@ -480,6 +480,7 @@ def main(argv=None):
         "uniform": lambda: DataLoader(dd, batch_size=a.batch, sampler=RandomSampler(dd), **kw),
         "uniform_batched": lambda: DataLoader(dd, batch_size=a.batch, sampler=RandomSampler(dd),
                                               collate_fn=drive_collate, **kw),
+        "uniform_loader": lambda: dd.loader(a.batch, num_workers=a.workers, sampler="uniform", seed=0),
         "uniform1": lambda: DataLoader(dd1, batch_size=a.batch, sampler=RandomSampler(dd1), **kw),
         "chunk": lambda: dd.loader(a.batch, num_workers=a.workers, seed=0),
         "chunk1": lambda: dd1.loader(a.batch, num_workers=a.workers, seed=0),
@@ -488,10 +489,11 @@ def main(argv=None):
         "naive": lambda: DataLoader(nz, batch_size=a.batch, sampler=RandomSampler(nz), **kw),
     }
     roots = {"folder": work / "folder", "naive": work / "zarr", "uniform": work / "zarr",
-             "uniform_batched": work / "zarr", "chunk": work / "zarr",
+             "uniform_batched": work / "zarr", "uniform_loader": work / "zarr", "chunk": work / "zarr",
              "chunk16": work / "zarr", "uniform1": work / "zarr-v1", "chunk1": work / "zarr-v1"}
     labels = {"uniform": "v2 DriveDataset, RandomSampler (uniform), default collate",
               "uniform_batched": "v2 DriveDataset, RandomSampler (uniform), drive_collate",
+              "uniform_loader": "v2 DriveDataset.loader, uniform batches, shared memory reused",
               "uniform1": "v1 DriveDataset, RandomSampler (uniform), default collate",
               "chunk": "v2 DriveDataset.loader (ChunkBatchSampler)",
               "chunk1": "v1 DriveDataset.loader (ChunkBatchSampler)",

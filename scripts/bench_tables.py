@@ -53,10 +53,17 @@ def storage_table(res: dict) -> str:
                 out.append(f"| the same uniform batches with `collate_fn=drive_collate` (the batched read is the batch), "
                            f"{cache} cache, vs the folder; vs naive | {ub:.1f}x; {rate['uniform_batched'] / nv:.1f}x | "
                            f"{goal(ub, 3)}; {goal(rate['uniform_batched'] / nv, 20)} |")
-            out.append(f"| `ChunkBatchSampler` reads vs the folder, {cache} cache | {c:.1f}x (v1: {rate['chunk1'] / f:.1f}x; "
+            if "uniform_loader" in rate:
+                ul = rate["uniform_loader"] / f
+                out.append(f"| the same uniform batches from `DriveDataset.loader(sampler=\"uniform\")`, whose workers reuse "
+                           f"the shared memory of dropped batches, {cache} cache, vs the folder; vs naive | {ul:.1f}x; "
+                           f"{rate['uniform_loader'] / nv:.1f}x | {goal(ul, 3)}; {goal(rate['uniform_loader'] / nv, 20)} |")
+            out.append(f"| `ChunkBatchSampler` reads (`DriveDataset.loader`) vs the folder, {cache} cache | {c:.1f}x (v1: {rate['chunk1'] / f:.1f}x; "
                        f"float16 features: {rate['chunk16'] / f:.1f}x) | {goal(c, 5)} |")
             ub_rate = f" / {rate['uniform_batched']:.0f}" if "uniform_batched" in rate else ""
-            out.append(f"| samples/s, {cache} cache: uniform{' / uniform with drive_collate' if ub_rate else ''} / "
+            ub_rate += f" / {rate['uniform_loader']:.0f}" if "uniform_loader" in rate else ""
+            out.append(f"| samples/s, {cache} cache: uniform{' / uniform with drive_collate' if 'uniform_batched' in rate else ''}"
+                       f"{' / uniform from DriveDataset.loader' if 'uniform_loader' in rate else ''} / "
                        f"ChunkBatchSampler / folder / naive | "
                        f"{rate['uniform']:.0f}{ub_rate} / {rate['chunk']:.0f} / {f:.0f} / {nv:.1f} | |")
         fl = res["floor_ms"]

@@ -16,7 +16,8 @@ from datatools.store.reader import DatasetReader, open_dataset
 from schemas import SchemaError
 from schemas.errors import NonFiniteValueError
 
-from .samplers import ChunkBatchSampler
+from .arenas import ARENA_MARK, Arena, ReclaimingLoader, pool
+from .samplers import BATCH_SAMPLERS
 
 NONFINITE_POLICIES = ("stop", "skip")
 
@@ -164,7 +165,8 @@ class DriveDataset(TorchDataset):
     def _collated(vals: dict, where: dict, shared: bool = False) -> dict:
         """The batch in the order asked: rows asked out of storage order (uniform batches) and history windows
         are gathered. `shared` (a DataLoader worker): every tensor of the batch goes into one shared-memory
-        arena of the batch's size, made once (torch would otherwise make a shared-memory file per tensor)."""
+        arena of the batch's size (torch would otherwise make a shared-memory file per tensor), in a worker of
+        `loader` one of the worker's kept arenas (datatools/read/arenas.py)."""
         out = dict.fromkeys(vals)  # the batch's keys in the read's order
         plan = {}  # tensor name -> the row positions to gather (None: the value as it is)
         for k, v in vals.items():
@@ -181,10 +183,14 @@ class DriveDataset(TorchDataset):
             return out
         shapes = {k: tuple(vals[k].shape) if rows is None else tuple(rows.shape) + tuple(vals[k].shape[1:])
                   for k, rows in plan.items()}
-        arena = _Arena(sum(_Arena.nbytes(shapes[k], vals[k].dtype) for k in plan))
+        nbytes = sum(Arena.nbytes(shapes[k], vals[k].dtype) for k in plan)
+        kept = pool()  # a worker of DriveDataset.loader: an arena the main process has let go of
+        arena, mark = kept.arena(nbytes) if kept is not None else (Arena(nbytes), None)
         for k, rows in plan.items():
             dst = arena.take(shapes[k], vals[k].dtype)
             out[k] = dst.copy_(vals[k]) if rows is None else _take(vals[k], rows, out=dst)
+        if mark is not None:
+            out[ARENA_MARK] = mark
         return out
 
     def read_batch(self, indices) -> dict:
@@ -204,13 +210,19 @@ class DriveDataset(TorchDataset):
             return SkippedBatch(str(e), len(indices))
         return Samples(vals, where, n)
 
-    def loader(self, batch_size: int, num_workers: int = 0, shuffle: bool = True, seed: int = 0, **kw):
-        """A DataLoader over this dataset with a ChunkBatchSampler and drive_collate."""
-        sampler = ChunkBatchSampler(self, batch_size, shuffle=shuffle, seed=seed,
-                                    **{k: kw.pop(k) for k in ("drop_last", "blocks_per_batch", "num_replicas", "rank")
-                                       if k in kw})
+    def loader(self, batch_size: int, num_workers: int = 0, shuffle: bool = True, seed: int = 0,
+               sampler: str = "chunk", **kw):
+        """A DataLoader over this dataset with drive_collate and batches of `sampler`: "chunk" (ChunkBatchSampler:
+        a few blocks of consecutive frames per batch, the cheap read) or "uniform" (UniformBatchSampler: uniform
+        random batches). Its workers reuse the shared memory of batches the caller has dropped
+        (datatools/read/arenas.py); a batch kept stays valid."""
+        if sampler not in BATCH_SAMPLERS:
+            raise ValueError(f"sampler must be one of {sorted(BATCH_SAMPLERS)}, got {sampler!r}")
+        opts = ("drop_last", "num_replicas", "rank") + (("blocks_per_batch",) if sampler == "chunk" else ())
+        batches = BATCH_SAMPLERS[sampler](self, batch_size, shuffle=shuffle, seed=seed,
+                                          **{k: kw.pop(k) for k in opts if k in kw})
         kw.setdefault("persistent_workers", num_workers > 0)
-        return DataLoader(self, batch_sampler=sampler, num_workers=num_workers, collate_fn=drive_collate, **kw)
+        return ReclaimingLoader(self, batch_sampler=batches, num_workers=num_workers, collate_fn=drive_collate, **kw)
 
     def __getitem__(self, i: int) -> dict:
         got = self.__getitems__([i])
@@ -230,35 +242,6 @@ def _take(v: torch.Tensor, rows, out: torch.Tensor | None = None) -> torch.Tenso
         return torch.index_select(v, 0, flat).view(shape)
     torch.index_select(v, 0, flat, out=out.view((flat.numel(),) + tuple(v.shape[1:])))
     return out
-
-
-class _Arena:
-    """Shared-memory tensors for one batch carved out of one segment of the batch's size (`nbytes` summed over
-    its tensors): one shared-memory file and mapping per batch instead of one per field (torch's per-tensor cost
-    on the way to the main process). The segment is created in shared memory directly, as torch's own collate
-    does: `tensor.share_memory_()` would allocate it privately first and copy it over (about 3x the CPU)."""
-
-    ALIGN = 64
-
-    def __init__(self, nbytes: int):
-        empty = torch.empty(0, dtype=torch.uint8)
-        self.buf = empty.new(empty._typed_storage()._new_shared(max(int(nbytes), self.ALIGN)))
-        self.off = 0
-
-    @staticmethod
-    def _raw(shape, dtype: torch.dtype) -> int:
-        return int(np.prod(shape, dtype=np.int64)) * torch.empty((), dtype=dtype).element_size()
-
-    @classmethod
-    def nbytes(cls, shape, dtype: torch.dtype) -> int:
-        """Bytes `take` uses for a tensor of this shape (aligned, so every tensor starts on a 64-byte boundary)."""
-        return -(-cls._raw(shape, dtype) // cls.ALIGN) * cls.ALIGN
-
-    def take(self, shape, dtype: torch.dtype) -> torch.Tensor:
-        n = self._raw(shape, dtype)
-        t = self.buf[self.off:self.off + n].view(dtype).view(shape)  # a segment too small fails here, loudly
-        self.off += self.nbytes(shape, dtype)
-        return t
 
 
 class Samples(Sequence):
