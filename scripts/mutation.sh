@@ -42,7 +42,7 @@ declare -A MODULE TESTS
 MODULE[losses]=distill/losses.py;             TESTS[losses]="tests/distill/test_losses.py"
 MODULE[rule]=datatools/sim/safety_rule.py;    TESTS[rule]="tests/sim/test_rule.py"
 MODULE[samplers]=datatools/read/samplers.py;  TESTS[samplers]="tests/read/test_read_dataset.py"
-MODULE[train]=distill/train.py;               TESTS[train]="tests/distill/test_train.py"
+MODULE[train]=distill/train.py;               TESTS[train]="tests/distill/test_train.py tests/distill/test_shared_student.py"
 MODULE[taps]=distill/teacher/policy.py;       TESTS[taps]="tests/distill/test_featurize.py tests/distill/test_teacher_model.py"
 MODULE[runs]=distill/runs.py;                 TESTS[runs]="tests/distill/test_train.py tests/distill/test_teacher_train.py"
 names=("$@")

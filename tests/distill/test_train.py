@@ -91,6 +91,11 @@ def test_the_checkpoint_holds_the_run_and_the_untouched_teacher(trained, collect
     for k, v in model.teacher.state_dict().items():
         torch.testing.assert_close(v, frozen[k], rtol=0, atol=0)  # frozen: the action loss only flowed through it
     assert ckpt["model"]["student.fuse.0.0.weight"].shape[0] == 8  # the tiny recipe was trained, not a default
+    from datatools.store import open_dataset
+    stored = open_dataset(collection.root)
+    # the agent spaces its history frames by the dataset's rate; the episodes are the split the run trained on
+    assert ckpt["dataset"]["fps"] == float(stored.manifest.fps) > 0
+    assert sorted(ckpt["dataset"]["train_episodes"]) == sorted(stored.episodes["episode_id"].to_pylist())
 
 
 def test_an_existing_run_is_not_overwritten_and_resume_checks_the_config(trained, collection):
@@ -126,6 +131,25 @@ def test_resume_takes_the_same_next_step_as_an_uninterrupted_run(collection, tmp
     val = [r for r in read_metrics(tmp_path / "cut" / "metrics.jsonl") if r["split"] == "val"]
     assert val and all(np.isfinite(r["loss/total"]) for r in val)
     assert [e.step for e in _tensorboard_scalars(tmp_path / "cut" / "tensorboard", "train/loss/total")] == [1, 2, 3, 4]
+
+
+def test_a_resumed_run_keeps_the_best_validation_loss_it_had(collection, tmp_path):
+    """best.pt after a resume is replaced only by a validation loss below the best before the stop: the best
+    loss travels in last.pt (here set below anything reachable, so no later step may take best.pt)."""
+    from distill.checkpoint import save_checkpoint
+
+    cfg = tiny_config(epochs=4, batch_size=2)
+    kw = dict(val_fraction=0.4, eval_every=1, **FAST)
+    out = tmp_path / "run"
+    train(cfg, collection.root, collection.teacher, out, max_steps=2, **kw)
+    state = load_checkpoint(out / "last.pt")
+    best_step = load_checkpoint(out / "best.pt")["step"]
+    save_checkpoint(out / "last.pt", {**state, "best_val": -1.0})
+    train(cfg, collection.root, collection.teacher, out, max_steps=4, resume=True, **kw)
+    assert load_checkpoint(out / "best.pt")["step"] == best_step <= 2
+    assert load_checkpoint(out / "last.pt")["best_val"] == -1.0
+    val = [r for r in read_metrics(out / "metrics.jsonl") if r["split"] == "val"]
+    assert [r["step"] for r in val] == [1, 2, 3, 4]
 
 
 def test_keep_every_keeps_each_kth_steps_weights_and_an_agent_drives_them(collection, tmp_path):

@@ -518,6 +518,8 @@ def test_nan_in_training_data_stops_train_in_one_line_naming_field_and_episode(c
     refused(rec, r, code=NonFiniteValueError.exit_code)
     line = r["error_lines"][0]
     assert "'measurements'" in line and r["episode"] in line and "--nan skip" in line, line
+    import re
+    assert re.search(r"in the training batch after step \d+ ", line), line
     assert not (out / "best.pt").exists()
 
 
@@ -539,6 +541,8 @@ def test_nan_in_training_data_is_skipped_with_the_flag(skipped_run):
     skipped = [x for x in recs if x["split"] == "skipped"]
     trained = [x for x in recs if x["split"] == "train"]
     assert skipped and len(skipped) + len(trained) == 3, recs
+    per_epoch = json.loads((out / "summary.json").read_text())["steps_per_epoch"]
+    assert all(r["episode"] in x["reason"] and x["epoch"] == (x["step"] - 1) // per_epoch for x in skipped), skipped
     assert all(np.isfinite(x["loss/total"]) for x in trained)
     ck = load_checkpoint(out / "last.pt")
     assert all(torch_finite(v) for v in ck["model"].values()), "NaN reached the weights"
