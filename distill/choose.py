@@ -21,7 +21,6 @@ from __future__ import annotations
 import functools
 import json
 import os
-import re
 from pathlib import Path
 
 from schemas.errors import DrivekitError, NotFoundError
@@ -39,13 +38,7 @@ class ChooseError(DrivekitError):
 
 def kept_checkpoints(run: str | os.PathLike) -> list[tuple[int, Path]]:
     """(step, path) of every checkpoint a run kept (train's keep_every), by step."""
-    folder = RunFolder(run).steps
-    found = []
-    for p in folder.glob("step-*.pt") if folder.is_dir() else []:
-        m = re.fullmatch(r"step-(\d+)\.pt", p.name)
-        if m:
-            found.append((int(m[1]), p))
-    return sorted(found)
+    return RunFolder(run).kept_steps()
 
 
 def _complete(out: Path, episodes: int) -> bool:

@@ -27,6 +27,7 @@ import math
 import os
 import pickle
 import random
+import re
 import zipfile
 from pathlib import Path
 
@@ -59,6 +60,15 @@ class RunFolder:
     def kept(self, step: int) -> Path:
         """The weights-only checkpoint kept at `step` (train's keep_every)."""
         return self.steps / f"step-{step:06d}.pt"
+
+    def kept_steps(self) -> list[tuple[int, Path]]:
+        """(step, path) of every checkpoint `kept` names that is there, by step."""
+        found = []
+        for p in self.steps.glob("step-*.pt") if self.steps.is_dir() else []:
+            m = re.fullmatch(r"step-(\d+)\.pt", p.name)
+            if m and p == self.kept(int(m[1])):
+                found.append((int(m[1]), p))
+        return sorted(found)
 
     def write_config(self, config: dict) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
