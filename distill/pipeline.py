@@ -465,7 +465,8 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
                                           "max_steps": agent_steps(exp, tr["shared_student"]["agent"], scale),
                                           "sharing": sorted(student_from)} if tr.get("shared_student") else None),
                       "choose": ({**choose, "episodes": n_choose, "chosen_step": chosen}
-                                 if choose else None)},
+                                 if choose else None),
+                      "ema_decay": float((tr.get("optim") or {}).get("ema_decay") or 0.0) or None},
             "student_dagger_config": ({**exp["student_dagger"], "episodes": _scaled(exp["student_dagger"]["episodes"], scale)}
                                if exp.get("student_dagger") else None),
             "note": exp.get("note", "")}

@@ -177,6 +177,21 @@ def _shared_student_text(summary: dict) -> str:
             f"heads trained{rounds})")
 
 
+def _train_extras_text(summary: dict) -> str:
+    """How the rows' weights were kept and chosen (train.optim.ema_decay, train.choose), for the README's line."""
+    tr = summary.get("train") or {}
+    out = ""
+    if tr.get("ema_decay"):
+        out += f"; every checkpoint holds a moving average of the weights (decay {tr['ema_decay']:g})"
+    ch = tr.get("choose")
+    if ch:
+        steps = sorted(set((ch.get("chosen_step") or {}).values()))
+        out += (f"; each row drives the one of its {ch['checkpoints']} evenly spaced checkpoints with the highest mean "
+                f"DS over {ch['episodes']} episodes of the {ch['split']} split"
+                + (f" (steps chosen: {', '.join(str(x) for x in steps)})" if steps else ""))
+    return out
+
+
 def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
@@ -344,6 +359,7 @@ def readme_section(summary: dict, command: str, results_dir: str = "results/stud
               f"most {summary.get('max_steps')} steps. Each student trained {summary.get('train', {}).get('max_steps')}"
               f" steps of batch {summary.get('train', {}).get('batch_size')}"
               + _shared_student_text(summary)
+              + _train_extras_text(summary)
               + _student_dagger_text(summary.get("student_dagger_config"))
               + f". `{results_dir}/` holds summary.json, results.md and ds.png.", "", f"![driving score per agent]({results_dir}/ds.png)", "",
               results_markdown(summary), "What does and does not reproduce (generated from summary.json):", ""]

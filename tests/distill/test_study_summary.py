@@ -101,6 +101,14 @@ def test_readme_section_states_goals_from_the_numbers():
     text = readme_section(s, "drivekit study")
     assert ("Each student trained 240 steps of batch 8; Teacher trained 1000 steps first, and its student, frozen, is "
             "the student of DriveAdapter (only their adapters and heads trained)") in text
+    assert "moving average" not in text and "checkpoints with the highest" not in text
+    s["train"] = {"max_steps": 240, "batch_size": 8, "ema_decay": 0.98,
+                  "choose": {"checkpoints": 3, "episodes": 18, "split": "val",
+                             "chosen_step": {"driveadapter": 160, "bc_student": 240, "wo_mask": 160}}}
+    text = readme_section(s, "drivekit study")
+    assert ("Each student trained 240 steps of batch 8; every checkpoint holds a moving average of the weights "
+            "(decay 0.98); each row drives the one of its 3 evenly spaced checkpoints with the highest mean DS over "
+            "18 episodes of the val split (steps chosen: 160, 240).") in text
 
 
 def test_student_dagger_rounds_are_paired_with_the_round_before_and_shared_of_teacher_rule():
