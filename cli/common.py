@@ -175,3 +175,16 @@ class ShardProgress:
     def __exit__(self, *exc):
         if self.bar is not None:
             self.bar.stop()
+
+
+def print_choice(res: dict, run: str, key: str, agent: str) -> None:
+    """A checkpoint choice (distill/choose.py) a line per candidate, then the chosen one and how to drive it."""
+    for r in res[f"{key}s"]:
+        ds = r["driving_score"]
+        mark = "  <- chosen" if r[key] == res["chosen"][key] else ""
+        console.print(f"{key} {r[key]:>6}: DS {100 * ds['mean']:5.1f} [{100 * ds['ci95'][0]:.1f}, "
+                      f"{100 * ds['ci95'][1]:.1f}] over {r['episodes']} episodes{mark}", highlight=False)
+    s = res["settings"]
+    console.print(f"chose {key} {res['chosen'][key]} of {run} on {s['benchmark']}/{s['split']}: {run}/chosen.pt "
+                  f"(drive it as {agent}:{run}/chosen.pt); {run}/choice.json, {run}/choice.png",
+                  highlight=False, soft_wrap=True)

@@ -5,7 +5,7 @@ from typing import Optional
 
 import typer
 
-from cli.common import console, handle_errors, show_progress
+from cli.common import console, handle_errors, print_choice, show_progress
 
 
 def register(app: typer.Typer) -> None:
@@ -146,14 +146,7 @@ def register(app: typer.Typer) -> None:
 
         res = choose_checkpoint(run, benchmark=benchmark, split=split, episodes=episodes, max_steps=max_steps,
                                 use_rule=rule, workers=workers, progress=show_progress(quiet))
-        for r in res["steps"]:
-            ds = r["driving_score"]
-            mark = "  <- chosen" if r["step"] == res["chosen"]["step"] else ""
-            console.print(f"step {r['step']:>6}: DS {100 * ds['mean']:5.1f} [{100 * ds['ci95'][0]:.1f}, "
-                          f"{100 * ds['ci95'][1]:.1f}] over {r['episodes']} episodes{mark}", highlight=False)
-        console.print(f"chose step {res['chosen']['step']} of {run} on {benchmark}/{split}: {run}/chosen.pt "
-                      f"(drive it as distill:{run}/chosen.pt); {run}/choice.json, {run}/choice.png",
-                      highlight=False, soft_wrap=True)
+        print_choice(res, run, "step", "distill")
 
     @distill.command("eval-open")
     @handle_errors

@@ -5,7 +5,7 @@ from typing import List, Optional
 
 import typer
 
-from cli.common import console, handle_errors, show_progress
+from cli.common import console, handle_errors, print_choice, show_progress
 
 teacher_app = typer.Typer(help="Train the privileged Roach teacher: behaviour cloning of the expert, DAgger.",
                           no_args_is_help=True)
@@ -92,6 +92,27 @@ def dagger(
     final = Path(out) / "teacher.pt"
     console.print(f"checkpoint {final}\ncurves     {Path(out) / 'curves'}/ (per round: {out}/round*/curves/)\n"
                   f"figures    {out}/rounds.json, {out}/round*/eval-*/summary.md", highlight=False)
+
+
+@teacher_app.command("choose")
+@handle_errors
+def choose_cmd(
+    run: str = typer.Argument(..., help="teacher run folder of `drivekit teacher dagger` (its rounds.json)"),
+    benchmark: str = typer.Option("default", help="benchmark name (configs/benchmarks/NAME.yaml)"),
+    split: str = typer.Option("val", help="benchmark split to choose on (never the one you report: eval)"),
+    episodes: int = typer.Option(27, min=1, help="episodes per DAgger round"),
+    max_steps: Optional[int] = typer.Option(450, "--max-steps", min=1, help="cap on policy steps per episode"),
+    rule: bool = typer.Option(False, "--rule/--no-rule", help="apply the safety rule while choosing"),
+    workers: int = typer.Option(1, min=1, help="simulator processes"),
+    quiet: bool = typer.Option(False, help="no progress bar"),
+) -> None:
+    """Drive every DAgger round's teacher of RUN closed loop and copy the best (mean DS) to RUN/chosen.pt."""
+    # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
+    from distill.choose import choose_teacher_round
+
+    res = choose_teacher_round(run, benchmark=benchmark, split=split, episodes=episodes, max_steps=max_steps,
+                               use_rule=rule, workers=workers, progress=show_progress(quiet))
+    print_choice(res, run, "round", "teacher")
 
 
 def register(app: typer.Typer) -> None:

@@ -1,4 +1,4 @@
-"""Choosing a run's checkpoint by driving (`drivekit distill choose RUN`).
+"""Choosing a run's checkpoint by driving (`drivekit distill choose RUN`, `drivekit teacher choose RUN`).
 
 A distillation run keeps the weights of every K-th step with `distill train --keep-every K`
 (RUN/steps/step-NNNNNN.pt). Its best.pt is the lowest validation loss, and on this benchmark the validation loss
@@ -15,6 +15,11 @@ like any other (`distill:RUN/chosen.pt`).
 A step whose episodes are all there is not driven again, so a killed choice continues where it stopped; a
 choice made with other settings (benchmark, split, episodes, step cap, rule) is refused rather than mixed in.
 The split the study reports on (`eval`) is refused: a checkpoint chosen there makes that figure optimistic.
+
+A teacher run of `drivekit teacher dagger` is chosen among the same way, by DAgger round instead of step
+(`choose_teacher_round`): each round's round<r>/teacher.pt drives (alone, without the rule, by default) in
+RUN/choice/round-<r>/, RUN/choice.json lists the rounds, and RUN/chosen.pt is the best round's teacher
+(`teacher:RUN/chosen.pt`; RUN/teacher.pt stays the last round's).
 """
 from __future__ import annotations
 
@@ -50,20 +55,63 @@ def choose_checkpoint(run: str | os.PathLike, *, benchmark: str = "default", spl
                       progress: bool = True) -> dict:
     """Drive every kept checkpoint of `run` on `benchmark`/`split` and keep the best as RUN/chosen.pt; returns
     what RUN/choice.json holds."""
-    # deferred: the simulator, torch and the agent load only when a choice is made
     from .agent import DistillAgent
-    from .evaluate import evaluate_policy
 
     root = Path(run)
+    _refuse(root, split)
+    kept = kept_checkpoints(root)
+    if not kept:
+        raise ChooseError(f"{root} has no kept checkpoints ({RunFolder(root).steps.name}/step-*.pt); train it "
+                          "with `drivekit distill train ... --keep-every K`")
+    return _choose(root, kept, lambda path: functools.partial(DistillAgent, str(path), num_threads=1), key="step",
+                   benchmark=benchmark, split=split, episodes=episodes, max_steps=max_steps, use_rule=use_rule,
+                   workers=workers, progress=progress)
+
+
+def teacher_rounds(run: str | os.PathLike) -> list[tuple[int, Path]]:
+    """(round, checkpoint) of every finished DAgger round of a teacher run (`drivekit teacher dagger`), by round."""
+    from .teacher.dagger import _read_rounds
+
+    root = Path(run)
+    found = [(x.round, RunFolder(root / f"round{x.round}").teacher) for x in _read_rounds(root)]
+    return sorted((r, p) for r, p in found if p.is_file())
+
+
+def choose_teacher_round(run: str | os.PathLike, *, benchmark: str = "default", split: str = "val",
+                         episodes: int = 27, max_steps: int | None = 450, use_rule: bool = False, workers: int = 1,
+                         progress: bool = True) -> dict:
+    """Drive every DAgger round's teacher of `run` on `benchmark`/`split` (alone by default) and keep the best as
+    RUN/chosen.pt (a teacher checkpoint like RUN/teacher.pt, the last round's); returns what RUN/choice.json holds."""
+    from .teacher.policy import TeacherPolicy
+
+    root = Path(run)
+    _refuse(root, split)
+    rounds = teacher_rounds(root)
+    if not rounds:
+        raise ChooseError(f"{root} has no finished DAgger round (rounds.json with round*/teacher.pt); make one "
+                          "with `drivekit teacher dagger`")
+    return _choose(root, rounds, lambda path: functools.partial(TeacherPolicy, str(path)), key="round",
+                   benchmark=benchmark, split=split, episodes=episodes, max_steps=max_steps, use_rule=use_rule,
+                   workers=workers, progress=progress)
+
+
+def _refuse(root: Path, split: str) -> None:
     if split == REPORTED_SPLIT:
         raise ChooseError(f"refusing to choose on the {REPORTED_SPLIT!r} split: a checkpoint chosen on the "
                           "episodes a figure is reported on makes that figure optimistic; choose on 'val'")
     if not root.is_dir():
         raise NotFoundError(f"run folder {root} not found")
-    kept = kept_checkpoints(root)
-    if not kept:
-        raise ChooseError(f"{root} has no kept checkpoints ({RunFolder(root).steps.name}/step-*.pt); train it "
-                          "with `drivekit distill train ... --keep-every K`")
+
+
+def _choose(root: Path, candidates: list[tuple[int, Path]], policy, *, key: str, benchmark: str, split: str,
+            episodes: int, max_steps: int | None, use_rule: bool, workers: int, progress: bool) -> dict:
+    """Drive each (n, checkpoint) of `candidates` (`policy(path)`: its policy factory) unless its episodes are
+    all in ROOT/choice/<key>-n/, record each in ROOT/choice.json as it finishes, copy the best to ROOT/chosen.pt.
+    `key`: what n counts ("step" of a training run, "round" of a teacher's DAgger)."""
+    # deferred: the simulator, torch and the agent load only when a choice is made
+    from .evaluate import evaluate_policy
+
+    plural = f"{key}s"
     settings = {"benchmark": benchmark, "split": split, "episodes": episodes, "max_steps": max_steps,
                 "use_rule": use_rule}
     record = root / "choice.json"
@@ -73,26 +121,25 @@ def choose_checkpoint(run: str | os.PathLike, *, benchmark: str = "default", spl
             diff = sorted(k for k in settings if (before or {}).get(k) != settings[k])
             raise ChooseError(f"{record} holds a choice made with other settings (differs in {', '.join(diff)}); "
                               f"choose with the same ones or remove {record} and {root / 'choice'}")
-    steps = []
-    for step, path in kept:
-        out = root / "choice" / f"step-{step:06d}"
+    rows = []
+    for n, path in candidates:
+        out = root / "choice" / (f"step-{n:06d}" if key == "step" else f"{key}-{n}")
         if not _complete(out, episodes):
-            evaluate_policy(functools.partial(DistillAgent, str(path), num_threads=1), benchmark, split,
-                            use_rule=use_rule, workers=workers, episodes=episodes, max_steps=max_steps,
-                            out_dir=out, progress=progress, agent_name=f"step {step}")
+            evaluate_policy(policy(path), benchmark, split, use_rule=use_rule, workers=workers, episodes=episodes,
+                            max_steps=max_steps, out_dir=out, progress=progress, agent_name=f"{key} {n}")
         s = agent_summary(load_episode_scores(out))
-        steps.append({"step": step, "checkpoint": str(path.relative_to(root)), "episodes": s["episodes"],
-                      "driving_score": s["driving_score"], "route_completion": s["route_completion"],
-                      "successes": s["successes"], "collisions": s["collisions"], "off_road": s["off_road"],
-                      "stuck": s["stuck"]})
-        # written after every step: a killed choice keeps what it measured (and is refused with other settings)
-        atomic_write_bytes(record, json.dumps({"settings": settings, "steps": steps, "chosen": None},
+        rows.append({key: n, "checkpoint": str(path.relative_to(root)), "episodes": s["episodes"],
+                     "driving_score": s["driving_score"], "route_completion": s["route_completion"],
+                     "successes": s["successes"], "collisions": s["collisions"], "off_road": s["off_road"],
+                     "stuck": s["stuck"]})
+        # written after every one: a killed choice keeps what it measured (and is refused with other settings)
+        atomic_write_bytes(record, json.dumps({"settings": settings, plural: rows, "chosen": None},
                                               indent=2).encode())
-    best = max(steps, key=lambda r: (r["driving_score"]["mean"], r["step"]))
+    best = max(rows, key=lambda r: (r["driving_score"]["mean"], r[key]))
     chosen = root / "chosen.pt"
     atomic_write_bytes(chosen, (root / best["checkpoint"]).read_bytes())
-    result = {"settings": settings, "steps": steps, "chosen": {"step": best["step"], "checkpoint": best["checkpoint"],
-                                                               "path": chosen.name}}
+    result = {"settings": settings, plural: rows, "chosen": {key: best[key], "checkpoint": best["checkpoint"],
+                                                             "path": chosen.name}}
     atomic_write_bytes(record, json.dumps(result, indent=2).encode())
     plot_choice(result, root / "choice.png", title=root.name)
     return result
@@ -105,22 +152,25 @@ def plot_choice(result: dict, path: Path, title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    steps = result["steps"]
-    x = [r["step"] for r in steps]
+    key = "round" if "rounds" in result else "step"
+    steps = result[f"{key}s"]
+    x = [r[key] for r in steps]
     y = [100 * r["driving_score"]["mean"] for r in steps]
     lo = [100 * (r["driving_score"]["mean"] - r["driving_score"]["ci95"][0]) for r in steps]
     hi = [100 * (r["driving_score"]["ci95"][1] - r["driving_score"]["mean"]) for r in steps]
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3)
     if result.get("chosen"):
-        c = next(r for r in steps if r["step"] == result["chosen"]["step"])
-        ax.plot([c["step"]], [100 * c["driving_score"]["mean"]], marker="*", markersize=14, color="tab:red",
-                linestyle="none", label=f"chosen: step {c['step']}")
+        c = next(r for r in steps if r[key] == result["chosen"][key])
+        ax.plot([c[key]], [100 * c["driving_score"]["mean"]], marker="*", markersize=14, color="tab:red",
+                linestyle="none", label=f"chosen: {key} {c[key]}")
         ax.legend(loc="best")
     s = result["settings"]
-    ax.set_xlabel("training step")
+    ax.set_xlabel("training step" if key == "step" else "DAgger round")
+    if key == "round":
+        ax.set_xticks(x)
     ax.set_ylabel(f"DS on {s['benchmark']}/{s['split']} (%)")
-    ax.set_title(f"{title} ({steps[0]['episodes']} episodes per step, 95% CI)" if steps else title, fontsize=9)
+    ax.set_title(f"{title} ({steps[0]['episodes']} episodes per {key}, 95% CI)" if steps else title, fontsize=9)
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
     fig.tight_layout()

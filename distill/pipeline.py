@@ -26,7 +26,7 @@ from datatools.store.convert import convert_dataset
 from datatools.store.location import DatasetLocation
 from distill.agents import agent_factory  # the same agent specs as `drivekit eval`
 from distill.checkpoint import agent_sha256, load_checkpoint
-from distill.choose import choose_checkpoint, kept_checkpoints
+from distill.choose import choose_checkpoint, choose_teacher_round, kept_checkpoints, teacher_rounds
 from distill.config import DistillConfig
 from distill.evaluate import EvalResult, evaluate_policy, markdown_table
 from distill.student_dagger import collect_student_dagger, student_dagger_runs
@@ -135,6 +135,21 @@ def choose_section(c: dict, name: str, eval_split: str) -> dict:
     return out
 
 
+def teacher_choose_section(c: dict, name: str, eval_split: str) -> dict:
+    """The experiment's `teacher.choose:` section, checked: after the DAgger rounds every round's teacher drives
+    alone on `episodes` episodes of `split` (default val) and the best round is the study's teacher
+    (distill/choose.py). The split the study reports on is refused."""
+    _refuse_unknown_keys("teacher.choose", c, {"episodes", "split"}, name)
+    v = c.get("episodes")
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ConfigError(f"experiment {name!r}: teacher.choose.episodes must be an integer >= 1 (got {v!r})")
+    out = {"episodes": v, "split": str(c.get("split", "val"))}
+    if out["split"] == eval_split:
+        raise ConfigError(f"experiment {name!r}: teacher.choose.split is {eval_split!r}, the split the study reports "
+                          "on; a teacher chosen there makes the table optimistic (use val)")
+    return out
+
+
 def keep_every(steps: int, checkpoints: int) -> int:
     """The keep_every that gives a run of `steps` about `checkpoints` evenly spaced kept checkpoints, the last
     among them (train keeps the last step too)."""
@@ -179,6 +194,9 @@ class ExperimentConfig:
             self.student_dagger = student_dagger_section(self.student_dagger, self.agents, self.name)
         if self.train.get("choose"):
             self.train["choose"] = choose_section(self.train["choose"], self.name, self.eval.get("split", "eval"))
+        if self.teacher.get("choose"):
+            self.teacher["choose"] = teacher_choose_section(self.teacher["choose"], self.name,
+                                                            self.eval.get("split", "eval"))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -231,7 +249,7 @@ def study_teacher_config(exp: dict) -> TeacherTrainConfig:
     """The teacher recipe a study trains: configs/teacher/default.yaml, the experiment's BEV layout, then every key
     of its `teacher:` section (any TeacherTrainConfig field; an unknown key is refused). A section without
     `dagger_rounds` trains no DAgger round (BC only)."""
-    section = {"dagger_rounds": 0, **exp["teacher"]}
+    section = {"dagger_rounds": 0, **{k: v for k, v in exp["teacher"].items() if k != "choose"}}
     base = TeacherTrainConfig.from_yaml().to_dict()
     d = merge(base, {"bev_layout": exp.get("bev_layout", base["bev_layout"]), **section})
     return TeacherTrainConfig.from_dict(d, f"experiment {exp.get('name', '?')!r}, teacher section")
@@ -322,6 +340,22 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
     # the rounds' own collect and train seconds are a floor for the stage (an OUT made before the clock ticked
     # while it ran holds only its last run's time)
     clock.at_least("teacher", _rounds_seconds(teacher_dir / "rounds.json"))
+
+    # 2b. the teacher's DAgger round chosen by driving on another split (teacher.choose) -------------------------
+    tchoose = exp["teacher"].get("choose")
+    chosen_round = None
+    if tchoose:
+        clock.stage("teacher_choose")
+        n = _scaled(tchoose["episodes"], scale)
+        log(f"[1/5] choosing the teacher's round: {len(teacher_rounds(teacher_dir))} rounds, each driven alone on "
+            f"{n} {bench}/{tchoose['split']} episodes")
+        c = choose_teacher_round(teacher_dir, benchmark=bench, split=tchoose["split"], episodes=n,
+                                 max_steps=exp["eval"].get("max_steps"), use_rule=False, workers=workers,
+                                 progress=progress)
+        chosen_round = {"episodes": n, "split": tchoose["split"], "round": c["chosen"]["round"],
+                        "rounds": {str(r["round"]): r["driving_score"] for r in c["rounds"]}}
+        teacher = teacher_dir / "chosen.pt"
+        log(f"teacher: round {chosen_round['round']} ({teacher})")
     clock.stage("distill_data")
 
     # 3. distillation data: teacher + rule drive, sensors and taps logged ----------------------------------------
@@ -467,6 +501,7 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
                       "choose": ({**choose, "episodes": n_choose, "chosen_step": chosen}
                                  if choose else None),
                       "ema_decay": float((tr.get("optim") or {}).get("ema_decay") or 0.0) or None},
+            "teacher_choose": chosen_round,
             "student_dagger_config": ({**exp["student_dagger"], "episodes": _scaled(exp["student_dagger"]["episodes"], scale)}
                                if exp.get("student_dagger") else None),
             "note": exp.get("note", "")}

@@ -192,6 +192,16 @@ def _train_extras_text(summary: dict) -> str:
     return out
 
 
+def _teacher_choose_text(summary: dict) -> str:
+    """Which DAgger round is the study's teacher (teacher.choose), for the README's line."""
+    tc = summary.get("teacher_choose")
+    if not tc:
+        return ""
+    by_round = ", ".join(f"{r}: {_pct(ds['mean'])}" for r, ds in sorted(tc["rounds"].items(), key=lambda x: int(x[0])))
+    return (f" The teacher of every row is its DAgger round {tc['round']}, the best of its rounds driving alone over "
+            f"{tc['episodes']} episodes of the {tc['split']} split (DS by round: {by_round}).")
+
+
 def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
@@ -361,7 +371,7 @@ def readme_section(summary: dict, command: str, results_dir: str = "results/stud
               + _shared_student_text(summary)
               + _train_extras_text(summary)
               + _student_dagger_text(summary.get("student_dagger_config"))
-              + f". `{results_dir}/` holds summary.json, results.md and ds.png.", "", f"![driving score per agent]({results_dir}/ds.png)", "",
+              + "." + _teacher_choose_text(summary) + f" `{results_dir}/` holds summary.json, results.md and ds.png.", "", f"![driving score per agent]({results_dir}/ds.png)", "",
               results_markdown(summary), "What does and does not reproduce (generated from summary.json):", ""]
     lines += [f"- {f}" for f in findings(summary)]
     return "\n".join(lines) + "\n"

@@ -9,6 +9,7 @@ teacher:
   epochs: 1
   store_every: 5
   max_episode_steps: 40
+  choose: {episodes: 1}       # every round's teacher drives 1 val episode alone; the best is the study's teacher
 distill_data:
   episodes: 2
   max_steps: 30

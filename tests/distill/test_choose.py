@@ -57,3 +57,45 @@ def test_the_reported_split_and_a_run_without_kept_checkpoints_are_refused(kept_
     assert r.exit_code == 1 and "has no kept checkpoints" in r.output and "--keep-every" in r.output
     r = CliRunner().invoke(app, ["distill", "choose", str(tmp_path / "none")])
     assert r.exit_code == 7 and "not found" in r.output
+
+
+def test_a_teacher_run_is_chosen_among_by_dagger_round(tmp_path):
+    """`drivekit teacher choose`: every DAgger round's teacher of a real (tiny) `teacher dagger` run drives, the
+    best round's teacher becomes RUN/chosen.pt, RUN/teacher.pt stays the last round's."""
+    from dataclasses import replace
+
+    from cli.main import app
+    from distill.choose import choose_teacher_round, teacher_rounds
+    from distill.teacher.config import TeacherTrainConfig
+    from distill.teacher.dagger import run_dagger
+
+    cfg = TeacherTrainConfig(batch_size=16, epochs=1, val_fraction=0.0, log_every=1, checkpoint_every=2,
+                             store_every=2, max_episode_steps=24, expert_prob=0.5,
+                             optim=replace(TeacherTrainConfig().optim, lr=1e-3))
+    run = tmp_path / "teacher"
+    run_dagger(run, cfg, rounds=1, episodes_per_round=1, expert_episodes=2, epochs=1, benchmark="default",
+               eval_episodes=None, workers=1, progress=False, log=lambda s: None)
+    last = checkpoint_sha256(run / "teacher.pt")
+    assert [r for r, _ in teacher_rounds(run)] == [0, 1]
+    r = CliRunner().invoke(app, ["teacher", "choose", str(run), "--benchmark", "smoke", "--episodes", "1",
+                                 "--max-steps", "6", "--quiet"])
+    assert r.exit_code == 0, r.output
+    rec = json.loads((run / "choice.json").read_text())
+    assert [x["round"] for x in rec["rounds"]] == [0, 1] and rec["settings"]["use_rule"] is False
+    best = max(rec["rounds"], key=lambda x: (x["driving_score"]["mean"], x["round"]))
+    assert rec["chosen"]["round"] == best["round"] and f"chose round {best['round']}" in r.output
+    assert checkpoint_sha256(run / "chosen.pt") == checkpoint_sha256(run / f"round{best['round']}" / "teacher.pt")
+    assert checkpoint_sha256(run / "teacher.pt") == last
+    assert len(list((run / "choice" / "round-0" / "episodes").glob("*.json"))) == 1
+    assert "teacher:" in r.output and (run / "choice.png").stat().st_size > 0
+    # resumed: nothing driven again; other settings and the reported split refused
+    stamps = [p.stat().st_mtime_ns for p in sorted((run / "choice").rglob("episodes/*.json"))]
+    assert choose_teacher_round(run, **CHOICE)["chosen"] == rec["chosen"]
+    assert [p.stat().st_mtime_ns for p in sorted((run / "choice").rglob("episodes/*.json"))] == stamps
+    with pytest.raises(ChooseError, match="differs in use_rule"):
+        choose_teacher_round(run, **CHOICE, use_rule=True)
+    with pytest.raises(ChooseError, match="'eval' split"):
+        choose_teacher_round(run, **{**CHOICE, "split": "eval"})
+    (tmp_path / "empty").mkdir()
+    r = CliRunner().invoke(app, ["teacher", "choose", str(tmp_path / "empty")])
+    assert r.exit_code == 1 and "no finished DAgger round" in r.output

@@ -191,6 +191,22 @@ def test_a_bad_choose_section_is_refused_in_one_line(section, needle):
         build(ExperimentConfig, {**exp, "train": {**exp["train"], "choose": section}}, "x")
 
 
+@pytest.mark.parametrize("section, needle", [({"episodes": 2, "checkpoints": 3}, "unknown key.*checkpoints"),
+                                             ({"episodes": 0}, "teacher.choose.episodes must be an integer"),
+                                             ({"split": "val"}, "teacher.choose.episodes must be an integer"),
+                                             ({"episodes": 2, "split": "eval"}, "the split the study reports on")])
+def test_a_bad_teacher_choose_section_is_refused_in_one_line(section, needle):
+    exp = load_experiment("tiny")
+    from distill.pipeline import ExperimentConfig, study_teacher_config
+    from schemas.config_loader import build
+
+    with pytest.raises(ConfigError, match=needle):
+        build(ExperimentConfig, {**exp, "teacher": {**exp["teacher"], "choose": section}}, "x")
+    # a good one is the study's business, not the teacher recipe's
+    assert exp["teacher"]["choose"] == {"episodes": 1, "split": "val"}
+    assert "choose" not in study_teacher_config(exp).to_dict()
+
+
 def test_choose_keeps_evenly_spaced_checkpoints_the_last_among_them():
     from distill.pipeline import keep_every
 

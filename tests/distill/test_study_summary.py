@@ -109,6 +109,12 @@ def test_readme_section_states_goals_from_the_numbers():
     assert ("Each student trained 240 steps of batch 8; every checkpoint holds a moving average of the weights "
             "(decay 0.98); each row drives the one of its 3 evenly spaced checkpoints with the highest mean DS over "
             "18 episodes of the val split (steps chosen: 160, 240).") in text
+    assert "DAgger round" not in text
+    s["teacher_choose"] = {"episodes": 18, "split": "val", "round": 4,
+                           "rounds": {str(r): {"mean": m} for r, m in enumerate((0.3, 0.5, 0.6, 0.7, 0.8, 0.75))}}
+    assert ("The teacher of every row is its DAgger round 4, the best of its rounds driving alone over 18 episodes of "
+            "the val split (DS by round: 0: 30.0, 1: 50.0, 2: 60.0, 3: 70.0, 4: 80.0, 5: 75.0).") in readme_section(
+                s, "drivekit study")
 
 
 def test_student_dagger_rounds_are_paired_with_the_round_before_and_shared_of_teacher_rule():

@@ -83,7 +83,14 @@ def test_tiny_study_end_to_end(tmp_path):
     for key in ("git_sha", "wall_time_s", "machine", "stage_seconds", "episodes_per_agent", "agents",
                 "paired_deltas_vs_driveadapter", "bootstrap"):
         assert key in s, key
-    assert set(s["stage_seconds"]) == {"teacher", "distill_data", "train", "student_dagger", "choose", "eval"}
+    assert set(s["stage_seconds"]) == {"teacher", "teacher_choose", "distill_data", "train", "student_dagger",
+                                       "choose", "eval"}
+    # teacher.choose: the one round (BC, no DAgger round here) drove 1 val episode and is the study's teacher
+    assert {k: s["teacher_choose"][k] for k in ("episodes", "split", "round")} == {"episodes": 1, "split": "val",
+                                                                                   "round": 0}
+    assert list(s["teacher_choose"]["rounds"]) == ["0"]
+    assert open_dataset(out / "data" / "distill-zarr").manifest.teacher_sha256 == checkpoint_sha256(
+        out / "teacher" / "chosen.pt")
     assert s["train"]["shared_student"] == {"agent": "student_frozen_teacher", "max_steps": 4,
                                             "sharing": ["driveadapter"]}
     # train.choose: every run kept 2 checkpoints (its last among them), each drove 1 val episode, and the row

@@ -20,7 +20,7 @@ from helpers import ROOT
 BLOCKS = ("## Using it", "## For scripts")
 CHEAP = ("source .venv/bin/activate", "drivekit info", "drivekit validate", "drivekit convert", "drivekit show",
          "drivekit video", "drivekit episodes", "drivekit --version")
-EXPENSIVE = ("drivekit sim preview", "drivekit collect", "drivekit teacher train", "drivekit teacher dagger",
+EXPENSIVE = ("drivekit sim preview", "drivekit collect", "drivekit teacher train", "drivekit teacher dagger", "drivekit teacher choose",
              "drivekit featurize", "drivekit distill train", "drivekit distill eval-open", "drivekit distill eval-bev",
              "drivekit distill dagger", "drivekit distill choose",
              "drivekit eval")
