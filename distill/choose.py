@@ -57,15 +57,10 @@ def choose_checkpoint(run: str | os.PathLike, *, benchmark: str = "default", spl
     what RUN/choice.json holds."""
     from .agent import DistillAgent
 
-    root = Path(run)
-    _refuse(root, split)
-    kept = kept_checkpoints(root)
-    if not kept:
-        raise ChooseError(f"{root} has no kept checkpoints ({RunFolder(root).steps.name}/step-*.pt); train it "
-                          "with `drivekit distill train ... --keep-every K`")
-    return _choose(root, kept, lambda path: functools.partial(DistillAgent, str(path), num_threads=1), key="step",
-                   benchmark=benchmark, split=split, episodes=episodes, max_steps=max_steps, use_rule=use_rule,
-                   workers=workers, progress=progress)
+    return _choose(Path(run), kept_checkpoints, lambda path: functools.partial(DistillAgent, str(path), num_threads=1),
+                   key="step", none=f"has no kept checkpoints ({RunFolder(run).steps.name}/step-*.pt); train it "
+                   "with `drivekit distill train ... --keep-every K`", benchmark=benchmark, split=split,
+                   episodes=episodes, max_steps=max_steps, use_rule=use_rule, workers=workers, progress=progress)
 
 
 def teacher_rounds(run: str | os.PathLike) -> list[tuple[int, Path]]:
@@ -84,15 +79,10 @@ def choose_teacher_round(run: str | os.PathLike, *, benchmark: str = "default", 
     RUN/chosen.pt (a teacher checkpoint like RUN/teacher.pt, the last round's); returns what RUN/choice.json holds."""
     from .teacher.policy import TeacherPolicy
 
-    root = Path(run)
-    _refuse(root, split)
-    rounds = teacher_rounds(root)
-    if not rounds:
-        raise ChooseError(f"{root} has no finished DAgger round (rounds.json with round*/teacher.pt); make one "
-                          "with `drivekit teacher dagger`")
-    return _choose(root, rounds, lambda path: functools.partial(TeacherPolicy, str(path)), key="round",
-                   benchmark=benchmark, split=split, episodes=episodes, max_steps=max_steps, use_rule=use_rule,
-                   workers=workers, progress=progress)
+    return _choose(Path(run), teacher_rounds, lambda path: functools.partial(TeacherPolicy, str(path)), key="round",
+                   none="has no finished DAgger round (rounds.json with round*/teacher.pt); make one with "
+                   "`drivekit teacher dagger`", benchmark=benchmark, split=split, episodes=episodes,
+                   max_steps=max_steps, use_rule=use_rule, workers=workers, progress=progress)
 
 
 def _refuse(root: Path, split: str) -> None:
@@ -103,14 +93,19 @@ def _refuse(root: Path, split: str) -> None:
         raise NotFoundError(f"run folder {root} not found")
 
 
-def _choose(root: Path, candidates: list[tuple[int, Path]], policy, *, key: str, benchmark: str, split: str,
-            episodes: int, max_steps: int | None, use_rule: bool, workers: int, progress: bool) -> dict:
-    """Drive each (n, checkpoint) of `candidates` (`policy(path)`: its policy factory) unless its episodes are
-    all in ROOT/choice/<key>-n/, record each in ROOT/choice.json as it finishes, copy the best to ROOT/chosen.pt.
-    `key`: what n counts ("step" of a training run, "round" of a teacher's DAgger)."""
+def _choose(root: Path, find, policy, *, key: str, none: str, benchmark: str, split: str, episodes: int,
+            max_steps: int | None, use_rule: bool, workers: int, progress: bool) -> dict:
+    """Drive each (n, checkpoint) that `find(root)` lists (`policy(path)`: its policy factory; `none`: the refusal
+    when it lists nothing) unless its episodes are all in ROOT/choice/<key>-n/, record each in ROOT/choice.json as
+    it finishes, copy the best to ROOT/chosen.pt. `key`: what n counts ("step" of a training run, "round" of a
+    teacher's DAgger)."""
     # deferred: the simulator, torch and the agent load only when a choice is made
     from .evaluate import evaluate_policy
 
+    _refuse(root, split)
+    candidates = find(root)
+    if not candidates:
+        raise ChooseError(f"{root} {none}")
     plural = f"{key}s"
     settings = {"benchmark": benchmark, "split": split, "episodes": episodes, "max_steps": max_steps,
                 "use_rule": use_rule}
