@@ -87,12 +87,15 @@ def test_a_run_resumes_only_from_the_student_it_started_from(collection, tiny_ru
     cfg = tiny_config(epochs=3, student_checkpoint=str(src), freeze_student=True)
     out = tmp_path / "run"
     train(cfg, collection.root, collection.teacher, out, max_steps=1, **FAST)
+    # from the same student it resumes (and records the same source)
+    assert train(cfg, collection.root, collection.teacher, out, max_steps=2, resume=True, **FAST).step == 2
+    assert load_checkpoint(out / "last.pt")["student_init"]["sha256"] == agent_sha256(src)
     ckpt = load_checkpoint(src / "last.pt")
     ckpt["model"] = {k: (v + 1 if k.startswith("student.") and v.is_floating_point() else v)
                      for k, v in ckpt["model"].items()}
     torch.save({k: v for k, v in ckpt.items() if k != "path"}, src / "last.pt")  # another student there now
     with pytest.raises(TrainError, match="started its student from another checkpoint"):
-        train(cfg, collection.root, collection.teacher, out, max_steps=2, resume=True, **FAST)
+        train(cfg, collection.root, collection.teacher, out, max_steps=3, resume=True, **FAST)
 
 
 def test_a_run_made_before_a_recipe_field_existed_is_still_the_same_recipe():

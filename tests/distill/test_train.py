@@ -150,6 +150,12 @@ def test_a_resumed_run_keeps_the_best_validation_loss_it_had(collection, tmp_pat
     assert load_checkpoint(out / "last.pt")["best_val"] == -1.0
     val = [r for r in read_metrics(out / "metrics.jsonl") if r["split"] == "val"]
     assert [r["step"] for r in val] == [1, 2, 3, 4]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["last_val"] == {k.split("/", 1)[1]: v for k, v in val[-1].items() if k.startswith("loss/")}
+    # a run of another process count is refused by name, not resumed
+    save_checkpoint(out / "last.pt", {**load_checkpoint(out / "last.pt"), "world_size": 2})
+    with pytest.raises(TrainError, match="was trained with 2 process"):
+        train(cfg, collection.root, collection.teacher, out, max_steps=5, resume=True, **kw)
 
 
 def test_keep_every_keeps_each_kth_steps_weights_and_an_agent_drives_them(collection, tmp_path):
