@@ -25,6 +25,10 @@ teacher:                      # the recipe of configs/teacher/default.yaml with 
   dagger_epochs: 4            # each DAgger round, warm-started at the lower dagger_lr
   store_every: 3
   max_episode_steps: 450      # no scenario runs longer (duration_s <= 45 s at 10 Hz)
+  # after the rounds, every round's teacher drives alone on 18 val episodes (2 of each scenario); the best round is
+  # every row's teacher (distill/choose.py). On the 3-round teacher of the shared-student pilot the rounds drove
+  # 29.6, 35.6, 53.5 and 75.6 DS on 27 val episodes: the last was the best there
+  choose: {episodes: 18, split: val}
 distill_data:
   episodes: 36                # 4 per scenario, driven by teacher + rule
   max_steps: 450
@@ -45,7 +49,8 @@ train:
   # the recipe's lr (1e-4) is for 60 epochs; a short run learns about twice as fast per step at 1e-3 (probe on
   # the study's own data: validation loss 3.71 after 120 steps at 1e-3, 3.67 after 240 at 1e-4). The cosine spans
   # the run's own steps.
-  optim: {lr: 1.0e-3, warmup_steps: 20}
+  # checkpoints hold an exponential moving average of the weights (decay 0.98: about the last 50 steps)
+  optim: {lr: 1.0e-3, warmup_steps: 20, ema_decay: 0.98}
   student: {use_cameras: true, bev_res_m: 0.8, raw_channels: 16}
   # the dice term averages over the classes each sample's ground truth holds (the recipe's default averages over
   # all 23 seg classes, 12 of which highway-env never draws). After 240 steps the student + frozen teacher's
@@ -62,6 +67,9 @@ train:
   # 10 episodes instead of 39 (results/study-pilots/student-gradient-seg-vs-all). The student + frozen teacher
   # has no other loss, so this changes nothing for it
   recipe: {student_gradient: seg}
+  # each run keeps 3 evenly spaced checkpoints (80, 160, 240); each is driven on 18 val episodes (2 of each
+  # scenario) and the row is evaluated with the best (distill/choose.py)
+  choose: {checkpoints: 3, episodes: 18, split: val}
   per_agent:
     bc_student: {student_gradient: all}   # it predicts actions, not a BEV: the action loss is what trains it
 agents:                       # configs/distill/<name>.yaml
@@ -78,11 +86,11 @@ agents:                       # configs/distill/<name>.yaml
 # the distillation data and those episodes; a second round does the same with that student. On a 3-round teacher
 # one round gave +15.6 [8.9, 22.6] DS over 45 paired episodes, one training run per arm
 # (results/study-pilots/student-dagger-vs-driveadapter). Rows DriveAdapter + student DAgger (1 round, 2 rounds)
-student_dagger: {agents: [driveadapter], episodes: 36, teacher_prob: 0.3, rounds: 2}
+student_dagger: {agents: [driveadapter], episodes: 36, teacher_prob: 0.3, rounds: 1}
 eval:
   split: eval
   episodes: 45                # 5 seeds of each of the 9 scenarios
   max_steps: 450              # the scenarios' own time limits decide; the cap cuts no route short
   reference_agents: [expert, teacher, teacher+rule]
-  agents_with_rule: [driveadapter, driveadapter+sdagger2]
+  agents_with_rule: [driveadapter, driveadapter+sdagger1]
 preview: {scenario: intersection-left, seed: 3, max_steps: 250, every: 2}

@@ -12,8 +12,10 @@ def test_teacher_section_overrides_the_recipe_field_by_field():
     recipe = TeacherTrainConfig.from_yaml()
     cfg = study_teacher_config(exp)
     assert cfg.bev_layout == exp["bev_layout"] != recipe.bev_layout
+    assert exp["teacher"]["choose"] == {"episodes": 18, "split": "val"}  # the study's, not the recipe's
     for key, value in exp["teacher"].items():
-        assert getattr(cfg, key) == value, key
+        if key != "choose":
+            assert getattr(cfg, key) == value, key
     # what the section leaves out stays the recipe's
     assert (cfg.loss, cfg.target_concentration, cfg.optim) == (recipe.loss, recipe.target_concentration, recipe.optim)
     tweaked = study_teacher_config({**exp, "teacher": {**exp["teacher"], "expert_prob": 0.3, "optim": {"lr": 5e-4}}})
