@@ -60,21 +60,28 @@ def test_the_reported_split_and_a_run_without_kept_checkpoints_are_refused(kept_
 
 
 def test_a_teacher_run_is_chosen_among_by_dagger_round(tmp_path):
-    """`drivekit teacher choose`: every DAgger round's teacher of a real (tiny) `teacher dagger` run drives, the
-    best round's teacher becomes RUN/chosen.pt, RUN/teacher.pt stays the last round's."""
-    from dataclasses import replace
+    """`drivekit teacher choose`: every DAgger round's teacher of a teacher run drives real episodes, the best
+    round's teacher becomes RUN/chosen.pt, RUN/teacher.pt stays the last round's. The run folder is the layout
+    `teacher dagger` writes (rounds.json, round<r>/teacher.pt), its rounds two differently initialised teachers:
+    the choice does not depend on how they were trained."""
+    import shutil
 
     from cli.main import app
     from distill.choose import choose_teacher_round, teacher_rounds
-    from distill.teacher.config import TeacherTrainConfig
-    from distill.teacher.dagger import run_dagger
+    from distill.teacher.dagger import RoundResult, _write_rounds
 
-    cfg = TeacherTrainConfig(batch_size=16, epochs=1, val_fraction=0.0, log_every=1, checkpoint_every=2,
-                             store_every=2, max_episode_steps=24, expert_prob=0.5,
-                             optim=replace(TeacherTrainConfig().optim, lr=1e-3))
+    from helpers.training import random_teacher
+
     run = tmp_path / "teacher"
-    run_dagger(run, cfg, rounds=1, episodes_per_round=1, expert_episodes=2, epochs=1, benchmark="default",
-               eval_episodes=None, workers=1, progress=False, log=lambda s: None)
+    rounds = []
+    for r in (0, 1):
+        (run / f"round{r}").mkdir(parents=True)
+        random_teacher(run / f"round{r}" / "teacher.pt", seed=r)
+        rounds.append(RoundResult(r, str(run / "data" / f"round{r}"), str(run / f"round{r}" / "teacher.pt"),
+                                  checkpoint_sha256(run / f"round{r}" / "teacher.pt"), 1.0 if r == 0 else 0.5,
+                                  2, 40, 1.0, 1.0))
+    _write_rounds(run, rounds)
+    shutil.copyfile(run / "round1" / "teacher.pt", run / "teacher.pt")
     last = checkpoint_sha256(run / "teacher.pt")
     assert [r for r, _ in teacher_rounds(run)] == [0, 1]
     r = CliRunner().invoke(app, ["teacher", "choose", str(run), "--benchmark", "smoke", "--episodes", "1",
