@@ -11,7 +11,7 @@ against 10 ms to copy the same bytes into a segment already made). So:
   row per worker: the worker writes a token into an arena's slot before it sends a batch from it; the main
   process (`ReclaimingLoader`) watches the batch's memory through a weak reference and, once nothing refers
   to it any more (the batch and every view of it dropped), sets the slot back to 0 if it still holds that
-  token. A batch, or any tensor taken from it, that is kept stays valid: its arena is never written again while
+  token. Each start of workers gets a table of its own (workers of an epoch left early may still be running). A batch, or any tensor taken from it, that is kept stays valid: its arena is never written again while
   it lives; the worker makes a fresh arena instead. A plain DataLoader over a DriveDataset makes a fresh arena
   per batch, as before.
 """
@@ -112,45 +112,54 @@ class ReclaimingLoader(DataLoader):
 
     def __init__(self, dataset, *, num_workers: int = 0, prefetch_factor: int | None = None, worker_init_fn=None,
                  **kw):
-        slots = (prefetch_factor or 2) + 3  # the batches in flight, the one being used and the one just drawn
-        self.arena_flags = torch.zeros((max(num_workers, 1), slots), dtype=torch.int64).share_memory_()
-        self._held: list[tuple[StorageWeakRef, int, int, int]] = []
-        init = _StartPool(self.arena_flags, worker_init_fn) if num_workers > 0 else worker_init_fn
-        super().__init__(dataset, num_workers=num_workers, prefetch_factor=prefetch_factor, worker_init_fn=init,
-                         **kw)
+        self._slots = (prefetch_factor or 2) + 3  # the batches in flight, the one being used, the one just drawn
+        self._rows = max(num_workers, 1)
+        self.arena_flags = self._table()
+        self._held: list[tuple[StorageWeakRef, torch.Tensor, int, int, int]] = []
+        self._start = _StartPool(self.arena_flags, worker_init_fn) if num_workers > 0 else None
+        super().__init__(dataset, num_workers=num_workers, prefetch_factor=prefetch_factor,
+                         worker_init_fn=self._start or worker_init_fn, **kw)
+
+    def _table(self) -> torch.Tensor:
+        return torch.zeros((self._rows, self._slots), dtype=torch.int64).share_memory_()
 
     def __iter__(self):
-        return _Reclaiming(super().__iter__(), self)
+        if self._start is not None and not (self.persistent_workers and self._iterator is not None):
+            # new workers: a table of their own, so that workers of an iterator still alive (an epoch left
+            # early) never share a slot row with them
+            self.arena_flags = self._start.flags = self._table()
+        return _Reclaiming(super().__iter__(), self, self.arena_flags)
 
     def reclaim(self) -> None:
         """Free the slot of every batch whose memory nothing refers to any more."""
         held = []
-        for ref, worker, slot, token in self._held:
+        for entry in self._held:
+            ref, flags, worker, slot, token = entry
             if not ref.expired():
-                held.append((ref, worker, slot, token))
-            elif int(self.arena_flags[worker, slot]) == token:
-                self.arena_flags[worker, slot] = 0
+                held.append(entry)
+            elif int(flags[worker, slot]) == token:
+                flags[worker, slot] = 0
         self._held = held
 
-    def received(self, batch):
-        """Take a batch's mark out and watch its memory."""
+    def received(self, batch, flags: torch.Tensor):
+        """Take a batch's mark out and watch its memory (`flags`: the table of the workers that made it)."""
         if not isinstance(batch, dict) or ARENA_MARK not in batch:
             return batch
         worker, slot, token = batch.pop(ARENA_MARK)
         t = next((v for v in batch.values() if torch.is_tensor(v)), None)
         if t is None or t.is_pinned():  # pinned: the pin thread copied it and dropped the shared memory
-            if int(self.arena_flags[worker, slot]) == token:
-                self.arena_flags[worker, slot] = 0
+            if int(flags[worker, slot]) == token:
+                flags[worker, slot] = 0
         else:
-            self._held.append((StorageWeakRef(t.untyped_storage()), worker, slot, token))
+            self._held.append((StorageWeakRef(t.untyped_storage()), flags, worker, slot, token))
         return batch
 
 
 class _Reclaiming:
     """The iterator of a ReclaimingLoader: before each batch, the slots of dropped batches are freed."""
 
-    def __init__(self, it, loader: ReclaimingLoader):
-        self.it, self.loader = it, loader
+    def __init__(self, it, loader: ReclaimingLoader, flags: torch.Tensor):
+        self.it, self.loader, self.flags = it, loader, flags
 
     def __iter__(self):
         return self
@@ -160,4 +169,4 @@ class _Reclaiming:
 
     def __next__(self):
         self.loader.reclaim()
-        return self.loader.received(next(self.it))
+        return self.loader.received(next(self.it), self.flags)

@@ -74,6 +74,18 @@ def test_a_batch_kept_is_never_written_over(root):
         assert torch.equal(kept[k], v) if torch.is_tensor(v) else kept[k] == v, k
     assert torch.equal(view, view_copy)
     _check(kept, frames)
+    # an epoch left early while a new one starts (workers restarting each epoch): the old iterator's workers may
+    # still run, and the new ones never take the slots of the batch still held from the old
+    loader = dd.loader(4, num_workers=2, sampler="uniform", seed=4, persistent_workers=False)
+    old = iter(loader)
+    held = next(old)
+    held_copy = held["bev.masks"].clone()
+    tables = {id(loader.arena_flags)}
+    for batch in loader:
+        _check(batch, frames)
+    tables.add(id(loader.arena_flags))
+    assert len(tables) == 2 and torch.equal(held["bev.masks"], held_copy)
+    del old
 
 
 def test_workers_that_restart_every_epoch_and_a_plain_dataloader_read_the_stored_frames(root):
