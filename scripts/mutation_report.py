@@ -175,9 +175,10 @@ def readme_section(summaries: list[dict], why: dict) -> str:
                           " random sample."]
     for s in summaries:
         for r in s.get("rechecks", []):
+            how = (f"RECHECK=1 SAMPLE={s['sample']['drawn']} scripts/mutation.sh {s['name'].removesuffix('-sample')}"
+                   if "sample" in s else f"RECHECK=1 scripts/mutation.sh {s['name']}")
             lines += ["", f"{s['name']}: {r['survivors_run']} of its survivors were run again on {r['finished_utc']} UTC"
-                          f" after new tests (`RECHECK=1 scripts/mutation.sh {s['name']}`): {r['now_caught']} now caught,"
-                          " counted as killed above."]
+                          f" after new tests (`{how}`): {r['now_caught']} now caught, counted as killed above."]
     missing = [n for n in ORDER if n not in {s["name"].removesuffix("-sample") for s in summaries}]
     if missing:
         lines += ["", f"Not measured yet: {', '.join(missing)} (`scripts/mutation.sh {' '.join(missing)}`)."]
