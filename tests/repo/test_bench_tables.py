@@ -43,7 +43,8 @@ def test_storage_quick_prints_every_row_beside_its_baseline(storage_json):
     assert out.count("decode floor: 2 cores only decoding") == 2  # beside the hot and the cold read rows
     for cache in ("hot", "cold"):
         rates = res["reads"][cache]
-        assert set(rates) == {"uniform", "uniform_batched", "uniform1", "chunk", "chunk1", "chunk16", "folder", "naive"}
+        assert set(rates) == {"uniform", "uniform_batched", "uniform_loader", "uniform1", "chunk", "chunk1", "chunk16",
+                              "folder", "naive"}
         assert all(v > 0 for v in rates.values())
     assert res["floor_ms"]["total"] == pytest.approx(res["floor_ms"]["inner"] + res["floor_ms"]["jpeg"])
     assert res["floor_ms"]["total"] > 0 and res["floor_ms"]["read_batch_one"] > 0
@@ -70,7 +71,7 @@ def test_bench_tables_renders_the_figures_between_the_markers(storage_json, tmp_
                            (res["reads"]["cold"]["chunk"] / res["reads"]["cold"]["folder"], 5),
                            (res["reads"]["hot"]["uniform"] / res["reads"]["hot"]["naive"], 20),
                            (res["reads"]["cold"]["uniform"] / res["reads"]["cold"]["naive"], 20),
-                           *((res["reads"][c]["uniform_batched"] / res["reads"][c][b], g)
+                           *((res["reads"][c][k] / res["reads"][c][b], g) for k in ("uniform_batched", "uniform_loader")
                              for c in ("hot", "cold") for b, g in (("folder", 3), ("naive", 20))),
                            (res["writer_fps"]["DatasetWriter zarr v2"] / 20, 3),
                            *((res["bytes_per_frame"][g]["folder"] / res["bytes_per_frame"][g]["zarr"], x)
