@@ -55,6 +55,7 @@ def choose_checkpoint(run: str | os.PathLike, *, benchmark: str = "default", spl
                       progress: bool = True) -> dict:
     """Drive every kept checkpoint of `run` on `benchmark`/`split` and keep the best as RUN/chosen.pt; returns
     what RUN/choice.json holds."""
+    # deferred: torch and the agent load only when a choice is made
     from .agent import DistillAgent
 
     return _choose(Path(run), kept_checkpoints, lambda path: functools.partial(DistillAgent, str(path), num_threads=1),
@@ -65,6 +66,7 @@ def choose_checkpoint(run: str | os.PathLike, *, benchmark: str = "default", spl
 
 def teacher_rounds(run: str | os.PathLike) -> list[tuple[int, Path]]:
     """(round, checkpoint) of every finished DAgger round of a teacher run (`drivekit teacher dagger`), by round."""
+    # deferred: the DAgger module brings the collector and the simulator with it
     from .teacher.dagger import _read_rounds
 
     root = Path(run)
@@ -77,6 +79,7 @@ def choose_teacher_round(run: str | os.PathLike, *, benchmark: str = "default", 
                          progress: bool = True) -> dict:
     """Drive every DAgger round's teacher of `run` on `benchmark`/`split` (alone by default) and keep the best as
     RUN/chosen.pt (a teacher checkpoint like RUN/teacher.pt, the last round's); returns what RUN/choice.json holds."""
+    # deferred: torch and the teacher load only when a choice is made
     from .teacher.policy import TeacherPolicy
 
     return _choose(Path(run), teacher_rounds, lambda path: functools.partial(TeacherPolicy, str(path)), key="round",
