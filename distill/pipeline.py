@@ -118,36 +118,34 @@ def shared_student_section(ss: dict, agents: list, name: str) -> dict:
     return {"agent": str(ss["agent"]), "max_steps": steps}
 
 
+def _choice_section(c: dict, section: str, counts: tuple[str, ...], what: str, name: str, eval_split: str) -> dict:
+    """A checked choice section (`section`: train.choose or teacher.choose): its `counts` integers >= 1 and the
+    split to choose on (default val), never the split the study reports on."""
+    _refuse_unknown_keys(section, c, {*counts, "split"}, name)
+    out = {"split": str(c.get("split", "val"))}
+    for key in counts:
+        v = c.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"experiment {name!r}: {section}.{key} must be an integer >= 1 (got {v!r})")
+        out[key] = v
+    if out["split"] == eval_split:
+        raise ConfigError(f"experiment {name!r}: {section}.split is {eval_split!r}, the split the study reports "
+                          f"on; a {what} chosen there makes the table optimistic (use val)")
+    return out
+
+
 def choose_section(c: dict, name: str, eval_split: str) -> dict:
     """The experiment's `train.choose:` section, checked: every study run keeps `checkpoints` evenly spaced
     checkpoints (its last among them), each is driven on `episodes` episodes of `split` (default val), and the
     row is evaluated with the best (distill/choose.py). The split the study reports on is refused."""
-    _refuse_unknown_keys("train.choose", c, {"checkpoints", "episodes", "split"}, name)
-    out = {"split": str(c.get("split", "val"))}
-    for key in ("checkpoints", "episodes"):
-        v = c.get(key)
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ConfigError(f"experiment {name!r}: train.choose.{key} must be an integer >= 1 (got {v!r})")
-        out[key] = v
-    if out["split"] == eval_split:
-        raise ConfigError(f"experiment {name!r}: train.choose.split is {eval_split!r}, the split the study reports "
-                          "on; a checkpoint chosen there makes the table optimistic (use val)")
-    return out
+    return _choice_section(c, "train.choose", ("checkpoints", "episodes"), "checkpoint", name, eval_split)
 
 
 def teacher_choose_section(c: dict, name: str, eval_split: str) -> dict:
     """The experiment's `teacher.choose:` section, checked: after the DAgger rounds every round's teacher drives
     alone on `episodes` episodes of `split` (default val) and the best round is the study's teacher
     (distill/choose.py). The split the study reports on is refused."""
-    _refuse_unknown_keys("teacher.choose", c, {"episodes", "split"}, name)
-    v = c.get("episodes")
-    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-        raise ConfigError(f"experiment {name!r}: teacher.choose.episodes must be an integer >= 1 (got {v!r})")
-    out = {"episodes": v, "split": str(c.get("split", "val"))}
-    if out["split"] == eval_split:
-        raise ConfigError(f"experiment {name!r}: teacher.choose.split is {eval_split!r}, the split the study reports "
-                          "on; a teacher chosen there makes the table optimistic (use val)")
-    return out
+    return _choice_section(c, "teacher.choose", ("episodes",), "teacher", name, eval_split)
 
 
 def keep_every(steps: int, checkpoints: int) -> int:

@@ -11,8 +11,9 @@ against 10 ms to copy the same bytes into a segment already made). So:
   row per worker: the worker writes a token into an arena's slot before it sends a batch from it; the main
   process (`ReclaimingLoader`) watches the batch's memory through a weak reference and, once nothing refers
   to it any more (the batch and every view of it dropped), sets the slot back to 0 if it still holds that
-  token. Each start of workers gets a table of its own (workers of an epoch left early may still be running). A batch, or any tensor taken from it, that is kept stays valid: its arena is never written again while
-  it lives; the worker makes a fresh arena instead. A plain DataLoader over a DriveDataset makes a fresh arena
+  token. Each start of workers gets a table of its own (workers of an epoch left early may still be running).
+  A batch, or any tensor taken from it, that is kept stays valid: its arena is never written again while it
+  lives; the worker makes a fresh arena instead. A plain DataLoader over a DriveDataset makes a fresh arena
   per batch, as before.
 """
 from __future__ import annotations
@@ -64,7 +65,6 @@ class ArenaPool:
         self.flags, self.worker = flags, worker
         self.arenas: list[Arena | None] = [None] * flags.shape[1]
         self.sent = 0
-        self.fresh = 0  # arenas made because every slot was still held by the main process
 
     def arena(self, nbytes: int) -> tuple[Arena, tuple[int, int, int] | None]:
         """An arena of at least `nbytes` and its mark for the batch, or a one-off arena (mark None) when the main
@@ -81,7 +81,6 @@ class ArenaPool:
             token = (os.getpid() << 24) | (self.sent & 0xFFFFFF)  # unique per send, and per worker process
             row[slot] = token
             return a, (self.worker, slot, token)
-        self.fresh += 1
         return Arena(nbytes), None
 
 
