@@ -150,6 +150,8 @@ def register_study(app: typer.Typer) -> None:
               workers: Optional[int] = typer.Option(None, min=1, help="simulator processes"),
               results: Optional[str] = typer.Option(None, help="also write summary.json, results.md and ds.png "
                                                     "here (e.g. results/study, to commit)"),
+              seeds: Optional[int] = typer.Option(None, min=1, help="train every student row this many times "
+                                                  "(seeds 0..N-1; overrides the experiment's train.seeds)"),
               quiet: bool = typer.Option(False, help="no progress bars"),
               json_out: bool = typer.Option(False, "--json", help=JSON_HELP)) -> None:
         """The paper's Tables 1, 4 and 5 on our benchmark: every agent trained and evaluated closed loop, with
@@ -158,15 +160,19 @@ def register_study(app: typer.Typer) -> None:
         Run again into the same OUT, it continues where it stopped: it keeps the teacher, the distillation data,
         the trained agents and the evaluated rows this experiment would make, and refuses (exit 2) any that
         another experiment, scale or teacher made."""
-        _run_study(experiment, out, scale, workers, quiet, json_out, results)
+        _run_study(experiment, out, scale, workers, quiet, json_out, results, seeds)
 
 
 def _run_study(experiment: str, out: str, scale: float, workers, quiet: bool, json_out: bool,
-               results: Optional[str] = None) -> None:
+               results: Optional[str] = None, seeds: Optional[int] = None) -> None:
     # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
     from dataclasses import asdict
 
-    from distill.pipeline import run_study
+    from distill.pipeline import load_experiment, run_study
+
+    if seeds is not None:
+        experiment = load_experiment(experiment)
+        experiment["train"]["seeds"] = seeds
 
     # with --json, stdout holds the JSON alone: the stage log goes to stderr
     log = (lambda s: err_console.print(s, highlight=False, soft_wrap=True)) if json_out else print

@@ -148,6 +148,21 @@ def teacher_choose_section(c: dict, name: str, eval_split: str) -> dict:
     return _choice_section(c, "teacher.choose", ("episodes",), "teacher", name, eval_split)
 
 
+def seeds_of(tr: dict, name: str) -> int:
+    """The experiment's `train.seeds`, checked: how many trainings of every student row the study makes (seeds 0 to
+    N - 1, each its own run, every one evaluated on the same episodes); default 1."""
+    v = tr.get("seeds", 1)
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ConfigError(f"experiment {name!r}: train.seeds must be an integer >= 1 (got {v!r})")
+    return v
+
+
+def seed_suffix(seed: int) -> str:
+    """What a run folder, an eval folder and a row's run name add for training seed `seed` (seed 0: nothing, so a
+    one-seed study's layout is what it always was)."""
+    return f"-seed{seed}" if seed else ""
+
+
 def keep_every(steps: int, checkpoints: int) -> int:
     """The keep_every that gives a run of `steps` about `checkpoints` evenly spaced kept checkpoints, the last
     among them (train keeps the last step too)."""
@@ -190,6 +205,7 @@ class ExperimentConfig:
             self.train["shared_student"] = shared_student_section(self.train["shared_student"], self.agents, self.name)
         if self.student_dagger:
             self.student_dagger = student_dagger_section(self.student_dagger, self.agents, self.name)
+        self.train["seeds"] = seeds_of(self.train, self.name)
         if self.train.get("choose"):
             self.train["choose"] = choose_section(self.train["choose"], self.name, self.eval.get("split", "eval"))
         if self.teacher.get("choose"):
@@ -390,27 +406,33 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
 
     # 4. agents ------------------------------------------------------------------------------------------------
     tr = exp["train"]
-    runs = {name: str(out / "runs" / name) for name in exp["agents"]}
+    seeds = range(int(tr.get("seeds", 1)))
+    # {row: [run folder of each training seed]}: seed 0 in runs/NAME, seed k in runs/NAME-seedk
+    runs = {name: [str(out / "runs" / f"{name}{seed_suffix(s)}") for s in seeds] for name in exp["agents"]}
     # with train.shared_student, that agent's run is trained first and every recipe that trains its student by
     # the segmentation loss alone starts from its student, frozen (shared_students); the others wait for it
-    student_from = shared_students(exp, out)
+    student_from = {s: shared_students(exp, out, s) for s in seeds}
+    sharing = student_from[0]
     # the agents that need no other's run first, then those sharing its student
-    for phase in ([n for n in exp["agents"] if n not in student_from], [n for n in exp["agents"] if n in student_from]):
+    for phase in ([n for n in exp["agents"] if n not in sharing], [n for n in exp["agents"] if n in sharing]):
         todo = []
         for name in phase:
-            if _trained(out / "runs" / name, name, tr, agent_steps(exp, name, scale), sha, zarr_root,
-                        student_from.get(name)):
-                reused.append(f"trained agent {runs[name]}")
-            else:
-                todo.append(name)
-        jobs = [dict(name=name, zarr_root=str(zarr_root), teacher=str(teacher), run_dir=runs[name], tr=tr,
-                     steps=agent_steps(exp, name, scale), progress=progress, student_from=student_from.get(name))
-                for name in todo]
+            for s in seeds:
+                if _trained(Path(runs[name][s]), name, tr, agent_steps(exp, name, scale), sha, zarr_root,
+                            student_from[s].get(name), seed=s):
+                    reused.append(f"trained agent {runs[name][s]}")
+                else:
+                    todo.append((name, s))
+        jobs = [dict(name=name, zarr_root=str(zarr_root), teacher=str(teacher), run_dir=runs[name][s], tr=tr,
+                     steps=agent_steps(exp, name, scale), progress=progress, student_from=student_from[s].get(name),
+                     seed=s)
+                for name, s in todo]
         parallel = max(1, min(int(tr.get("parallel", 1)), len(jobs)))
-        for name in todo:
-            log(f"[3/5] training {name} ({exp['agents'].index(name) + 1}/{len(exp['agents'])}) -> {runs[name]}"
+        for name, s in todo:
+            log(f"[3/5] training {name} ({exp['agents'].index(name) + 1}/{len(exp['agents'])}"
+                + (f", seed {s}" if len(seeds) > 1 else "") + f") -> {runs[name][s]}"
                 + (f", {parallel} at a time" if parallel > 1 else "")
-                + (f", its student {Path(student_from[name]).name}'s, frozen" if name in student_from else ""))
+                + (f", its student {Path(student_from[s][name]).name}'s, frozen" if name in sharing else ""))
         _train_agents(jobs, parallel, log, t_start)
     clock.stage("student_dagger" if exp.get("student_dagger") else "eval")
 
@@ -427,13 +449,15 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
     chosen: dict = {}
     if choose:
         clock.stage("choose")
-        for name, run in runs.items():
-            log(f"[4/5] choosing {row_name(name)}'s checkpoint: {len(kept_checkpoints(run))} kept, each driven on "
-                f"{n_choose} {bench}/{choose['split']} episodes")
-            c = choose_checkpoint(run, benchmark=bench, split=choose["split"], episodes=n_choose,
-                                  max_steps=ev.get("max_steps"), use_rule=False, workers=workers, progress=progress)
-            chosen[name] = c["chosen"]["step"]
-            log(f"      chose step {chosen[name]} of {Path(run).name}")
+        for name, row_runs in runs.items():
+            for run in row_runs:
+                log(f"[4/5] choosing {row_name(name)}'s checkpoint ({Path(run).name}): {len(kept_checkpoints(run))} "
+                    f"kept, each driven on {n_choose} {bench}/{choose['split']} episodes")
+                c = choose_checkpoint(run, benchmark=bench, split=choose["split"], episodes=n_choose,
+                                      max_steps=ev.get("max_steps"), use_rule=False, workers=workers,
+                                      progress=progress)
+                chosen[Path(run).name] = c["chosen"]["step"]  # by run: NAME for seed 0, NAME-seedk
+                log(f"      chose step {chosen[Path(run).name]} of {Path(run).name}")
         clock.stage("eval")
 
     # 5. closed loop -------------------------------------------------------------------------------------------
@@ -442,39 +466,42 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
     n_eval = _scaled(ev["episodes"], scale)
 
     specs = []
+    # (row, agent spec, rule, eval folder of each run: one for a reference row, one per training seed for a student)
     for ref in ev.get("reference_agents", []):
         if ref == "expert":
-            specs.append(("expert", "expert", True))
+            specs.append(("expert", ["expert"], True))
         elif ref == "teacher":
-            specs.append(("teacher", f"teacher:{teacher}", False))
+            specs.append(("teacher", [f"teacher:{teacher}"], False))
         elif ref == "teacher+rule":
-            specs.append(("teacher+rule", f"teacher:{teacher}", True))
+            specs.append(("teacher+rule", [f"teacher:{teacher}"], True))
     agent_rule = bool(ev.get("agent_rule", False))
     # with train.choose a row drives its chosen checkpoint, else the run's own (best.pt, else last.pt)
-    drives = {name: str(Path(run) / "chosen.pt") if choose else run for name, run in runs.items()}
-    specs += [(name, f"distill:{drives[name]}", agent_rule) for name in runs]
+    drives = {name: [f"distill:{Path(run) / 'chosen.pt' if choose else run}" for run in row_runs]
+              for name, row_runs in runs.items()}
+    specs += [(name, drives[name], agent_rule) for name in runs]
     # agents also evaluated with the rule on top (row NAME+rule), e.g. DriveAdapter + rule as in the paper's Table 1
-    specs += [(f"{name}+rule", f"distill:{drives[name]}", True) for name in ev.get("agents_with_rule", [])
-              if name in runs]
+    specs += [(f"{name}+rule", drives[name], True) for name in ev.get("agents_with_rule", []) if name in runs]
 
-    for row, spec, rule in specs:
-        done = eval_dir / row / "summary.json"
-        if done.exists():  # a resumed study keeps the rows it already evaluated
-            d = json.loads(done.read_text())
-            if d["summary"].get("episodes") == n_eval:
-                vids = sorted((eval_dir / row / "videos").glob("*.mp4"))
-                results.append(EvalResult(d["agent"], d["benchmark"], d["split"], d["use_rule"], d["summary"],
-                                          d["per_family"], failures=d.get("failures", []),
-                                          videos=[{"path": str(v)} for v in vids]))
-                reused.append(f"closed-loop results {eval_dir / row}")
-                continue
-        log(f"[4/5] closed loop: {row_name(row)} ({'with' if rule else 'without'} rule), {n_eval} episodes")
-        factory, _ = agent_factory(spec)
-        r = evaluate_policy(factory, bench, ev.get("split", "eval"), use_rule=rule, workers=workers, episodes=n_eval,
-                            max_steps=ev.get("max_steps"), out_dir=eval_dir / row, progress=progress,
-                            agent_name=row_name(row),
-                            videos=int(ev.get("videos", 0)) if row in exp["agents"] else 0)
-        results.append(r)
+    for row, agent_specs, rule in specs:
+        for s, spec in enumerate(agent_specs):
+            folder = eval_dir / f"{row}{seed_suffix(s)}"
+            done = folder / "summary.json"
+            if done.exists():  # a resumed study keeps the rows it already evaluated
+                d = json.loads(done.read_text())
+                if d["summary"].get("episodes") == n_eval:
+                    vids = sorted((folder / "videos").glob("*.mp4"))
+                    results.append(EvalResult(d["agent"], d["benchmark"], d["split"], d["use_rule"], d["summary"],
+                                              d["per_family"], failures=d.get("failures", []),
+                                              videos=[{"path": str(v)} for v in vids]))
+                    reused.append(f"closed-loop results {folder}")
+                    continue
+            name = row_name(row) + (f" (seed {s})" if len(agent_specs) > 1 else "")
+            log(f"[4/5] closed loop: {name} ({'with' if rule else 'without'} rule), {n_eval} episodes")
+            factory, _ = agent_factory(spec)
+            r = evaluate_policy(factory, bench, ev.get("split", "eval"), use_rule=rule, workers=workers,
+                                episodes=n_eval, max_steps=ev.get("max_steps"), out_dir=folder, progress=progress,
+                                agent_name=name, videos=int(ev.get("videos", 0)) if row in exp["agents"] and s == 0 else 0)
+            results.append(r)
     clock.stop()
     stages = clock.stages
     md = markdown_table(results, title_col="method")
@@ -487,15 +514,18 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
 
     # figures with intervals: summary.json, results.md, ds.png (results_dir: also a copy to commit) ---------------
 
-    rows = [(row, row_name(row), rule, load_episode_scores(eval_dir / row)) for row, _, rule in specs]
+    rows = [(row, row_name(row), rule, [load_episode_scores(eval_dir / f"{row}{seed_suffix(s)}")
+                                        for s in range(len(agent_specs))])
+            for row, agent_specs, rule in specs]
     meta = {"experiment": exp["name"], "benchmark": bench, "split": ev.get("split", "eval"), "scale": scale,
             "git_sha": _git_sha(), "machine": _machine(), "wall_time_s": round(sum(stages.values()), 1),
             "stage_seconds": {k: round(v, 1) for k, v in stages.items()},
             "episodes_per_agent": n_eval, "max_steps": ev.get("max_steps"), "bev_layout": exp.get("bev_layout", "roach15"),
             "train": {"max_steps": _scaled(tr["max_steps"], scale), "batch_size": tr.get("batch_size"),
+                      "seeds": len(seeds),
                       "shared_student": ({"agent": tr["shared_student"]["agent"],
                                           "max_steps": agent_steps(exp, tr["shared_student"]["agent"], scale),
-                                          "sharing": sorted(student_from)} if tr.get("shared_student") else None),
+                                          "sharing": sorted(sharing)} if tr.get("shared_student") else None),
                       "choose": ({**choose, "episodes": n_choose, "chosen_step": chosen}
                                  if choose else None),
                       "ema_decay": float((tr.get("optim") or {}).get("ema_decay") or 0.0) or None},
@@ -520,7 +550,8 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
 
     ds = open_dataset(zarr_root)
     save_png(render_frame_grid(ds.read_frame(min(5, len(ds) - 1)), ds.schema), out / "frame.png")
-    return StudyResult(str(out), str(teacher), datasets, runs, str(out / "results.md"), str(out / "results.json"),
+    runs_by_name = {Path(r).name: r for row_runs in runs.values() for r in row_runs}  # NAME, NAME-seedk
+    return StudyResult(str(out), str(teacher), datasets, runs_by_name, str(out / "results.md"), str(out / "results.json"),
                        preview, time.perf_counter() - t_start, [r.to_dict() for r in results], study=study_files,
                        reused=reused)
 
@@ -550,10 +581,11 @@ def agent_steps(exp: dict, name: str, scale: float) -> int:
     return _scaled(ss["max_steps"] if ss.get("agent") == name else exp["train"]["max_steps"], scale)
 
 
-def shared_students(exp: dict, out: Path) -> dict:
+def shared_students(exp: dict, out: Path, seed: int = 0) -> dict:
     """{agent: run folder whose student it starts from, frozen}: with train.shared_student, every other agent whose
     study recipe predicts the BEV and trains its student by the segmentation loss alone (student_gradient: seg),
-    so the student it would train is trained the same way, once, in the shared agent's (longer) run."""
+    so the student it would train is trained the same way, once, in the shared agent's (longer) run of the same
+    training seed."""
     ss = exp["train"].get("shared_student")
     if not ss:
         return {}
@@ -563,12 +595,12 @@ def shared_students(exp: dict, out: Path) -> dict:
             continue
         cfg = study_agent_config(name, exp["train"], 1)
         if cfg.target == "bev" and cfg.seg_loss and cfg.student_gradient == "seg" and not cfg.freeze_student:
-            out_runs[name] = str(out / "runs" / ss["agent"])
+            out_runs[name] = str(out / "runs" / f"{ss['agent']}{seed_suffix(seed)}")
     return out_runs
 
 
 def _trained(run_dir: Path, name: str, tr: dict, steps: int, sha: str, data: Path,
-             student_from: str | None = None) -> bool:
+             student_from: str | None = None, seed: int = 0) -> bool:
     """Whether run_dir holds a finished run of agent `name`'s study recipe on this teacher and on every episode of
     `data` (refused, exit 2, when another experiment made it)."""
     if not ((run_dir / "last.pt").exists() and (run_dir / "done").exists()):
@@ -576,7 +608,7 @@ def _trained(run_dir: Path, name: str, tr: dict, steps: int, sha: str, data: Pat
     ckpt = load_checkpoint(run_dir / "last.pt")
     # read through the recipe, so a field added since the run was made counts at its default
     _refuse_stale(run_dir, {**DistillConfig.from_dict(ckpt["config"]).to_dict(), "teacher_sha256": ckpt["teacher_sha256"]},
-                  {**study_agent_config(name, tr, steps, student_from).to_dict(), "teacher_sha256": sha})
+                  {**study_agent_config(name, tr, steps, student_from, seed).to_dict(), "teacher_sha256": sha})
     if student_from is not None and ckpt.get("student_init", {}).get("sha256") != agent_sha256(student_from):
         raise StudyResumeError(f"{run_dir} started from another student than {student_from} holds now; remove it "
                                "or choose another --out")
@@ -599,21 +631,25 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
     of the steps), the teacher labels them, and they join a copy of round k - 1's dataset
     (OUT/data/sdagger-NAME-rK-zarr, round 0: the distillation data); NAME's study recipe is then trained from
     scratch on that copy into OUT/runs/NAME+sdaggerK, a results row of its own; with a shared student
-    (`student_from`, shared_students) a round's run starts from it, as its agent's did. Returns {row: run folder}."""
+    (`student_from`: {seed: shared_students}) a round's run starts from it, as its agent's did. With several
+    training seeds each seed's run has rounds of its own (data sdagger-NAME-seedS-rK-zarr, run
+    NAME+sdaggerK-seedS). Returns {row: [run folder of each seed]}."""
     sd, tr, bench = exp["student_dagger"], exp["train"], exp["benchmark"]
     episodes = _scaled(sd["episodes"], scale)
     n_base = open_dataset(zarr_root).episodes.num_rows
+    seeds = range(len(next(iter(runs.values()))))
 
-    def where(name: str, k: int) -> tuple[Path, Path]:
-        return out / "data" / f"sdagger-{name}-r{k}-zarr", out / "runs" / f"{name}+sdagger{k}"
+    def where(name: str, k: int, seed: int) -> tuple[Path, Path]:
+        return (out / "data" / f"sdagger-{name}{seed_suffix(seed)}-r{k}-zarr",
+                out / "runs" / f"{name}+sdagger{k}{seed_suffix(seed)}")
 
     def record(k: int) -> dict:  # what made round k's run, kept beside it
         return {"round": k, "episodes": episodes, "teacher_prob": sd["teacher_prob"]}
 
     # before any work: refuse the rounds' data and runs that another experiment made
-    for name in sd["agents"]:
-        rounds = [where(name, k) for k in range(1, sd["rounds"] + 1)]
-        students = {agent_sha256(p) for p in [Path(runs[name])] + [r for _, r in rounds]
+    for name, seed in ((n, s) for n in sd["agents"] for s in seeds):
+        rounds = [where(name, k, seed) for k in range(1, sd["rounds"] + 1)]
+        students = {agent_sha256(p) for p in [Path(runs[name][seed])] + [r for _, r in rounds]
                     if (p / "done").exists()}
         for k, (data, run_dir) in enumerate(rounds, 1):
             for r in student_dagger_runs(data) if DatasetLocation(data).exists("dataset.json") else []:
@@ -627,11 +663,11 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
             if made_by.is_file() or run_dir.exists():
                 _refuse_stale(run_dir, json.loads(made_by.read_text()) if made_by.is_file() else {}, record(k))
 
-    made = {}
-    for name in sd["agents"]:
-        student, data_prev = Path(runs[name]), Path(zarr_root)
+    made: dict = {}
+    for name, seed in ((n, s) for n in sd["agents"] for s in seeds):
+        student, data_prev = Path(runs[name][seed]), Path(zarr_root)
         for k in range(1, sd["rounds"] + 1):
-            data, run_dir = where(name, k)
+            data, run_dir = where(name, k, seed)
             if DatasetLocation(data).exists("dataset.json") and _complete(data, n_base + k * episodes):
                 reused.append(f"student-DAgger data {data}")
             else:
@@ -646,16 +682,17 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
                                            benchmark=bench, workers=workers, prefix=f"sdagger{k}-", progress=progress)
                 log(f"      {s.done} episode(s) added in {s.seconds:.0f} s; outcomes {s.outcomes}")
             steps = agent_steps(exp, name, scale)
-            if _trained(run_dir, name, tr, steps, sha, data, student_from.get(name)):
+            if _trained(run_dir, name, tr, steps, sha, data, student_from[seed].get(name), seed=seed):
                 reused.append(f"trained agent {run_dir}")
             else:
                 log(f"[3/5] training {name} on the distillation data + {k} student-DAgger round(s) -> {run_dir}")
                 run_dir.mkdir(parents=True, exist_ok=True)
                 (run_dir / "student_dagger.json").write_text(json.dumps(record(k)) + "\n")
                 _train_agents([dict(name=name, zarr_root=str(data), teacher=str(teacher), run_dir=str(run_dir), tr=tr,
-                                    steps=steps, progress=progress, student_from=student_from.get(name))],
+                                    steps=steps, progress=progress, student_from=student_from[seed].get(name),
+                                    seed=seed)],
                               1, log, t_start)
-            made[run_dir.name] = str(run_dir)
+            made.setdefault(f"{name}+sdagger{k}", []).append(str(run_dir))
             student, data_prev = run_dir, data
     return made
 
@@ -663,13 +700,15 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
 STUDY_RECIPE_SECTIONS = ("student", "adapter", "loss", "sampler", "optim")  # train.<section> overrides the recipe's
 
 
-def study_agent_config(name: str, tr: dict, steps: int, student_from: str | None = None) -> DistillConfig:
+def study_agent_config(name: str, tr: dict, steps: int, student_from: str | None = None,
+                       seed: int = 0) -> DistillConfig:
     """An agent's recipe (configs/distill/NAME.yaml) with the experiment's `train.student`, `train.adapter`,
     `train.loss`, `train.sampler`, `train.optim` and `train.batch_size` merged in field by field, then
     `train.recipe` (any recipe fields, for every agent), then `train.per_agent.NAME` (for this agent only) and built like any recipe (an
     unknown key or a mistyped value is refused). The cosine spans the run's own `steps`: the recipe's 60 epochs
     would leave the lr at its peak throughout. student_from: a run whose trained student this one starts from,
-    frozen (`student_checkpoint`, `freeze_student`)."""
+    frozen (`student_checkpoint`, `freeze_student`). seed: the training seed (train.seeds), added to the recipe's
+    own seed (its initial weights and batch order; the train/val split of episodes stays the same)."""
     recipe = DistillConfig.from_yaml(configs_dir() / "distill" / f"{name}.yaml").to_dict()
     over = {k: tr[k] for k in STUDY_RECIPE_SECTIONS + ("batch_size",) if tr.get(k)}
     over = merge(over, tr.get("recipe") or {})
@@ -677,15 +716,17 @@ def study_agent_config(name: str, tr: dict, steps: int, student_from: str | None
     over["optim"] = {"schedule_steps": steps, **over.get("optim", {})}
     if student_from is not None:
         over.update(student_checkpoint=str(student_from), freeze_student=True)
+    if seed:
+        over["seed"] = int(over.get("seed", recipe.get("seed", 0))) + seed
     cfg = DistillConfig.from_dict(merge(recipe, over), f"experiment train section, agent {name}")
     cfg.validate()
     return cfg
 
 
 def _train_agent(name: str, zarr_root: str, teacher: str, run_dir: str, tr: dict, steps: int,
-                 progress: bool, student_from: str | None = None) -> str:
+                 progress: bool, student_from: str | None = None, seed: int = 0) -> str:
     """Train one study agent (study_agent_config) for `steps`; writes `done` beside the checkpoints when finished."""
-    cfg_a = study_agent_config(name, tr, steps, student_from)
+    cfg_a = study_agent_config(name, tr, steps, student_from, seed)
     choose = tr.get("choose")
     train(cfg_a, zarr_root, teacher, run_dir, max_steps=steps,
           batch_size=cfg_a.batch_size, resume=True, progress=progress,

@@ -2,11 +2,14 @@
 paired deltas of DriveAdapter against every other student row (every agent drives the same seeds, so the
 difference is taken per episode before resampling).
 
-    summary = build_summary(rows, meta)         rows: [(row name, display name, use_rule, [EpisodeScore])]
+    summary = build_summary(rows, meta)         rows: [(row name, display name, use_rule, scores)]
     write_results(summary, out_dir)             summary.json, results.md, ds.png
 
-Intervals are percentile bootstraps (numpy, seeded): 10,000 resamples of the episodes with replacement. A paired
-delta whose interval contains 0 is inside the noise; the text generated from it says so.
+scores: one run's [EpisodeScore], or a list of them, one per training seed of the row (`train.seeds`), every run
+driving the same episodes. Intervals are percentile bootstraps (numpy, seeded): 10,000 resamples of the episodes
+with replacement; for a row of several runs each resample also draws the runs with replacement (two levels), so
+the spread between trainings counts as well as the spread between episodes. A paired delta whose interval
+contains 0 is inside the noise; the text generated from it says so.
 """
 from __future__ import annotations
 
@@ -44,8 +47,68 @@ def bootstrap_ci(values, *, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BO
     return (float(np.quantile(means, a)), float(np.quantile(means, 1.0 - a)))
 
 
+def bootstrap_ci_runs(mat, *, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED,
+                      level: float = 0.95) -> tuple[float, float]:
+    """Two-level percentile bootstrap interval of the mean of `mat` (runs x episodes, every run on the same
+    episodes): each resample draws the episodes with replacement (one draw for every run) and the runs with
+    replacement. With one run it is `bootstrap_ci` (the same episode draws)."""
+    x = np.asarray(mat, dtype=np.float64)
+    if x.size == 0:
+        return (float("nan"), float("nan"))
+    k, n = x.shape
+    rng = np.random.default_rng(seed)
+    ep = rng.integers(0, n, size=(resamples, n))
+    rr = rng.integers(0, k, size=(resamples, k))
+    means = x[rr[:, :, None], ep[:, None, :]].mean(axis=(1, 2))
+    a = (1.0 - level) / 2.0
+    return (float(np.quantile(means, a)), float(np.quantile(means, 1.0 - a)))
+
+
 def _value(score: EpisodeScore, metric: str) -> float:
     return float(getattr(score, metric))
+
+
+def runs_of(scores) -> list[list[EpisodeScore]]:
+    """A row's scores as runs: a list of per-run lists as it is, one run's list as a list of one."""
+    return [list(r) for r in scores] if scores and isinstance(scores[0], (list, tuple)) else [list(scores)]
+
+
+def _common_matrix(runs: list[list[EpisodeScore]], metric: str) -> np.ndarray:
+    """runs x episodes of `metric` over the episodes every run drove, in the first run's order."""
+    common = set.intersection(*[{s.episode_id for s in r} for r in runs])
+    ids = [s.episode_id for s in runs[0] if s.episode_id in common]
+    by_id = [{s.episode_id: s for s in r} for r in runs]
+    return np.array([[_value(b[i], metric) for i in ids] for b in by_id]).reshape(len(runs), len(ids))
+
+
+def row_summary(scores) -> dict:
+    """agent_summary of one run; for several runs (training seeds) the means over runs and the episodes every run
+    drove, two-level intervals, each run's means (`per_run`), and outcome counts over every run's episodes."""
+    runs = runs_of(scores)
+    if len(runs) == 1:
+        return {**agent_summary(runs[0]), "runs": 1}
+    out: dict = {}
+    for metric, _ in METRICS:
+        mat = _common_matrix(runs, metric)
+        lo, hi = bootstrap_ci_runs(mat)
+        out[metric] = {"mean": float(mat.mean()) if mat.size else float("nan"), "ci95": [lo, hi]}
+    out["episodes"] = int(_common_matrix(runs, "driving_score").shape[1])
+    out["runs"] = len(runs)
+    every = [s for r in runs for s in r]
+    counted = agent_summary(every)
+    for key in ("successes", "collisions", "off_road", "timeouts", "stuck", "rule_share", "mean_steps"):
+        out[key] = counted[key]
+    out["per_run"] = [{m: float(np.mean([_value(s, m) for s in r])) if r else float("nan") for m, _ in METRICS}
+                      for r in runs]
+    return out
+
+
+def row_delta(a, b, metric: str = "driving_score") -> dict:
+    """A minus B paired per episode: `paired_delta` for one run each, `paired_delta_runs` when a row has several."""
+    ra, rb = runs_of(a), runs_of(b)
+    if len(ra) == 1 and len(rb) == 1:
+        return paired_delta(ra[0], rb[0], metric)
+    return paired_delta_runs(ra, rb, metric)
 
 
 def agent_summary(scores: list[EpisodeScore]) -> dict:
@@ -116,16 +179,16 @@ def paired_delta_runs(runs_a: list[list[EpisodeScore]], runs_b: list[list[Episod
             "verdict": _verdict(lo, hi), "per_run_means": [a.mean(1).tolist(), b.mean(1).tolist()]}
 
 
-def build_summary(rows: list[tuple[str, str, bool, list[EpisodeScore]]], meta: dict) -> dict:
+def build_summary(rows: list[tuple[str, str, bool, list]], meta: dict) -> dict:
     agents = {}
     for key, display, rule, scores in rows:
-        agents[key] = {"name": display, "rule": bool(rule), **agent_summary(scores)}
+        agents[key] = {"name": display, "rule": bool(rule), **row_summary(scores)}
     by_key = {key: scores for key, _, _, scores in rows}
     deltas = {}
     if MAIN_ROW in by_key:
         for other in STUDENT_ROWS + OTHER_ROWS:
             if other in by_key:
-                deltas[other] = {m: paired_delta(by_key[MAIN_ROW], by_key[other], m) for m, _ in METRICS}
+                deltas[other] = {m: row_delta(by_key[MAIN_ROW], by_key[other], m) for m, _ in METRICS}
     ref = agents.get("teacher+rule", {}).get("driving_score", {}).get("mean")
     main = agents.get(MAIN_ROW, {}).get("driving_score", {}).get("mean")
     ratio = (main / ref) if (ref and main is not None) else None
@@ -140,11 +203,11 @@ def build_summary(rows: list[tuple[str, str, bool, list[EpisodeScore]]], meta: d
         if before in by_key:
             ds = agents[key]["driving_score"]["mean"]
             sdagger[key] = {"before": before, "round": k,
-                            "paired_delta": {mt: paired_delta(by_key[key], by_key[before], mt) for mt, _ in METRICS},
+                            "paired_delta": {mt: row_delta(by_key[key], by_key[before], mt) for mt, _ in METRICS},
                             "share_of_teacher_rule_ds": (ds / ref) if ref else None}
     # the episodes per scenario the first row drove (every row drives the same ones)
     scenarios: dict = {}
-    for s in (rows[0][3] if rows else []):
+    for s in (runs_of(rows[0][3])[0] if rows else []):
         scenarios[s.scenario] = scenarios.get(s.scenario, 0) + 1
     return {**meta, "bootstrap": {"resamples": BOOTSTRAP_RESAMPLES, "seed": BOOTSTRAP_SEED, "level": 0.95},
             "episodes_per_scenario": dict(sorted(scenarios.items())),
@@ -181,6 +244,9 @@ def _train_extras_text(summary: dict) -> str:
     """How the rows' weights were kept and chosen (train.optim.ema_decay, train.choose), for the README's line."""
     tr = summary.get("train") or {}
     out = ""
+    if (tr.get("seeds") or 1) > 1:
+        out += (f"; every student row is {tr['seeds']} trainings (seeds 0-{tr['seeds'] - 1}), each evaluated on the "
+                "same episodes")
     if tr.get("ema_decay"):
         out += f"; every checkpoint holds a moving average of the weights (decay {tr['ema_decay']:g})"
     ch = tr.get("choose")
@@ -211,11 +277,14 @@ def results_markdown(summary: dict) -> str:
              "off-road | timeouts | stuck | rule share |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for a in summary["agents"].values():
         cells = [f"{_pct(a[m]['mean'])} [{_pct(a[m]['ci95'][0])}, {_pct(a[m]['ci95'][1])}]" for m, _ in METRICS]
-        lines.append(f"| {a['name']} | {'yes' if a['rule'] else 'no'} | {a['episodes']} | " + " | ".join(cells)
+        lines.append(f"| {a['name']} | {'yes' if a['rule'] else 'no'} | {_episodes_cell(a)} | " + " | ".join(cells)
                      + f" | {a['successes']} | {a['collisions']} | {a['off_road']} | {a['timeouts']} | "
                      f"{a['stuck']} | {_pct(a['rule_share'])} |")
     lines += ["", "Figures in per cent, means over episodes with 95% bootstrap intervals; DS = RC x IS per episode; "
-              "success / collisions / off-road / timeouts / stuck count episodes.", ""]
+              "success / collisions / off-road / timeouts / stuck count episodes."
+              + (" A row of R x N episodes is R trainings (seeds), each driving the same N episodes: its means are "
+                 "over trainings and episodes, its intervals resample both, and its counts are over all R x N."
+                 if any(a.get("runs", 1) > 1 for a in summary["agents"].values()) else ""), ""]
     deltas = summary.get("paired_deltas_vs_driveadapter") or {}
     if deltas:
         lines += ["Paired deltas, DriveAdapter minus each row, per episode (same seeds), DS:", "",
@@ -223,7 +292,7 @@ def results_markdown(summary: dict) -> str:
                   + ("the paper's ordering" if set(deltas) & set(STUDENT_ROWS) else "verdict") + " |", "|---|---|---|---|"]
         for other, d in deltas.items():
             ds = d["driving_score"]
-            lines.append(f"| {summary['agents'][other]['name']} | {ds['episodes']} | {_pct(ds['mean'])} "
+            lines.append(f"| {summary['agents'][other]['name']} | {_delta_episodes(ds)} | {_pct(ds['mean'])} "
                          f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] | {_verdict_text(other, ds['verdict'])} |")
         lines.append("")
     r = summary.get("driveadapter_vs_teacher_rule_ds")
@@ -239,10 +308,20 @@ def results_markdown(summary: dict) -> str:
         for key, d in sd.items():
             ds, share = d["paired_delta"]["driving_score"], d["share_of_teacher_rule_ds"]
             lines.append(f"| {summary['agents'][key]['name']} | {summary['agents'][d['before']]['name']} | "
-                         f"{ds['episodes']} | {_pct(ds['mean'])} [{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] | "
+                         f"{_delta_episodes(ds)} | {_pct(ds['mean'])} [{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] | "
                          f"{SDAGGER_VERDICTS[ds['verdict']]} | {'' if share is None else f'{100 * share:.0f}%'} |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _episodes_cell(a: dict) -> str:
+    return f"{a['runs']} x {a['episodes']}" if a.get("runs", 1) > 1 else str(a["episodes"])
+
+
+def _delta_episodes(d: dict) -> str:
+    """A delta's episodes, and its runs per arm where either arm has several."""
+    runs = d.get("runs")
+    return f"{d['episodes']} ({runs[0]} vs {runs[1]} runs)" if runs and max(runs) > 1 else str(d["episodes"])
 
 
 # what a verdict says for a student-DAgger round against the row before it
@@ -282,7 +361,10 @@ def plot_ds(summary: dict, path: Path) -> None:
     ax.set_ylabel("driving score (%)")
     ax.set_ylim(0, 105)
     n = max((a["episodes"] for a in agents), default=0)
-    ax.set_title(f"closed loop, {n} episodes per agent, 95% bootstrap intervals", fontsize=10)
+    runs = max((a.get("runs", 1) for a in agents), default=1)
+    ax.set_title(f"closed loop, {n} episodes per agent"
+                 + (f" (student rows: {runs} trainings each, intervals over both)" if runs > 1 else "")
+                 + ", 95% bootstrap intervals", fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -334,16 +416,23 @@ def findings(summary: dict) -> list[str]:
     for other, d in (summary.get("paired_deltas_vs_driveadapter") or {}).items():
         ds = d["driving_score"]
         out.append(f"DriveAdapter above {ag[other]['name']}: delta DS {_pct(ds['mean'])} "
-                   f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] over {ds['episodes']} paired episodes: "
+                   f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] over {_paired_text(ds)}: "
                    f"{_verdict_text(other, ds['verdict'])}.")
     for key, d in (summary.get("student_dagger") or {}).items():
         ds, share = d["paired_delta"]["driving_score"], d["share_of_teacher_rule_ds"]
         out.append(f"{ag[key]['name']} against {ag[d['before']]['name']}: delta DS {_pct(ds['mean'])} "
-                   f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] over {ds['episodes']} paired episodes: "
+                   f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] over {_paired_text(ds)}: "
                    f"{SDAGGER_VERDICTS[ds['verdict']]}"
                    + ("." if share is None else f"; {100 * share:.0f}% of teacher + rule's DS (goal >= "
                                                   f"{100 * GOAL_RATIO:.0f}%: {'met' if share >= GOAL_RATIO else 'not met'})."))
     return out
+
+
+def _paired_text(d: dict) -> str:
+    runs = d.get("runs")
+    if runs and max(runs) > 1:
+        return f"{d['episodes']} paired episodes and {runs[0]} vs {runs[1]} trainings"
+    return f"{d['episodes']} paired episodes"
 
 
 def _student_dagger_text(sd: dict | None) -> str:

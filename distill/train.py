@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import sys
 import time
 import warnings
 from dataclasses import dataclass, field, replace
@@ -330,7 +331,8 @@ def resumable_checkpoint(run: RunFolder, config: DistillConfig, teacher_sha: str
     """The run's last.pt to continue from (None: a new run); refuses one of another config, teacher or world."""
     if not run.last.exists():
         if resume and main:
-            print(f"nothing to resume in {run.root}: starting a new run")
+            # a status line, on stderr: stdout may be a command's --json answer (drivekit study --json)
+            print(f"nothing to resume in {run.root}: starting a new run", file=sys.stderr)
         return None
     out = run.root
     if not resume:

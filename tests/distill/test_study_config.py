@@ -217,3 +217,30 @@ def test_choose_keeps_evenly_spaced_checkpoints_the_last_among_them():
                            (3, 2, [2, 3]), (4, 2, [2, 4]), (2, 5, [1, 2])):
         k = keep_every(steps, n)
         assert sorted({s for s in range(1, steps + 1) if s % k == 0} | {steps}) == kept, (steps, n)
+
+
+@pytest.mark.parametrize("seeds", [0, -1, True, "2", 1.5])
+def test_bad_train_seeds_are_refused_in_one_line(seeds):
+    from distill.pipeline import ExperimentConfig
+    from schemas.config_loader import build
+
+    exp = load_experiment("tiny")
+    with pytest.raises(ConfigError, match="train.seeds must be an integer >= 1"):
+        build(ExperimentConfig, {**exp, "train": {**exp["train"], "seeds": seeds}}, "x")
+    assert exp["train"]["seeds"] == 1  # the default: one training per row
+
+
+def test_a_training_seed_offsets_the_recipes_seed_and_changes_nothing_else(tmp_path):
+    from distill.pipeline import seed_suffix, shared_students, study_agent_config
+
+    tr = load_experiment("tiny")["train"]
+    base = study_agent_config("driveadapter", tr, 3).to_dict()
+    for s in (1, 2):
+        other = study_agent_config("driveadapter", tr, 3, seed=s).to_dict()
+        assert other.pop("seed") == base["seed"] + s and other == {k: v for k, v in base.items() if k != "seed"}
+    assert study_agent_config("driveadapter", tr, 3, seed=0).to_dict() == base
+    assert [seed_suffix(s) for s in (0, 1, 2)] == ["", "-seed1", "-seed2"]
+    # a shared student is the shared agent's run of the same seed
+    exp = load_experiment("tiny")
+    assert shared_students(exp, tmp_path) == {"driveadapter": str(tmp_path / "runs" / "student_frozen_teacher")}
+    assert shared_students(exp, tmp_path, 2) == {"driveadapter": str(tmp_path / "runs" / "student_frozen_teacher-seed2")}

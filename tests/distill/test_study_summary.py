@@ -165,3 +165,38 @@ def test_several_training_runs_per_arm_count_the_spread_between_runs():
     # runs that agree and differ from B: the verdict holds; episodes are those every run drove
     d = paired_delta_runs([hi, hi[:20]], [mid, mid])
     assert d["episodes"] == 20 and d["verdict"] == "holds" and abs(d["mean"] - 0.4) < 1e-12
+
+
+def test_a_row_of_several_trainings_pools_them_and_its_interval_counts_their_spread():
+    from distill.study_summary import bootstrap_ci_runs, findings, readme_section, row_summary
+
+    rng = np.random.default_rng(5)
+    noise = rng.uniform(-0.05, 0.05, 30)
+    good, bad = ([_ep(i, float(v + x), "success" if v > 0.5 else "timeout") for i, x in enumerate(noise)]
+                 for v in (0.85, 0.25))
+    mid = [_ep(i, 0.5 + float(x)) for i, x in enumerate(noise)]
+    tr = [_ep(i, 1.0, "success") for i in range(30)]
+    # one run: the plain summary, with its run count
+    one = row_summary(good)
+    assert one["runs"] == 1 and one["driving_score"] == row_summary([good])["driving_score"]
+    assert bootstrap_ci_runs([[s.driving_score for s in good]]) == bootstrap_ci([s.driving_score for s in good])
+    # two trainings that disagree: the mean pools both, the interval spans the runs' spread, the counts cover both
+    two = row_summary([good, bad])
+    ds = two["driving_score"]
+    assert two["runs"] == 2 and two["episodes"] == 30 and abs(ds["mean"] - (0.55 + noise.mean())) < 1e-9
+    assert ds["ci95"][0] < 0.35 and ds["ci95"][1] > 0.75, ds  # one run's own interval is about +-0.02
+    assert two["successes"] == 30 and two["timeouts"] == 30
+    np.testing.assert_allclose([r["driving_score"] for r in two["per_run"]], [0.85 + noise.mean(), 0.25 + noise.mean()])
+    # the summary: rows of runs, deltas over runs against DriveAdapter, the table and the findings say so
+    s = build_summary([("teacher+rule", "Teacher + Rule", True, tr), ("driveadapter", "DriveAdapter", False, [good, bad]),
+                       ("bc_student", "BC student", False, [mid, mid])],
+                      {"experiment": "t", "train": {"seeds": 2, "max_steps": 3, "batch_size": 4}})
+    assert s["agents"]["teacher+rule"]["runs"] == 1 and s["agents"]["driveadapter"]["runs"] == 2
+    d = s["paired_deltas_vs_driveadapter"]["bc_student"]["driving_score"]
+    assert d["runs"] == [2, 2] and abs(d["mean"] - 0.05) < 1e-9 and d["verdict"] == "inside noise"
+    assert abs(s["driveadapter_vs_teacher_rule_ds"] - (0.55 + noise.mean())) < 1e-9
+    md = results_markdown(s)
+    assert "| DriveAdapter | no | 2 x 30 |" in md and "| Teacher + Rule | yes | 30 |" in md
+    assert "30 (2 vs 2 runs)" in md and "R trainings (seeds)" in md
+    assert any("30 paired episodes and 2 vs 2 trainings" in f for f in findings(s))
+    assert "every student row is 2 trainings (seeds 0-1)" in readme_section(s, "drivekit study")

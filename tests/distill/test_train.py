@@ -400,8 +400,9 @@ def test_a_resume_with_nothing_to_resume_says_so_and_a_new_run_says_nothing(coll
     for resume, main, said in ((True, True, True), (False, True, False), (True, False, False)):
         assert resumable_checkpoint(RunFolder(tmp_path / "run"), cfg, "ab" * 32, collection.teacher, 1, resume,
                                     main) is None
-        out = capsys.readouterr().out
-        assert (f"nothing to resume in {tmp_path / 'run'}: starting a new run" in out) is said, (resume, main, out)
+        got = capsys.readouterr()
+        assert (f"nothing to resume in {tmp_path / 'run'}: starting a new run" in got.err) is said, (resume, main, got)
+        assert got.out == ""  # stdout may be a command's --json answer
 
 
 def test_the_schedule_at_its_edges_warmup_end_constant_and_past_the_last_step():

@@ -191,3 +191,42 @@ def test_tiny_study_end_to_end(tmp_path):
     assert (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns == before
     assert json.loads((out / "experiment.json").read_text())["scale"] == 1.0
 
+
+    # train.seeds: a second training of every student row, into the same folder. Seed 0's runs and rows are reused
+    # as they are; seed 1 trains, chooses and drives the same episodes; each row pools its two runs
+    # (`--seeds 2` is train.seeds: 2; one student-DAgger round and DriveAdapter + rule keep the test short)
+    seeds = variant("seeds", "student_dagger: {agents: [driveadapter], episodes: 1, rounds: 1}\n"
+                             "eval: {agents_with_rule: [driveadapter]}")
+    r = subprocess.run([sys.executable, "-m", "cli.main", "study", "--experiment", seeds, "--seeds", "2", "--out",
+                        str(out), "--quiet", "--json"], capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    got = json.loads(r.stdout)
+    assert f"trained agent {out / 'runs' / 'driveadapter'}" in got["reused"]
+    assert f"closed-loop results {out / 'eval' / 'driveadapter'}" in got["reused"]
+    assert (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns == before
+    assert sorted(got["runs"]) == ["driveadapter", "driveadapter+sdagger1", "driveadapter+sdagger1-seed1",
+                                   "driveadapter-seed1", "student_frozen_teacher", "student_frozen_teacher-seed1"]
+    c1 = load_checkpoint(out / "runs" / "driveadapter-seed1" / "last.pt")
+    assert c1["config"]["seed"] == ckpt["config"]["seed"] + 1
+    assert c1["config"]["student_checkpoint"] == str(out / "runs" / "student_frozen_teacher-seed1")
+    assert {k: v for k, v in c1["config"].items() if k not in ("seed", "student_checkpoint")} == \
+        {k: v for k, v in ckpt["config"].items() if k not in ("seed", "student_checkpoint")}
+    assert not all(np.array_equal(c1["model"][k].numpy(), v.numpy()) for k, v in ckpt["model"].items())
+    s2 = json.loads((out / "study" / "summary.json").read_text())
+    assert s2["train"]["seeds"] == 2 and s2["agents"]["teacher+rule"]["runs"] == 1
+    assert s2["agents"]["teacher+rule"]["driving_score"] == s["agents"]["teacher+rule"]["driving_score"]
+    for row in ("student_frozen_teacher", "driveadapter", "driveadapter+sdagger1", "driveadapter+rule"):
+        a = s2["agents"][row]
+        assert a["runs"] == 2 and a["episodes"] == 2, (row, a)
+        per_run = [x["driving_score"] for x in a["per_run"]]
+        assert abs(a["driving_score"]["mean"] - np.mean(per_run)) < 1e-9
+        assert a["driving_score"]["ci95"][0] <= a["driving_score"]["mean"] <= a["driving_score"]["ci95"][1]
+        assert a["successes"] + a["collisions"] + a["off_road"] + a["timeouts"] + a["stuck"] == 4
+        seed1 = json.loads((out / "eval" / f"{row}-seed1" / "summary.json").read_text())
+        assert seed1["summary"]["episodes"] == 2 and abs(seed1["summary"]["driving_score"] - per_run[1]) < 1e-9
+        if row in s["agents"]:  # seed 0's row, driven before, is the first run's
+            assert abs(per_run[0] - s["agents"][row]["driving_score"]["mean"]) < 1e-9
+    assert s2["paired_deltas_vs_driveadapter"]["student_frozen_teacher"]["driving_score"]["runs"] == [2, 2]
+    assert s2["student_dagger"]["driveadapter+sdagger1"]["paired_delta"]["driving_score"]["runs"] == [2, 2]
+    assert set(s2["train"]["choose"]["chosen_step"]) == set(got["runs"])
+    assert "| DriveAdapter | no | 2 x 2 |" in (out / "study" / "results.md").read_text()
