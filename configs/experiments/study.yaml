@@ -67,10 +67,10 @@ train:
   # 10 episodes instead of 39 (results/study-pilots/student-gradient-seg-vs-all). The student + frozen teacher
   # has no other loss, so this changes nothing for it
   recipe: {student_gradient: seg}
-  # each run keeps 3 evenly spaced checkpoints (80, 160, 240); each is driven on 9 val episodes (1 of each
-  # scenario) and the row is evaluated with the best (distill/choose.py). 9 rather than 18 keeps the stage near
-  # 20 min on 2 cores (9 runs x 3 checkpoints); within one training the pilot's checkpoints differed by up to 35 DS
-  choose: {checkpoints: 3, episodes: 9, split: val}
+  # no checkpoint choice (train.choose): every row drives its run's weight average at step 240. Choosing among 3
+  # kept checkpoints on 9 val episodes each would add about 20 min here (9 runs x 3 checkpoints); the pilots
+  # found within-run swings of up to 35 DS between checkpoints without the average (checkpoint-choice) and a
+  # lift of the two weak runs with it (weight-average-vs-step-240), each over 3 runs inside noise
   per_agent:
     bc_student: {student_gradient: all}   # it predicts actions, not a BEV: the action loss is what trains it
 agents:                       # configs/distill/<name>.yaml
