@@ -150,14 +150,18 @@ def _verdict(lo: float, hi: float) -> str:
 
 def paired_delta_runs(runs_a: list[list[EpisodeScore]], runs_b: list[list[EpisodeScore]],
                       metric: str = "driving_score", *, resamples: int = BOOTSTRAP_RESAMPLES,
-                      seed: int = BOOTSTRAP_SEED) -> dict:
+                      seed: int = BOOTSTRAP_SEED, paired_runs: bool = False) -> dict:
     """A minus B where each arm is several training runs of one recipe (seeds), each evaluated on the same episodes.
 
     The estimate is the mean over A's runs and the episodes minus the same for B. Its interval comes from a
     two-level percentile bootstrap: each resample draws the episodes with replacement (the same draw for both
     arms, so the difference stays paired per episode) and, independently per arm, the runs with replacement, so
     the spread between trainings counts as well as the spread between episodes. With one run per arm it is
-    `paired_delta` (the same episode draws, nothing to draw among runs). Episodes: those every run drove."""
+    `paired_delta` (the same episode draws, nothing to draw among runs). Episodes: those every run drove.
+    paired_runs: run i of A and run i of B are one training each way (the same weights averaged or not, say), so
+    each resample draws the run indices once, for both arms; the arms must have as many runs."""
+    if paired_runs and len(runs_a) != len(runs_b):
+        raise ValueError(f"paired runs need as many runs in each arm (got {len(runs_a)} and {len(runs_b)})")
     common = set.intersection(*[{s.episode_id for s in r} for r in runs_a + runs_b])
     ids = [s.episode_id for s in runs_a[0] if s.episode_id in common]  # A's first run's order, as paired_delta
     mat = [np.array([[_value({s.episode_id: s for s in r}[i], metric) for i in ids] for r in runs])
@@ -170,13 +174,14 @@ def paired_delta_runs(runs_a: list[list[EpisodeScore]], runs_b: list[list[Episod
     rng = np.random.default_rng(seed)
     ep = rng.integers(0, n, size=(resamples, n))
     ra = rng.integers(0, len(a), size=(resamples, len(a)))
-    rb = rng.integers(0, len(b), size=(resamples, len(b)))
+    rb = ra if paired_runs else rng.integers(0, len(b), size=(resamples, len(b)))
     deltas = np.empty(resamples)
     for k in range(resamples):
         deltas[k] = a[ra[k]][:, ep[k]].mean() - b[rb[k]][:, ep[k]].mean()
     lo, hi = (float(np.quantile(deltas, 0.025)), float(np.quantile(deltas, 0.975)))
     return {"episodes": n, "runs": [len(a), len(b)], "mean": float(a.mean() - b.mean()), "ci95": [lo, hi],
-            "verdict": _verdict(lo, hi), "per_run_means": [a.mean(1).tolist(), b.mean(1).tolist()]}
+            "verdict": _verdict(lo, hi), "per_run_means": [a.mean(1).tolist(), b.mean(1).tolist()],
+            "paired_runs": bool(paired_runs)}
 
 
 def build_summary(rows: list[tuple[str, str, bool, list]], meta: dict) -> dict:

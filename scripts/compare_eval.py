@@ -12,7 +12,10 @@ drove (matched by episode id; the others are left out and counted). Writes compa
 `--a-runs` / `--b-runs`: more training runs of the same recipe (other seeds), evaluated on the same episodes. Then
 the comparison also gives each run's mean and the delta of the arms' means over all their runs, with a two-level
 bootstrap that resamples the runs as well as the episodes (`paired_delta_runs`), over the episodes every run
-drove: the spread between trainings counts, which one run per arm cannot show.
+drove: the spread between trainings counts, which one run per arm cannot show. `--paired-runs`: A's k-th run and
+B's k-th run are one training each way (the same weights averaged or not, the same run with and without the
+rule): each resample draws the same runs for both arms, so the interval keeps the pairing (narrower where the
+runs differ a lot and their pairs move together).
 """
 from __future__ import annotations
 
@@ -47,7 +50,11 @@ def main() -> None:
     ap.add_argument("--command", default="", help="how the two evaluations were made (recorded)")
     ap.add_argument("--a-runs", nargs="+", default=[], help="more runs (seeds) of A's recipe, same episodes")
     ap.add_argument("--b-runs", nargs="+", default=[], help="more runs (seeds) of B's recipe, same episodes")
+    ap.add_argument("--paired-runs", action="store_true",
+                    help="A's k-th run and B's k-th run are one training each way: resample them together")
     args = ap.parse_args()
+    if args.paired_runs and len(args.a_runs) != len(args.b_runs):
+        sys.exit(f"--paired-runs needs as many runs in each arm (A {1 + len(args.a_runs)}, B {1 + len(args.b_runs)})")
     names = args.names or [Path(args.a).name, Path(args.b).name]
     dirs = [[args.a, *args.a_runs], [args.b, *args.b_runs]]
     runs = [[load_episode_scores(d) for d in arm] for arm in dirs]
@@ -68,7 +75,8 @@ def main() -> None:
     several = bool(args.a_runs or args.b_runs)
     if several:
         out["runs"] = {"a": [Path(d).name for d in dirs[0]], "b": [Path(d).name for d in dirs[1]]}
-        out["paired_delta_runs_a_minus_b"] = {m: paired_delta_runs(runs[0], runs[1], m) for m, _ in METRICS}
+        out["paired_delta_runs_a_minus_b"] = {m: paired_delta_runs(runs[0], runs[1], m, paired_runs=args.paired_runs)
+                                              for m, _ in METRICS}
     dst = Path(args.out)
     dst.mkdir(parents=True, exist_ok=True)
     (dst / "compare.json").write_text(json.dumps(out, indent=2) + "\n")
@@ -89,7 +97,8 @@ def main() -> None:
         for k, arm in enumerate(("a", "b")):
             lines += [f"| {names[k]} | {run} | {_pct(v)} |" for run, v in zip(out["runs"][arm], ds["per_run_means"][k])]
         lines += ["", f"Mean over runs and episodes, {names[0]} minus {names[1]} ({ds['runs'][0]} against "
-                  f"{ds['runs'][1]} runs; the interval resamples runs and episodes):", ""]
+                  f"{ds['runs'][1]} runs; the interval resamples runs and episodes"
+                  + (", each run of A with its pair in B" if args.paired_runs else "") + "):", ""]
         lines += delta_table(multi, names)
     (dst / "compare.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -43,3 +43,22 @@ def test_one_run_per_arm_and_several(tmp_path):
     (tmp_path / "empty").mkdir()
     r = _run(a, b, "--b-runs", tmp_path / "empty", "--out", tmp_path / "bad")
     assert r.returncode != 0 and "no episodes" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_paired_runs_keep_each_training_with_its_pair(tmp_path):
+    # two trainings that differ a lot (0.9 and 0.1), each lifted by exactly 0.05 in arm A: resampled apart the
+    # runs' spread swamps the lift; resampled as pairs the lift is all there is
+    a, a2 = _write(tmp_path / "a", [0.95] * 20), _write(tmp_path / "a2", [0.15] * 20)
+    b, b2 = _write(tmp_path / "b", [0.9] * 20), _write(tmp_path / "b2", [0.1] * 20)
+    apart = _run(a, b, "--a-runs", a2, "--b-runs", b2, "--out", tmp_path / "apart")
+    paired = _run(a, b, "--a-runs", a2, "--b-runs", b2, "--paired-runs", "--out", tmp_path / "paired")
+    assert apart.returncode == 0 and paired.returncode == 0, (apart.stderr, paired.stderr)
+    da = json.loads((tmp_path / "apart" / "compare.json").read_text())["paired_delta_runs_a_minus_b"]["driving_score"]
+    dp = json.loads((tmp_path / "paired" / "compare.json").read_text())["paired_delta_runs_a_minus_b"]["driving_score"]
+    assert abs(da["mean"] - 0.05) < 1e-9 and abs(dp["mean"] - 0.05) < 1e-9
+    assert da["verdict"] == "inside noise" and not da["paired_runs"]
+    assert dp["verdict"] == "holds" and dp["paired_runs"] and abs(dp["ci95"][0] - 0.05) < 1e-9
+    assert "each run of A with its pair in B" in (tmp_path / "paired" / "compare.md").read_text()
+    # pairs need as many runs on each side: one line, non-zero exit
+    r = _run(a, b, "--a-runs", a2, "--paired-runs", "--out", tmp_path / "bad")
+    assert r.returncode != 0 and "as many runs" in r.stderr and "Traceback" not in r.stderr
