@@ -67,10 +67,10 @@ def choose_checkpoint(run: str | os.PathLike, *, benchmark: str = "default", spl
 def teacher_rounds(run: str | os.PathLike) -> list[tuple[int, Path]]:
     """(round, checkpoint) of every finished DAgger round of a teacher run (`drivekit teacher dagger`), by round."""
     # deferred: the DAgger module brings the collector and the simulator with it
-    from .teacher.dagger import _read_rounds
+    from .teacher.dagger import read_rounds
 
     root = Path(run)
-    found = [(x.round, RunFolder(root / f"round{x.round}").teacher) for x in _read_rounds(root)]
+    found = [(x.round, RunFolder(root / f"round{x.round}").teacher) for x in read_rounds(root)]
     return sorted((r, p) for r, p in found if p.is_file())
 
 

@@ -148,7 +148,7 @@ def run_dagger(out_dir, cfg: TeacherTrainConfig | None = None, *, rounds: int | 
     RunFolder(out).write_config(cfg.to_dict())
     train_pairs = load_benchmark(benchmark).split("train")
     n_scen = len({s for s, _ in train_pairs})
-    results: list[RoundResult] = _read_rounds(out)
+    results: list[RoundResult] = read_rounds(out)
     roots: list[str] = []
     seed_cursor = 0  # each round drives seeds no earlier round drove
     prev_ckpt = None
@@ -220,7 +220,8 @@ def write_round_curves(rounds: list[RunFolder], final: RunFolder) -> None:
     plot_curves(final.metrics, final.curves)
 
 
-def _read_rounds(out: Path) -> list[RoundResult]:
+def read_rounds(out: Path) -> list[RoundResult]:
+    """The finished rounds a DAgger run folder records (OUT/rounds.json), none for a run that has none yet."""
     p = out / "rounds.json"
     if not p.exists():
         return []
