@@ -25,10 +25,11 @@ teacher:                      # the recipe of configs/teacher/default.yaml with 
   dagger_epochs: 4            # each DAgger round, warm-started at the lower dagger_lr
   store_every: 3
   max_episode_steps: 450      # no scenario runs longer (duration_s <= 45 s at 10 Hz)
-  # after the rounds, every round's teacher drives alone on 18 val episodes (2 of each scenario); the best round is
+  # after the rounds, every round's teacher drives alone on 9 val episodes (1 of each scenario); the best round is
   # every row's teacher (distill/choose.py). On the 3-round teacher of the shared-student pilot the rounds drove
-  # 29.6, 35.6, 53.5 and 75.6 DS on 27 val episodes: the last was the best there
-  choose: {episodes: 18, split: val}
+  # 29.6, 35.6, 53.5 and 75.6 DS on 27 val episodes: the last was the best there. 9 rather than 18 episodes keeps
+  # the stage near 6 min here (7 rounds)
+  choose: {episodes: 9, split: val}
 distill_data:
   episodes: 36                # 4 per scenario, driven by teacher + rule
   max_steps: 450
