@@ -12,7 +12,7 @@ def test_teacher_section_overrides_the_recipe_field_by_field():
     recipe = TeacherTrainConfig.from_yaml()
     cfg = study_teacher_config(exp)
     assert cfg.bev_layout == exp["bev_layout"] != recipe.bev_layout
-    assert exp["teacher"]["choose"] == {"episodes": 18, "split": "val"}  # the study's, not the recipe's
+    assert exp["teacher"]["choose"] == {"episodes": 9, "split": "val"}  # the study's, not the recipe's
     for key, value in exp["teacher"].items():
         if key != "choose":
             assert getattr(cfg, key) == value, key
