@@ -466,7 +466,8 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
     n_eval = _scaled(ev["episodes"], scale)
 
     specs = []
-    # (row, agent spec, rule, eval folder of each run: one for a reference row, one per training seed for a student)
+    # (row, [agent spec of each run: one for a reference row, one per training seed for a student], rule); run k of
+    # a row drives into eval/ROW (k = 0) or eval/ROW-seedk
     for ref in ev.get("reference_agents", []):
         if ref == "expert":
             specs.append(("expert", ["expert"], True))
