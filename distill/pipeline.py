@@ -638,7 +638,7 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
     sd, tr, bench = exp["student_dagger"], exp["train"], exp["benchmark"]
     episodes = _scaled(sd["episodes"], scale)
     n_base = open_dataset(zarr_root).episodes.num_rows
-    seeds = range(len(next(iter(runs.values()))))
+    seeds = range(int(tr.get("seeds", 1)))
 
     def where(name: str, k: int, seed: int) -> tuple[Path, Path]:
         return (out / "data" / f"sdagger-{name}{seed_suffix(seed)}-r{k}-zarr",

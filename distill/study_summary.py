@@ -92,7 +92,7 @@ def row_summary(scores) -> dict:
         mat = _common_matrix(runs, metric)
         lo, hi = bootstrap_ci_runs(mat)
         out[metric] = {"mean": float(mat.mean()) if mat.size else float("nan"), "ci95": [lo, hi]}
-    out["episodes"] = int(_common_matrix(runs, "driving_score").shape[1])
+        out["episodes"] = int(mat.shape[1])  # the episodes every run drove: the same for every metric
     out["runs"] = len(runs)
     every = [s for r in runs for s in r]
     counted = agent_summary(every)
@@ -162,12 +162,10 @@ def paired_delta_runs(runs_a: list[list[EpisodeScore]], runs_b: list[list[Episod
     each resample draws the run indices once, for both arms; the arms must have as many runs."""
     if paired_runs and len(runs_a) != len(runs_b):
         raise ValueError(f"paired runs need as many runs in each arm (got {len(runs_a)} and {len(runs_b)})")
-    common = set.intersection(*[{s.episode_id for s in r} for r in runs_a + runs_b])
-    ids = [s.episode_id for s in runs_a[0] if s.episode_id in common]  # A's first run's order, as paired_delta
-    mat = [np.array([[_value({s.episode_id: s for s in r}[i], metric) for i in ids] for r in runs])
-           for runs in (runs_a, runs_b)]
-    a, b = mat
-    n = len(ids)
+    # the episodes every run of both arms drove, in A's first run's order (as paired_delta)
+    both = _common_matrix(runs_a + runs_b, metric)
+    a, b = both[:len(runs_a)], both[len(runs_a):]
+    n = both.shape[1]
     if n == 0:
         return {"episodes": 0, "runs": [len(runs_a), len(runs_b)], "mean": float("nan"),
                 "ci95": [float("nan"), float("nan")], "verdict": "inside noise", "per_run_means": [[], []]}
