@@ -11,6 +11,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset as TorchDataset, default_collate, get_worker_info
+# default_collate's registry of element types (torch documents extending it in place: see _register_collate)
+from torch.utils.data._utils.collate import collate, default_collate_fn_map
 
 from datatools.store.reader import DatasetReader, open_dataset
 from schemas import SchemaError
@@ -244,24 +246,54 @@ def _take(v: torch.Tensor, rows, out: torch.Tensor | None = None) -> torch.Tenso
     return out
 
 
+class Sample(dict):
+    """One sample of a batched read: a dict of views into the read. Its own type so that torch's default_collate
+    knows it (see _register_collate) and takes the read it came from as the batch."""
+
+
 class Samples(Sequence):
-    """The samples of one batched read: per-sample dicts (views, built on first use) for any collate
-    function, or the whole batch at once through `drive_collate`."""
+    """The samples of one batched read: per-sample dicts (views, each built on first use) for any collate
+    function, or the whole batch at once through `drive_collate` or torch's default collate."""
 
     def __init__(self, vals: dict, where: dict, n: int):
         self._vals, self._where, self._n = vals, where, n
-        self._items: list[dict] | None = None
+        self._items: list[Sample | None] = [None] * n
 
     def __len__(self) -> int:
         return self._n
 
     def __getitem__(self, i):
-        if self._items is None:
-            self._items = [DriveDataset._sample(self._vals, self._where, k) for k in range(self._n)]
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(self._n))]
+        if not -self._n <= i < self._n:
+            raise IndexError(f"sample {i} of a batch of {self._n}")
+        i %= self._n
+        if self._items[i] is None:
+            self._items[i] = Sample(DriveDataset._sample(self._vals, self._where, i))
         return self._items[i]
 
     def collated(self) -> dict:
         return DriveDataset._collated(self._vals, self._where, shared=get_worker_info() is not None)
+
+
+def _collate_samples(batch, *, collate_fn_map=None):
+    """default_collate's function for Sample elements: a batched read's Samples is collated as read (one copy,
+    gathered into one shared-memory arena in a worker: what drive_collate does); any other sequence of Sample
+    dicts (a user's list of dataset[i]) as the plain dicts they are."""
+    if isinstance(batch, Samples):
+        return batch.collated()
+    return collate([dict(s) for s in batch], collate_fn_map=collate_fn_map)
+
+
+def _register_collate() -> None:
+    """Teach torch's default_collate the Sample type, the extension torch's `collate` documents (in-place
+    update of default_collate_fn_map): a plain DataLoader over a DriveDataset, no collate_fn given, then
+    collates a batch the way drive_collate does instead of stacking per-sample views. Only Sample elements
+    are affected: the map is looked up by the batch's first element's exact type, then by subclass."""
+    default_collate_fn_map.setdefault(Sample, _collate_samples)
+
+
+_register_collate()
 
 
 def drive_collate(batch):

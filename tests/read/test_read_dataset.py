@@ -239,17 +239,20 @@ def test_uniform_random_reads_return_the_stored_frames_within_the_open_file_cap(
     assert seen == len(dd)
 
 
-def test_uniform_batches_from_workers_arrive_in_a_few_shared_segments(root):
+@pytest.mark.parametrize("collate", ["drive_collate", "default"])
+def test_uniform_batches_from_workers_arrive_in_a_few_shared_segments(root, collate):
     """A uniform batch asks rows out of storage order; the worker puts them in the batch's order inside its
     shared-memory arena, so the main process maps a segment or two per batch instead of one file per field
-    (the cost that made uniform reads half as fast as chunk batches). The values are the stored frames."""
+    (the cost that made uniform reads half as fast as chunk batches). The values are the stored frames.
+    A plain DataLoader without a collate_fn does the same: torch's default_collate knows the read's samples."""
     root, eps = root
     frames = by_key(eps)
     fields = ["episode_id", "step", "bev.masks", "teacher.cnn3", "lidar.points", "rule_override", "speed"]
     dd = DriveDataset(root, fields=fields, history={"speed": [-1, 0]})
     from datatools.read import drive_collate
+    kw = {"collate_fn": drive_collate} if collate == "drive_collate" else {}
     loader = DataLoader(dd, batch_size=8, sampler=torch.utils.data.RandomSampler(dd, generator=torch.Generator().manual_seed(3)),
-                        num_workers=1, collate_fn=drive_collate)
+                        num_workers=1, **kw)
     seen = 0
     for batch in loader:
         tensors = [v for k, v in batch.items() if isinstance(v, torch.Tensor) and not k.endswith("_is_pad")]
@@ -263,6 +266,25 @@ def test_uniform_batches_from_workers_arrive_in_a_few_shared_segments(root):
             assert float(batch["speed"][k][1]) == pytest.approx(float(want["speed"]))
         seen += len(batch["step"])
     assert seen == len(dd)
+
+
+def test_default_collate_of_samples_a_user_gathers_is_the_batched_read(root):
+    """Samples taken one by one (dataset[i]) and collated by torch's default_collate, in or out of a
+    list, give what one batched read of the same rows gives; a dict that is not a sample collates as before."""
+    from torch.utils.data import default_collate
+
+    root, _ = root
+    dd = DriveDataset(root, fields=["episode_id", "step", "bev.masks", "speed"], history={"speed": [-1, 0]})
+    rows = [5, 1, 30, 2]
+    want = dd.read_batch(rows)
+    for got in (default_collate([dd[i] for i in rows]), default_collate(dd.__getitems__(rows))):
+        assert list(got) == list(want) and got["episode_id"] == want["episode_id"]
+        for k, v in want.items():
+            if isinstance(v, torch.Tensor):
+                assert torch.equal(got[k], v), k
+    assert isinstance(dd[3], dict)
+    plain = default_collate([{"a": torch.ones(2)}, {"a": torch.zeros(2)}])
+    assert type(plain) is dict and plain["a"].shape == (2, 2)
 
 
 def test_uniform_batch_sampler_without_shuffle_and_drop_last_of_both_samplers(root):
