@@ -567,7 +567,8 @@ def _train_agents(jobs: list[dict], parallel: int, log, t_start: float) -> None:
     import multiprocessing as mp  # deferred: only a study that trains agents side by side needs a pool
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(parallel, mp_context=mp.get_context("spawn"), initializer=exit_with_parent) as pool:
+    with ProcessPoolExecutor(parallel, mp_context=mp.get_context("spawn"), initializer=exit_with_parent,
+                             initargs=(os.getpid(),)) as pool:
         futures = {pool.submit(_train_agent, **{**job, "progress": False}): job["run_dir"] for job in jobs}
         for n_done, f in enumerate(as_completed(futures), 1):
             f.result()

@@ -25,3 +25,12 @@ def tiny_run(collection, tmp_path_factory):
     train(tiny_config(epochs=2), collection.root, collection.teacher, out, max_steps=4, workers=0, threads=1,
           progress=False, val_fraction=0.0)
     return out
+
+
+# The longest test files, run first: with the README's `-n 2 --dist loadfile` a file runs whole on one process,
+# and the longest one scheduled last would run alone at the end while the other process sits idle.
+LONGEST_FIRST = ("tests/repo/test_demo.py",)
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: item.nodeid.split("::")[0] not in LONGEST_FIRST)  # stable: the rest keep their order

@@ -33,15 +33,23 @@ log = logging.getLogger(__name__)
 PolicyFactory = Callable[[], object]
 
 
-def exit_with_parent(poll_s: float = 0.5) -> None:
+def exit_with_parent(parent: int | None = None, poll_s: float = 0.5) -> None:
     """Make this process (a pool worker: a simulator, a study's training run) end when its parent is gone.
 
     A collector, an evaluation or a study killed without cleanup (SIGKILL, or SIGTERM's default) leaves its
     pool's workers orphaned. They would go on driving (a killed `collect --resume` would then have two writers
     of the same episodes) or training into a study's OUT and mark their run done. A daemon thread watches the
     parent pid and leaves the process (exit 1) once it has been handed to another parent; a collection
-    worker's temp shard stays for `--resume` or `drivekit repair`, as after any kill."""
-    parent = os.getppid()
+    worker's temp shard stays for `--resume` or `drivekit repair`, as after any kill.
+
+    `parent`: the pid of the process that started this one; the pool passes it (`initargs=(os.getpid(),)`).
+    A spawned worker runs its initializer only after its imports, seconds on a loaded machine: a parent killed
+    in that time has already handed it to another, so the worker leaves at once. Without it the parent is
+    whichever this process has when the initializer runs, and such a worker would wait for work forever."""
+    if parent is None:
+        parent = os.getppid()
+    elif os.getppid() != parent:
+        os._exit(1)
 
     def watch() -> None:
         while True:
@@ -255,7 +263,7 @@ def drive(plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFa
     bar = _Progress(len(plans), enabled=progress, label=label, count_frames=root is not None)
     try:
         with bar, ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, max_tasks_per_child=1,
-                                       initializer=exit_with_parent) as pool:
+                                       initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
             # worker indices continue after earlier runs' so shard names never collide
             base = _next_worker_index(root) if root is not None else 0
             futs = [pool.submit(_worker_task, base + i, t, cfg, root, fmt, policy_factory, expert_factory,

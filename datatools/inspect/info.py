@@ -23,11 +23,13 @@ class DatasetInfo:
     outcomes: dict[str, int] = field(default_factory=dict)
 
     def tables(self) -> list[Table]:
-        summary = Table(title=f"dataset {self.root}", show_header=False)
+        # the root is a row, not the title: rich wraps a title to the table's width, which would break a long
+        # path across lines even in a pipe
+        summary = Table(title="dataset", show_header=False)
         summary.add_column("key", style="bold")
-        summary.add_column("value")
+        summary.add_column("value", overflow="fold")
         per_frame = self.stored_bytes / self.frames if self.frames else 0
-        for k, v in (("format", self.format), ("episodes", f"{self.episodes:,}"), ("frames", f"{self.frames:,}"),
+        for k, v in (("root", str(self.root)), ("format", self.format), ("episodes", f"{self.episodes:,}"), ("frames", f"{self.frames:,}"),
                      ("shards", f"{self.shards:,}"), ("stored", f"{self.stored_bytes / 2**20:,.1f} MiB "
                                                                 f"({per_frame / 1024:,.1f} KiB/frame)"),
                      ("fps", f"{self.fps:g}"), ("teacher sha256", self.teacher_sha256 or "-")):

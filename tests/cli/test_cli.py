@@ -117,6 +117,13 @@ def test_pipes_never_truncate(ds):
     names = [f["name"] for f in run_json("info", ds)["fields"]]
     assert "…" not in r.stdout and all(re.search(rf"\b{re.escape(n)}\b", r.stdout) for n in names), r.stdout
     assert str(ds) in r.stdout
+    # a root longer than the tables are wide is printed whole, on one line (a table title would wrap it)
+    deep = ds.parent / ("a-folder-with-a-long-name-" * 4) / "expert"
+    deep.parent.mkdir(exist_ok=True)
+    if not deep.exists():
+        deep.symlink_to(ds, target_is_directory=True)
+    r = shell(f"{DRIVEKIT} info {shlex.quote(str(deep))} | cat")
+    assert r.returncode == 0 and len(str(deep)) > 100 and str(deep) in r.stdout, r.stdout
 
 
 def test_version_and_exit_codes(tmp_path):

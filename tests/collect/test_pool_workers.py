@@ -22,9 +22,17 @@ PARENT = textwrap.dedent('''
         os.replace(path + ".tmp", path)
         time.sleep(120)
 
+    if __name__ == "__mp_main__" and sys.argv[2].startswith("slow-start"):
+        # the worker, still starting (its imports take seconds on a loaded machine): its pid, then a pause
+        Path(sys.argv[1] + ".starting").write_text(str(os.getpid()))
+        time.sleep(4)
+
     if __name__ == "__main__":
-        init = exit_with_parent if sys.argv[2] == "watch" else None
-        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=init) as pool:
+        mode = sys.argv[2]
+        init = None if mode == "plain" else exit_with_parent
+        # what drivekit's pools pass: the parent's own pid ("slow-start-no-pid": the watch without it)
+        args = (os.getpid(),) if mode in ("watch", "slow-start") else ()
+        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=init, initargs=args) as pool:
             pool.submit(work, sys.argv[1])
             time.sleep(120)
 ''')
@@ -39,10 +47,14 @@ def _running(pid: int) -> bool:
 
 
 def _worker_after_parent_killed(tmp_path: Path, mode: str) -> tuple[int, bool]:
+    """Start PARENT in `mode`, kill it (SIGKILL) once its worker is running its task (a "slow-start" mode:
+    while the worker is still starting), and say whether the worker still runs 10 s later."""
     script, pidfile = tmp_path / "parent.py", tmp_path / f"worker-{mode}.pid"
     script.write_text(PARENT)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     parent = subprocess.Popen([sys.executable, str(script), str(pidfile), mode], cwd=ROOT, env=env)
+    if mode.startswith("slow-start"):
+        pidfile = pidfile.with_name(pidfile.name + ".starting")
     try:
         deadline = time.time() + 120
         while not pidfile.exists():
@@ -65,6 +77,19 @@ def test_a_killed_study_takes_its_training_workers_with_it(tmp_path):
     worker, alive = _worker_after_parent_killed(tmp_path, "plain")
     try:
         assert alive, "an unwatched worker died with its parent: this test would not see the defect"
+    finally:
+        if alive:
+            os.kill(worker, signal.SIGKILL)
+
+
+def test_a_worker_whose_parent_is_killed_while_it_starts_leaves_too(tmp_path):
+    # the parent killed before the worker's initializer ran: the pid the pool passed tells the worker
+    worker, alive = _worker_after_parent_killed(tmp_path, "slow-start")
+    assert not alive, f"worker {worker} still runs 10 s after its parent was killed during its start"
+    # read in the worker instead, the parent is already the new one, and the worker waits for work for ever
+    worker, alive = _worker_after_parent_killed(tmp_path, "slow-start-no-pid")
+    try:
+        assert alive, "a worker that read its parent after the kill died anyway: this test would not see the defect"
     finally:
         if alive:
             os.kill(worker, signal.SIGKILL)
