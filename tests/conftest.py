@@ -27,8 +27,8 @@ def tiny_run(collection, tmp_path_factory):
     return out
 
 
-# The longest test files, run first: with the README's `-n 2 --dist loadfile` a file runs whole on one process,
-# and the longest one scheduled last would run alone at the end while the other process sits idle.
+# The longest test files, run first: under the README's `-n 2` a file runs whole on one process (pyproject.toml's
+# --dist loadfile, in collection order), and the longest one scheduled last would run alone at the end.
 LONGEST_FIRST = ("tests/repo/test_demo.py",)
 
 
