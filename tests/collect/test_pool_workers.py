@@ -9,6 +9,8 @@ import textwrap
 import time
 from pathlib import Path
 
+import pytest
+
 from helpers import ROOT
 
 PARENT = textwrap.dedent('''
@@ -70,26 +72,18 @@ def _worker_after_parent_killed(tmp_path: Path, mode: str) -> tuple[int, bool]:
     return worker, _running(worker)
 
 
-def test_a_killed_study_takes_its_training_workers_with_it(tmp_path):
-    worker, alive = _worker_after_parent_killed(tmp_path, "watch")
-    assert not alive, f"worker {worker} still runs 10 s after its study was killed"
-    # without the watch the same worker lives on (what the study did before): the test can tell them apart
-    worker, alive = _worker_after_parent_killed(tmp_path, "plain")
+@pytest.mark.parametrize("watched, control", [("watch", "plain"), ("slow-start", "slow-start-no-pid")],
+                         ids=["running", "killed-while-it-starts"])
+def test_a_killed_study_takes_its_training_workers_with_it(tmp_path, watched, control):
+    # "killed-while-it-starts": the parent killed before the worker's initializer ran; the pid the pool passed
+    # tells the worker
+    worker, alive = _worker_after_parent_killed(tmp_path, watched)
+    assert not alive, f"worker {worker} still runs 10 s after its study was killed ({watched})"
+    # the control lives on: without the watch (what the study did before), or with a watch that reads its parent
+    # only once it runs (already the new parent: it waits for work for ever), so the test can tell them apart
+    worker, alive = _worker_after_parent_killed(tmp_path, control)
     try:
-        assert alive, "an unwatched worker died with its parent: this test would not see the defect"
-    finally:
-        if alive:
-            os.kill(worker, signal.SIGKILL)
-
-
-def test_a_worker_whose_parent_is_killed_while_it_starts_leaves_too(tmp_path):
-    # the parent killed before the worker's initializer ran: the pid the pool passed tells the worker
-    worker, alive = _worker_after_parent_killed(tmp_path, "slow-start")
-    assert not alive, f"worker {worker} still runs 10 s after its parent was killed during its start"
-    # read in the worker instead, the parent is already the new one, and the worker waits for work for ever
-    worker, alive = _worker_after_parent_killed(tmp_path, "slow-start-no-pid")
-    try:
-        assert alive, "a worker that read its parent after the kill died anyway: this test would not see the defect"
+        assert alive, f"the {control} worker died with its parent: this test would not see the defect"
     finally:
         if alive:
             os.kill(worker, signal.SIGKILL)
