@@ -1,3 +1,3 @@
 """Reading datasets for training: the torch Dataset, history windows, and chunk-aware samplers."""
-from .dataset import NONFINITE_POLICIES, PAD_SUFFIX, DriveDataset, Samples, SkippedBatch, drive_collate
+from .dataset import NONFINITE_POLICIES, PAD_SUFFIX, DriveDataset, Sample, Samples, SkippedBatch, drive_collate
 from .samplers import BATCH_SAMPLERS, ChunkBatchSampler, UniformBatchSampler
