@@ -53,6 +53,8 @@ ROW_NAMES = {
     "wo_feature_alignment": "w/o feature alignment",
     "wo_mask": "w/o mask",
     "wo_action_loss": "w/o action loss",
+    "adapters_early": "adapters at the early stage",
+    "adapters_late": "adapters at the late stage",
     "wo_raw_bev_feature": "w/o raw BEV feature",
     "unfrozen_teacher": "unfrozen teacher",
     "driveadapter+rule": "DriveAdapter + Rule",

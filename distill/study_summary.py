@@ -26,7 +26,7 @@ BOOTSTRAP_SEED = 0
 MAIN_ROW = "driveadapter"
 # student rows the paper puts below DriveAdapter (Tables 1, 4, 5)
 STUDENT_ROWS = ("bc_student", "student_frozen_teacher", "wo_feature_alignment", "wo_mask", "wo_action_loss",
-                "wo_raw_bev_feature", "unfrozen_teacher")
+                "adapters_early", "adapters_late", "wo_raw_bev_feature", "unfrozen_teacher")
 # rows compared with DriveAdapter that are not the paper's: the same recipe trained another way (a "holds"
 # verdict there reads "DriveAdapter's way is better"; inside noise reads "no difference found")
 OTHER_ROWS = ("driveadapter_uniform", "driveadapter_teacher_target", "driveadapter_no_prev_action")

@@ -81,6 +81,8 @@ agents:                       # configs/distill/<name>.yaml
   - wo_feature_alignment
   - wo_mask
   - wo_action_loss
+  - adapters_early            # Table 5: adapters after the six conv blocks only
+  - adapters_late             # Table 5: adapters after the latent and the policy head only
   - wo_raw_bev_feature
   - unfrozen_teacher
 # Student DAgger (not in the paper; distill/student_dagger.py): DriveAdapter drives 36 train episodes (the teacher +
