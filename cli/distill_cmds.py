@@ -148,6 +148,21 @@ def register(app: typer.Typer) -> None:
                                 use_rule=rule, workers=workers, progress=show_progress(quiet))
         print_choice(res, run, "step", "distill")
 
+    @distill.command("bypass-adapters")
+    @handle_errors
+    def bypass_adapters_cmd(
+        run: str = typer.Argument(..., help="run folder of `drivekit distill train` (its best.pt) or a checkpoint"),
+        adapters: str = typer.Option(..., "--adapters", help="all | conv (cnn0..cnn5) | 1d (latent, policy_head) | a comma list of taps"),
+        out: str = typer.Option(..., "--out", help="folder for the new best.pt (drive it as distill:OUT)"),
+    ) -> None:
+        """Copy RUN's checkpoint with some adapters set to the identity, to drive the trained model without them."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
+        from distill.checkpoint import bypass_adapters
+
+        path, taps = bypass_adapters(run, adapters, out)
+        console.print(f"wrote {path}: the adapters after {', '.join(taps)} pass their input unchanged; drive it with "
+                      f"`drivekit eval --agent distill:{out}`", highlight=False, soft_wrap=True)
+
     @distill.command("eval-open")
     @handle_errors
     def eval_open_cmd(

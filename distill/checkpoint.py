@@ -19,6 +19,7 @@ from .model import DistillModel, build_distill_model
 from .runs import UNREADABLE_STATE_ERRORS, RunFolder, save_state
 from schemas.bev import BevLayout
 from schemas.frame import FrameSchema
+from schemas.taps import CONV_TAPS
 from .teacher.checkpoint import checkpoint_sha256
 from .teacher.model import RoachConfig, RoachNet
 
@@ -91,3 +92,43 @@ def model_from_checkpoint(ckpt: dict) -> DistillModel:
         raise DistillCheckpointError(f"{ckpt.get('path', 'checkpoint')}: weights do not fit the stored config "
                                      f"({str(e).splitlines()[0]})") from None
     return model.eval()
+
+
+ADAPTER_GROUPS = {"conv": CONV_TAPS, "1d": ("latent", "policy_head")}
+
+
+class BypassError(DrivekitError):
+    """Adapters asked to be bypassed that the checkpoint's model does not have."""
+
+    exit_code = 2
+
+
+def adapter_taps(spec: str, model: DistillModel) -> list[str]:
+    """`all`, `conv` (cnn0..cnn5), `1d` (latent, policy_head) or a comma list of taps -> the taps, in model order."""
+    have = list(model.drive.adapters)
+    asked: list[str] = []
+    for part in (p.strip() for p in spec.split(",")):
+        asked += have if part == "all" else list(ADAPTER_GROUPS.get(part, (part,)))
+    unknown = [t for t in asked if t not in have]
+    if not asked or unknown:
+        raise BypassError(f"no adapter after {', '.join(unknown) or repr(spec)} in this model (its adapters: "
+                          f"{', '.join(have) or 'none'}; use all, conv, 1d or a comma list of those)")
+    return [t for t in have if t in asked]
+
+
+def bypass_adapters(run: str | os.PathLike, spec: str, out: str | os.PathLike) -> tuple[Path, list[str]]:
+    """Write OUT/best.pt: the checkpoint of `run` with the adapters after the taps of `spec` set to the identity
+    (H_i passes unchanged; every other weight as trained), so that `distill:OUT` drives the trained model without
+    them. The checkpoint records what was bypassed (`bypassed_adapters`) and from which file (`bypassed_from`)."""
+    ckpt = load_checkpoint(run)
+    model = model_from_checkpoint(ckpt)
+    taps = adapter_taps(spec, model)
+    model.drive.set_identity(taps)
+    payload = {k: v for k, v in ckpt.items() if k not in ("format", "version", "path", *RESUME_ONLY)}
+    payload.update(model=model.state_dict(), bypassed_adapters=taps, bypassed_from=ckpt["path"])
+    dst = Path(out) / BEST
+    if dst.resolve() == Path(ckpt["path"]).resolve():
+        raise BypassError(f"{dst} is the checkpoint being read; write the bypassed one to another folder")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(dst, payload)
+    return dst, taps

@@ -113,6 +113,16 @@ class DriveAdapter(nn.Module):
     def trainable_parameters(self):
         return [p for p in self.parameters() if p.requires_grad]
 
+    def set_identity(self, taps) -> None:
+        """Set the adapters after `taps` to the identity (H_i passes unchanged; the rest of the model as trained).
+        A tap without an adapter in this model is refused."""
+        unknown = [t for t in taps if t not in self.adapters]
+        if unknown:
+            raise ValueError(f"no adapter after {', '.join(unknown)} in this model (adapters after: "
+                             f"{', '.join(self.adapters) or 'none'})")
+        for t in taps:
+            self.adapters[t].set_identity()
+
     def _adapt(self, tap: str, h: torch.Tensor, raw: torch.Tensor | None) -> torch.Tensor:
         return self.adapters[tap](torch.cat([h, raw], 1) if raw is not None and self.use_raw_in_adapters else h)
 

@@ -42,13 +42,17 @@ class Adapter2d(nn.Module):
         self.se = SqueezeExcitation(in_channels)
         self.out_conv = nn.Conv2d(in_channels, out_channels, 1)
         if identity_init:
-            # the residual branch starts at 0 (its last BN scale), the projection keeps the first out_channels
-            # inputs (H_i, post-ReLU, so the closing ReLU passes it unchanged): the adapter starts as H_i -> H_i
-            nn.init.zeros_(self.bn2.weight)
-            with torch.no_grad():
-                self.out_conv.weight.zero_()
-                self.out_conv.weight[:, :, 0, 0] = torch.eye(out_channels, in_channels)
-                self.out_conv.bias.zero_()
+            self.set_identity()
+
+    @torch.no_grad()
+    def set_identity(self) -> None:
+        """H_i -> H_i: the residual branch gives 0 (its last BN's scale and shift), the projection keeps the first
+        out_channels inputs (H_i, post-ReLU, so the closing ReLU passes it unchanged)."""
+        self.bn2.weight.zero_()
+        self.bn2.bias.zero_()
+        self.out_conv.weight.zero_()
+        self.out_conv.weight[:, :, 0, 0] = torch.eye(self.out_conv.out_channels, self.out_conv.in_channels)
+        self.out_conv.bias.zero_()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.bn2(self.conv2(torch.relu(self.bn1(self.conv1(x)))))
@@ -62,14 +66,18 @@ class Adapter1d(nn.Module):
         self.fc1 = nn.Linear(in_dim, 2 * in_dim)
         self.fc2 = nn.Linear(2 * in_dim, out_dim)
         if identity_init:
-            # the first out_dim hidden units copy H (post-ReLU), the output reads only them; the other units keep
-            # torch's initialisation and start to count once fc2's zero columns learn
-            with torch.no_grad():
-                self.fc1.weight[:out_dim] = torch.eye(out_dim, in_dim)
-                self.fc1.bias[:out_dim] = 0
-                self.fc2.weight.zero_()
-                self.fc2.weight[:, :out_dim] = torch.eye(out_dim)
-                self.fc2.bias.zero_()
+            self.set_identity()
+
+    @torch.no_grad()
+    def set_identity(self) -> None:
+        """H -> H: the first out_dim hidden units copy H (post-ReLU), the output reads only them; the other units
+        keep their weights and start to count once fc2's zero columns learn."""
+        out_dim, in_dim = self.fc2.out_features, self.fc1.in_features
+        self.fc1.weight[:out_dim] = torch.eye(out_dim, in_dim)
+        self.fc1.bias[:out_dim] = 0
+        self.fc2.weight.zero_()
+        self.fc2.weight[:, :out_dim] = torch.eye(out_dim)
+        self.fc2.bias.zero_()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.relu(self.fc2(torch.relu(self.fc1(x))))

@@ -245,3 +245,33 @@ def test_adapter_init_refuses_an_unknown_value():
     from distill.config import ConfigError
     with pytest.raises(ConfigError, match="adapter.init"):
         DistillConfig(adapter=AdapterConfig(init="zeros")).validate()
+
+
+def test_set_identity_bypasses_exactly_the_named_trained_adapters(batch):
+    """set_identity on adapters with trained-looking weights (torch's default init, BN statistics moved by a
+    forward in train mode): all of them gives the teacher itself; one of them changes only what it adapts."""
+    teacher = fresh_teacher()
+    model = DriveAdapter(teacher, RAW, config())
+    with torch.no_grad():
+        run(model.train(), batch)  # running statistics off their initial values, as after training
+        for p in model.adapters.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    model.eval()
+    ref = teacher(batch["bev"], batch["meas"], return_taps=True)
+    with torch.no_grad():
+        before = run(model, batch)
+        assert not torch.allclose(before["alpha"], ref["alpha"], rtol=1e-3, atol=1e-4)
+        model.set_identity(["policy_head"])
+        ph = run(model, batch)
+        # the policy tap is now the teacher's policy layer on the (still adapted) latent
+        torch.testing.assert_close(ph["features"]["policy_head"], teacher.policy_layer(before["features"]["latent"]))
+        torch.testing.assert_close(ph["features"]["cnn5"], before["features"]["cnn5"])
+        assert not torch.allclose(ph["alpha"], before["alpha"])
+        model.set_identity(list(model.adapters))
+        out = run(model, batch)
+    torch.testing.assert_close(out["alpha"], ref["alpha"], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["beta"], ref["beta"], rtol=1e-5, atol=1e-6)
+    for tap in ("cnn0", "cnn3", "cnn5", "latent", "policy_head"):
+        torch.testing.assert_close(out["taps"][tap], ref["taps"][tap], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="no adapter after value"):
+        model.set_identity(["value"])

@@ -193,3 +193,33 @@ def test_cli_writes_the_report_and_refuses_bad_paths_and_another_teacher(runs, c
     assert r.exit_code == 5 and "Traceback" not in r.output
     assert len(r.output.strip().splitlines()) == 1 and "drivekit featurize" in r.output
     assert not (tmp_path / "ol-other").exists()
+
+
+def test_bypass_adapters_writes_a_drivable_checkpoint_without_them(runs, collection, tmp_path):
+    """`distill bypass-adapters RUN --adapters conv`: the new best.pt is the trained model with the conv adapters
+    set to the identity and nothing else changed; open loop reads it; a tap the model has no adapter after is one
+    line and exit 2, and nothing is written."""
+    from cli.main import app
+
+    base, _ = runs
+    cli = CliRunner()
+    r = cli.invoke(app, ["distill", "bypass-adapters", str(base / "run"), "--adapters", "conv",
+                         "--out", str(tmp_path / "no-conv")])
+    assert r.exit_code == 0, r.output
+    ckpt, src = load_checkpoint(tmp_path / "no-conv"), load_checkpoint(base / "run")
+    assert ckpt["bypassed_adapters"] == [f"cnn{i}" for i in range(6)] and ckpt["bypassed_from"] == src["path"]
+    changed = {k for k in src["model"] if not torch.equal(src["model"][k], ckpt["model"][k])}
+    assert changed and all(k.startswith("drive.adapters.cnn") for k in changed)
+    expected = model_from_checkpoint(src)
+    expected.drive.set_identity([f"cnn{i}" for i in range(6)])
+    for k, v in expected.state_dict().items():
+        assert torch.equal(v, ckpt["model"][k]), k
+    res = evaluate_open_loop(tmp_path / "no-conv", collection.root, progress=False)
+    assert res.groups["all"]["frames"] > 0
+
+    for bad, what in (("cnn9", "cnn9"), ("value,1d", "value")):
+        r = cli.invoke(app, ["distill", "bypass-adapters", str(base / "run"), "--adapters", bad,
+                             "--out", str(tmp_path / "bad")])
+        assert r.exit_code == 2 and "Traceback" not in r.output, r.output
+        assert len(r.output.strip().splitlines()) == 1 and f"no adapter after {what}" in r.output
+    assert not (tmp_path / "bad").exists()
