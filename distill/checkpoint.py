@@ -14,12 +14,12 @@ import torch
 
 from schemas.errors import DrivekitError, NotFoundError, short_reason
 
+from .adapter.model import ADAPTED_TAPS
 from .config import DistillConfig
 from .model import DistillModel, build_distill_model
 from .runs import UNREADABLE_STATE_ERRORS, RunFolder, save_state
 from schemas.bev import BevLayout
 from schemas.frame import FrameSchema
-from schemas.taps import CONV_TAPS
 from .teacher.checkpoint import checkpoint_sha256
 from .teacher.model import RoachConfig, RoachNet
 
@@ -94,7 +94,8 @@ def model_from_checkpoint(ckpt: dict) -> DistillModel:
     return model.eval()
 
 
-ADAPTER_GROUPS = {"conv": CONV_TAPS, "1d": ("latent", "policy_head")}
+# the placements of Table 5 (configs `adapters: early | late`) under the names the CLI takes
+ADAPTER_GROUPS = {"conv": ADAPTED_TAPS["early"], "1d": ADAPTED_TAPS["late"]}
 
 
 class BypassError(DrivekitError):
@@ -120,15 +121,16 @@ def bypass_adapters(run: str | os.PathLike, spec: str, out: str | os.PathLike) -
     """Write OUT/best.pt: the checkpoint of `run` with the adapters after the taps of `spec` set to the identity
     (H_i passes unchanged; every other weight as trained), so that `distill:OUT` drives the trained model without
     them. The checkpoint records what was bypassed (`bypassed_adapters`) and from which file (`bypassed_from`)."""
-    ckpt = load_checkpoint(run)
+    dst = Path(out) / BEST
+    src = checkpoint_path(run)
+    if dst.resolve() == src.resolve():
+        raise BypassError(f"{dst} is the checkpoint being read; write the bypassed one to another folder")
+    ckpt = load_checkpoint(src)
     model = model_from_checkpoint(ckpt)
     taps = adapter_taps(spec, model)
     model.drive.set_identity(taps)
     payload = {k: v for k, v in ckpt.items() if k not in ("format", "version", "path", *RESUME_ONLY)}
     payload.update(model=model.state_dict(), bypassed_adapters=taps, bypassed_from=ckpt["path"])
-    dst = Path(out) / BEST
-    if dst.resolve() == Path(ckpt["path"]).resolve():
-        raise BypassError(f"{dst} is the checkpoint being read; write the bypassed one to another folder")
     dst.parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint(dst, payload)
     return dst, taps

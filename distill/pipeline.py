@@ -61,6 +61,7 @@ ROW_NAMES = {
     "driveadapter_uniform": "DriveAdapter, uniform batches",
     "driveadapter_teacher_target": "DriveAdapter, teacher's target on override frames",
     "driveadapter_no_prev_action": "DriveAdapter, no previous-action input",
+    "adapters_late_identity": "adapters at the late stage, identity init",
 }
 
 

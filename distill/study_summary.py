@@ -29,7 +29,8 @@ STUDENT_ROWS = ("bc_student", "student_frozen_teacher", "wo_feature_alignment", 
                 "adapters_early", "adapters_late", "wo_raw_bev_feature", "unfrozen_teacher")
 # rows compared with DriveAdapter that are not the paper's: the same recipe trained another way (a "holds"
 # verdict there reads "DriveAdapter's way is better"; inside noise reads "no difference found")
-OTHER_ROWS = ("driveadapter_uniform", "driveadapter_teacher_target", "driveadapter_no_prev_action")
+OTHER_ROWS = ("driveadapter_uniform", "driveadapter_teacher_target", "driveadapter_no_prev_action",
+              "adapters_late_identity")
 # NAME+sdaggerK: agent NAME trained again after K rounds of student DAgger (distill/pipeline.py)
 SDAGGER_ROW = re.compile(r"^(?P<base>[a-z0-9_]+)\+sdagger(?P<round>[0-9]+)$")
 METRICS = (("driving_score", "DS"), ("route_completion", "RC"), ("infraction_score", "IS"))

@@ -83,6 +83,7 @@ agents:                       # configs/distill/<name>.yaml
   - wo_action_loss
   - adapters_early            # Table 5: adapters after the six conv blocks only
   - adapters_late             # Table 5: adapters after the latent and the policy head only
+  - adapters_late_identity    # the same, each adapter starting as the identity (not in the paper)
   - wo_raw_bev_feature
   - unfrozen_teacher
 # Student DAgger (not in the paper; distill/student_dagger.py): DriveAdapter drives 36 train episodes (the teacher +

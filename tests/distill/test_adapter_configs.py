@@ -19,8 +19,10 @@ YAMLS = sorted((configs_dir() / "distill").glob("*.yaml"))
 PAPER_ROWS = {"driveadapter", "wo_feature_alignment", "wo_mask", "wo_action_loss", "adapters_early", "adapters_late",
               "wo_raw_bev_feature", "unfrozen_teacher", "target_bev", "target_cnn2", "target_cnn4", "target_cnn6",
               "target_latent", "target_action", "bc_student", "student_frozen_teacher"}
-OTHER_RECIPES = {"driveadapter_uniform", "driveadapter_teacher_target", "driveadapter_no_prev_action"}  # the full
-# recipe trained another way (the study-levers experiment: sampler, override target, previous-action input)
+OTHER_RECIPES = {"driveadapter_uniform", "driveadapter_teacher_target", "driveadapter_no_prev_action",  # the full
+                 # recipe trained another way (the study-levers experiment: sampler, override target, previous
+                 # action input), and a Table 5 placement with identity-initialised adapters
+                 "adapters_late_identity"}
 
 
 @pytest.fixture(scope="module")
@@ -132,14 +134,15 @@ def test_table_switches_are_what_the_paper_ablates():
     assert base.loss.tap_weights["cnn0"] == 50.0 and base.loss.tap_weights["latent"] == 2.5
     assert tuple(base.loss.override_accel_beta) == (0.8, 5.5) and base.loss.action_weight == 2.0
     # each ablation differs from the full recipe in exactly the switch it names
-    b_loss = base.to_dict()["loss"]
+    b = base.to_dict()
+    b_loss = b["loss"]
     changed = {"wo_feature_alignment": {"feature_alignment": False}, "wo_mask": {"mask": False},
                "wo_action_loss": {"action_loss": False}, "adapters_early": {"adapters": "early"},
                "adapters_late": {"adapters": "late"}, "wo_raw_bev_feature": {"raw_bev_feature": False},
                "unfrozen_teacher": {"freeze_teacher": False}, "driveadapter_uniform": {"sampler": "uniform"},
                "driveadapter_teacher_target": {"loss": {**b_loss, "override_accel_beta": None}},
-               "driveadapter_no_prev_action": {"previous_action_input": False}}
-    b = base.to_dict()
+               "driveadapter_no_prev_action": {"previous_action_input": False},
+               "adapters_late_identity": {"adapters": "late", "adapter": {**b["adapter"], "init": "identity"}}}
     for name, diff in changed.items():
         d = load(name).to_dict()
         assert {k: v for k, v in d.items() if b[k] != v and k not in ("name", "description")} == diff, name
