@@ -348,11 +348,12 @@ def plot_ds(summary: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     agents = list(summary["agents"].values())
-    names = [a["name"] + (" (rule)" if a["rule"] else "") for a in agents]
+    # a row driven with the rule says so in its name once ("Teacher + Rule", not "Teacher + Rule (rule)")
+    names = [a["name"] + (" (rule)" if a["rule"] and "rule" not in a["name"].lower() else "") for a in agents]
     mean = np.array([100 * a["driving_score"]["mean"] for a in agents])
     lo = np.array([100 * a["driving_score"]["ci95"][0] for a in agents])
     hi = np.array([100 * a["driving_score"]["ci95"][1] for a in agents])
-    fig, ax = plt.subplots(figsize=(9, 4.8), dpi=110)
+    fig, ax = plt.subplots(figsize=(max(9.0, 2.0 + 0.55 * len(agents)), 4.8), dpi=110)
     colours = ["#888888" if a["rule"] or k in ("expert", "teacher") else "#3b75af"
                for k, a in zip(summary["agents"], agents)]
     ax.bar(range(len(agents)), mean, yerr=[mean - lo, hi - mean], capsize=4, color=colours)
@@ -366,9 +367,9 @@ def plot_ds(summary: dict, path: Path) -> None:
     ax.set_ylim(0, 105)
     n = max((a["episodes"] for a in agents), default=0)
     runs = max((a.get("runs", 1) for a in agents), default=1)
-    ax.set_title(f"closed loop, {n} episodes per agent"
-                 + (f" (student rows: {runs} trainings each, intervals over both)" if runs > 1 else "")
-                 + ", 95% bootstrap intervals", fontsize=10)
+    ax.set_title(f"closed loop, {n} episodes per agent, 95% bootstrap intervals"
+                 + (f"\n(student rows: {runs} trainings each, intervals over trainings and episodes)" if runs > 1 else ""),
+                 fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
