@@ -104,6 +104,28 @@ def student_dagger_section(sd: dict, agents: list, name: str) -> dict:
     return out
 
 
+def eval_pairs_section(pairs, exp: "ExperimentConfig") -> list[list[str]]:
+    """The experiment's `eval.pairs:` ([[A, B], ...]), checked: each pair two different rows this experiment
+    evaluates (an agent, a reference agent, NAME+rule of agents_with_rule, NAME+sdaggerK of student_dagger). The
+    summary gets A minus B per episode for each, beside the deltas against DriveAdapter."""
+    ev, sd = exp.eval, exp.student_dagger or {}
+    sdagger = [f"{a}+sdagger{k}" for a in sd.get("agents", []) for k in range(1, int(sd.get("rounds", 1)) + 1)]
+    rows = (list(ev.get("reference_agents") or []) + list(exp.agents) + sdagger
+            + [f"{a}+rule" for a in ev.get("agents_with_rule") or []])
+    if not isinstance(pairs, list):
+        raise ConfigError(f"experiment {exp.name!r}: eval.pairs must be a list of [A, B] row pairs")
+    out = []
+    for p in pairs:
+        if not (isinstance(p, (list, tuple)) and len(p) == 2 and all(isinstance(x, str) for x in p) and p[0] != p[1]):
+            raise ConfigError(f"experiment {exp.name!r}: eval.pairs entry {p!r} is not a pair [A, B] of two rows")
+        unknown = [x for x in p if x not in rows]
+        if unknown:
+            raise ConfigError(f"experiment {exp.name!r}: eval.pairs names {', '.join(unknown)}, not a row this "
+                              f"experiment evaluates (rows: {', '.join(rows)})")
+        out.append([p[0], p[1]])
+    return out
+
+
 def shared_student_section(ss: dict, agents: list, name: str) -> dict:
     """The experiment's `train.shared_student:` section, checked: agent (an agent of this experiment whose student
     the others share; trained first) and max_steps (its own run's length)."""
@@ -211,6 +233,8 @@ class ExperimentConfig:
         self.train["seeds"] = seeds_of(self.train, self.name)
         if self.train.get("choose"):
             self.train["choose"] = choose_section(self.train["choose"], self.name, self.eval.get("split", "eval"))
+        if self.eval.get("pairs") is not None:
+            self.eval["pairs"] = eval_pairs_section(self.eval["pairs"], self)
         if self.teacher.get("choose"):
             self.teacher["choose"] = teacher_choose_section(self.teacher["choose"], self.name,
                                                             self.eval.get("split", "eval"))
@@ -537,7 +561,7 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
             "student_dagger_config": ({**exp["student_dagger"], "episodes": _scaled(exp["student_dagger"]["episodes"], scale)}
                                if exp.get("student_dagger") else None),
             "note": exp.get("note", "")}
-    summary = build_summary(rows, meta)
+    summary = build_summary(rows, meta, pairs=ev.get("pairs") or ())
     study_files = write_results(summary, out / "study")
     if results_dir is not None:
         write_results(summary, results_dir)

@@ -183,7 +183,9 @@ def paired_delta_runs(runs_a: list[list[EpisodeScore]], runs_b: list[list[Episod
             "paired_runs": bool(paired_runs)}
 
 
-def build_summary(rows: list[tuple[str, str, bool, list]], meta: dict) -> dict:
+def build_summary(rows: list[tuple[str, str, bool, list]], meta: dict, pairs=()) -> dict:
+    """The study's summary: every row's figures, DriveAdapter minus each student row, each student-DAgger round
+    minus the row it was trained from, and A minus B for each [A, B] of `pairs` (eval.pairs) whose rows both ran."""
     agents = {}
     for key, display, rule, scores in rows:
         agents[key] = {"name": display, "rule": bool(rule), **row_summary(scores)}
@@ -209,6 +211,8 @@ def build_summary(rows: list[tuple[str, str, bool, list]], meta: dict) -> dict:
             sdagger[key] = {"before": before, "round": k,
                             "paired_delta": {mt: row_delta(by_key[key], by_key[before], mt) for mt, _ in METRICS},
                             "share_of_teacher_rule_ds": (ds / ref) if ref else None}
+    pair_deltas = [{"a": a, "b": b, **{mt: row_delta(by_key[a], by_key[b], mt) for mt, _ in METRICS}}
+                   for a, b in pairs if a in by_key and b in by_key]
     # the episodes per scenario the first row drove (every row drives the same ones)
     scenarios: dict = {}
     for s in (runs_of(rows[0][3])[0] if rows else []):
@@ -216,7 +220,7 @@ def build_summary(rows: list[tuple[str, str, bool, list]], meta: dict) -> dict:
     return {**meta, "bootstrap": {"resamples": BOOTSTRAP_RESAMPLES, "seed": BOOTSTRAP_SEED, "level": 0.95},
             "episodes_per_scenario": dict(sorted(scenarios.items())),
             "agents": agents, "paired_deltas_vs_driveadapter": deltas,
-            "driveadapter_vs_teacher_rule_ds": ratio, "student_dagger": sdagger}
+            "driveadapter_vs_teacher_rule_ds": ratio, "student_dagger": sdagger, "paired_deltas": pair_deltas}
 
 
 def _scenario_text(summary: dict) -> str:
@@ -273,7 +277,8 @@ def _teacher_choose_text(summary: dict) -> str:
 
 
 def _pct(x: float) -> str:
-    return f"{100 * x:.1f}"
+    s = f"{100 * x:.1f}"
+    return "0.0" if s == "-0.0" else s  # a delta that rounds to zero has no sign
 
 
 def results_markdown(summary: dict) -> str:
@@ -315,7 +320,24 @@ def results_markdown(summary: dict) -> str:
                          f"{_delta_episodes(ds)} | {_pct(ds['mean'])} [{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] | "
                          f"{SDAGGER_VERDICTS[ds['verdict']]} | {'' if share is None else f'{100 * share:.0f}%'} |")
         lines.append("")
+    pd = summary.get("paired_deltas") or []
+    if pd:
+        lines += ["Other paired comparisons (eval.pairs), A minus B per episode:", "",
+                  "| A | B | episodes | delta DS [95% CI] | delta RC | delta IS | verdict (DS) |",
+                  "|---|---|---|---|---|---|---|"]
+        for d in pd:
+            a, b = (summary["agents"][k]["name"] for k in (d["a"], d["b"]))
+            ds = d["driving_score"]
+            cells = [f"{_pct(d[m]['mean'])} [{_pct(d[m]['ci95'][0])}, {_pct(d[m]['ci95'][1])}]"
+                     for m in ("route_completion", "infraction_score")]
+            lines.append(f"| {a} | {b} | {_delta_episodes(ds)} | {_pct(ds['mean'])} [{_pct(ds['ci95'][0])}, "
+                         f"{_pct(ds['ci95'][1])}] | " + " | ".join(cells) + f" | {_pair_verdict(ds['verdict'], a, b)} |")
+        lines.append("")
     return "\n".join(lines)
+
+
+def _pair_verdict(verdict: str, a: str, b: str) -> str:
+    return {"holds": f"{a} higher", "reversed": f"{b} higher"}.get(verdict, "inside noise: no difference found")
 
 
 def _episodes_cell(a: dict) -> str:
@@ -430,6 +452,10 @@ def findings(summary: dict) -> list[str]:
                    f"{SDAGGER_VERDICTS[ds['verdict']]}"
                    + ("." if share is None else f"; {100 * share:.0f}% of teacher + rule's DS (goal >= "
                                                   f"{100 * GOAL_RATIO:.0f}%: {'met' if share >= GOAL_RATIO else 'not met'})."))
+    for d in summary.get("paired_deltas") or []:
+        a, b, ds = ag[d["a"]]["name"], ag[d["b"]]["name"], d["driving_score"]
+        out.append(f"{a} against {b}: delta DS {_pct(ds['mean'])} [{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] "
+                   f"over {_paired_text(ds)}: {_pair_verdict(ds['verdict'], a, b)}.")
     return out
 
 

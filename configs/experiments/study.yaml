@@ -90,12 +90,22 @@ agents:                       # configs/distill/<name>.yaml
 # rule on 30% of the steps), the teacher labels every stored state, and the recipe is trained again from scratch on
 # the distillation data and those episodes; a second round does the same with that student. On a 3-round teacher
 # one round gave +15.6 [8.9, 22.6] DS over 45 paired episodes, one training run per arm
-# (results/study-pilots/student-dagger-vs-driveadapter). Rows DriveAdapter + student DAgger (1 round, 2 rounds)
-student_dagger: {agents: [driveadapter], episodes: 36, teacher_prob: 0.3, rounds: 1}
+# (results/study-pilots/student-dagger-vs-driveadapter). Rows NAME + student DAgger (1 round) for DriveAdapter and
+# for the identity-initialised late adapters, whose failure is standing still (stuck or out of time in 47 of 135
+# pilot episodes): states its own driving reaches, labelled by the teacher + rule
+student_dagger: {agents: [driveadapter, adapters_late_identity], episodes: 36, teacher_prob: 0.3, rounds: 1}
 eval:
   split: eval
   episodes: 45                # 5 seeds of each of the 9 scenarios
   max_steps: 450              # the scenarios' own time limits decide; the cap cuts no route short
   reference_agents: [expert, teacher, teacher+rule]
-  agents_with_rule: [driveadapter, driveadapter+sdagger1]
+  agents_with_rule: [driveadapter, driveadapter+sdagger1, adapters_late_identity, adapters_late_identity+sdagger1]
+  # A minus B per episode, beside the deltas against DriveAdapter: what the student's BEV costs the frozen teacher, and
+  # the identity-initialised late adapters against their starting point (the student + frozen teacher), against
+  # the default init, and with the rule against the teacher + rule
+  pairs:
+    - [student_frozen_teacher, teacher]
+    - [adapters_late_identity, student_frozen_teacher]
+    - [adapters_late_identity, adapters_late]
+    - [adapters_late_identity+rule, teacher+rule]
 preview: {scenario: intersection-left, seed: 3, max_steps: 250, every: 2}

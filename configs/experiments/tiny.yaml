@@ -36,5 +36,6 @@ eval:
   max_steps: 30
   reference_agents: [teacher+rule]
   agents_with_rule: [driveadapter+sdagger2]
+  pairs: [[driveadapter+sdagger2+rule, teacher+rule]]
   videos: 1
 preview: {scenario: highway, seed: 0, max_steps: 12, every: 2}

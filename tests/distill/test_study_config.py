@@ -244,3 +244,22 @@ def test_a_training_seed_offsets_the_recipes_seed_and_changes_nothing_else(tmp_p
     exp = load_experiment("tiny")
     assert shared_students(exp, tmp_path) == {"driveadapter": str(tmp_path / "runs" / "student_frozen_teacher")}
     assert shared_students(exp, tmp_path, 2) == {"driveadapter": str(tmp_path / "runs" / "student_frozen_teacher-seed2")}
+
+
+@pytest.mark.parametrize("pairs, needle", [([["driveadapter", "nobody"]], "names nobody, not a row"),
+                                           ([["driveadapter"]], "not a pair"),
+                                           ([["driveadapter", "driveadapter"]], "not a pair"),
+                                           ("driveadapter", "must be a list")])
+def test_a_bad_eval_pairs_entry_is_refused_with_what_is_wrong(pairs, needle):
+    from distill.pipeline import ExperimentConfig
+    from schemas.config_loader import build
+
+    exp = load_experiment("tiny")
+    with pytest.raises(ConfigError, match=needle):
+        build(ExperimentConfig, {**exp, "eval": {**exp["eval"], "pairs": pairs}}, "x")
+
+
+def test_the_study_compares_its_identity_late_adapters_with_their_starting_point():
+    exp = load_experiment("study")
+    pairs = exp["eval"]["pairs"]
+    assert ["adapters_late_identity", "student_frozen_teacher"] in pairs

@@ -200,3 +200,28 @@ def test_a_row_of_several_trainings_pools_them_and_its_interval_counts_their_spr
     assert "30 (2 vs 2 runs)" in md and "R trainings (seeds)" in md
     assert any("30 paired episodes and 2 vs 2 trainings" in f for f in findings(s))
     assert "every student row is 2 trainings (seeds 0-1)" in readme_section(s, "drivekit study")
+
+
+def test_named_pairs_are_a_minus_b_per_episode_in_the_table_and_findings():
+    from distill.study_summary import findings
+
+    sft = [_ep(i, 0.5) for i in range(8)]
+    late = [_ep(i, 0.8) for i in range(8)]  # above the student + frozen teacher in every episode
+    level = [_ep(i, 0.5 + (0.2 if i % 2 else -0.2)) for i in range(8)]  # level with it on average
+    s = build_summary([("student_frozen_teacher", "SFT", False, sft), ("adapters_late_identity", "late id", False, late),
+                       ("adapters_late", "late", False, level)],
+                      {}, pairs=[["adapters_late_identity", "student_frozen_teacher"], ["adapters_late", "student_frozen_teacher"],
+                                 ["student_frozen_teacher", "adapters_late_identity"], ["adapters_late", "not_run"]])
+    pd = s["paired_deltas"]
+    assert [(d["a"], d["b"]) for d in pd] == [("adapters_late_identity", "student_frozen_teacher"),
+                                             ("adapters_late", "student_frozen_teacher"),
+                                             ("student_frozen_teacher", "adapters_late_identity")]  # not_run left out
+    assert abs(pd[0]["driving_score"]["mean"] - 0.3) < 1e-9 and pd[0]["driving_score"]["verdict"] == "holds"
+    assert pd[1]["driving_score"]["verdict"] == "inside noise" and pd[2]["driving_score"]["verdict"] == "reversed"
+    md = results_markdown(s)
+    assert "| late id | SFT | 8 | 30.0 [30.0, 30.0] |" in md and "| late id higher |" in md
+    assert "| SFT | late id | 8 | -30.0 [-30.0, -30.0] |" in md
+    assert any(x.startswith("late against SFT: delta DS 0.0") and x.endswith("inside noise: no difference found.")
+               for x in findings(s))
+    # no pairs asked: no table
+    assert "Other paired comparisons" not in results_markdown(build_summary([("adapters_late", "late", False, level)], {}))

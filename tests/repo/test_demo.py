@@ -109,6 +109,9 @@ def test_tiny_study_end_to_end(tmp_path):
         assert checkpoint_sha256(run_dir / "chosen.pt") == checkpoint_sha256(run_dir / "steps" / f"step-{step:06d}.pt")
     assert list(s["agents"]) == ["teacher+rule", "student_frozen_teacher", "driveadapter", "driveadapter+sdagger1", "driveadapter+sdagger2",
                                  "driveadapter+sdagger2+rule"]
+    # eval.pairs: A minus B over the episodes both drove
+    assert [(d["a"], d["b"], d["driving_score"]["episodes"]) for d in s["paired_deltas"]] == \
+        [("driveadapter+sdagger2+rule", "teacher+rule", 2)]
     for a in s["agents"].values():
         assert a["episodes"] == 2
         for m in ("driving_score", "route_completion", "infraction_score"):
@@ -196,7 +199,7 @@ def test_tiny_study_end_to_end(tmp_path):
     # as they are; seed 1 trains, chooses and drives the same episodes; each row pools its two runs
     # (`--seeds 2` is train.seeds: 2; one student-DAgger round and DriveAdapter + rule keep the test short)
     seeds = variant("seeds", "student_dagger: {agents: [driveadapter], episodes: 1, rounds: 1}\n"
-                             "eval: {agents_with_rule: [driveadapter]}")
+                             "eval: {agents_with_rule: [driveadapter], pairs: [[driveadapter+rule, teacher+rule]]}")
     r = subprocess.run([sys.executable, "-m", "cli.main", "study", "--experiment", seeds, "--seeds", "2", "--out",
                         str(out), "--quiet", "--json"], capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -227,6 +230,8 @@ def test_tiny_study_end_to_end(tmp_path):
         if row in s["agents"]:  # seed 0's row, driven before, is the first run's
             assert abs(per_run[0] - s["agents"][row]["driving_score"]["mean"]) < 1e-9
     assert s2["paired_deltas_vs_driveadapter"]["student_frozen_teacher"]["driving_score"]["runs"] == [2, 2]
+    pair = s2["paired_deltas"][0]["driving_score"]  # a row of two trainings against the one teacher + rule
+    assert (s2["paired_deltas"][0]["a"], pair["runs"]) == ("driveadapter+rule", [2, 1])
     assert s2["student_dagger"]["driveadapter+sdagger1"]["paired_delta"]["driving_score"]["runs"] == [2, 2]
     assert set(s2["train"]["choose"]["chosen_step"]) == set(got["runs"])
     assert "| DriveAdapter | no | 2 x 2 |" in (out / "study" / "results.md").read_text()
