@@ -99,7 +99,7 @@ eval:
   episodes: 45                # 5 seeds of each of the 9 scenarios
   max_steps: 450              # the scenarios' own time limits decide; the cap cuts no route short
   reference_agents: [expert, teacher, teacher+rule]
-  agents_with_rule: [driveadapter, driveadapter+sdagger1, adapters_late_identity, adapters_late_identity+sdagger1]
+  agents_with_rule: [driveadapter, driveadapter+sdagger1, adapters_late_identity]
   # A minus B per episode, beside the deltas against DriveAdapter: what the student's BEV costs the frozen teacher, and
   # the identity-initialised late adapters against their starting point (the student + frozen teacher), against
   # the default init, and with the rule against the teacher + rule
