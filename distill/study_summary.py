@@ -281,11 +281,16 @@ def _pct(x: float) -> str:
     return "0.0" if s == "-0.0" else s  # a delta that rounds to zero has no sign
 
 
+def _ci(x: dict) -> str:
+    """A mean with its 95% interval, in per cent: "65.2 [57.0, 73.8]"."""
+    return f"{_pct(x['mean'])} [{_pct(x['ci95'][0])}, {_pct(x['ci95'][1])}]"
+
+
 def results_markdown(summary: dict) -> str:
     lines = ["| method | rule | episodes | DS [95% CI] | RC [95% CI] | IS [95% CI] | success | collisions | "
              "off-road | timeouts | stuck | rule share |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for a in summary["agents"].values():
-        cells = [f"{_pct(a[m]['mean'])} [{_pct(a[m]['ci95'][0])}, {_pct(a[m]['ci95'][1])}]" for m, _ in METRICS]
+        cells = [_ci(a[m]) for m, _ in METRICS]
         lines.append(f"| {a['name']} | {'yes' if a['rule'] else 'no'} | {_episodes_cell(a)} | " + " | ".join(cells)
                      + f" | {a['successes']} | {a['collisions']} | {a['off_road']} | {a['timeouts']} | "
                      f"{a['stuck']} | {_pct(a['rule_share'])} |")
@@ -301,8 +306,8 @@ def results_markdown(summary: dict) -> str:
                   + ("the paper's ordering" if set(deltas) & set(STUDENT_ROWS) else "verdict") + " |", "|---|---|---|---|"]
         for other, d in deltas.items():
             ds = d["driving_score"]
-            lines.append(f"| {summary['agents'][other]['name']} | {_delta_episodes(ds)} | {_pct(ds['mean'])} "
-                         f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] | {_verdict_text(other, ds['verdict'])} |")
+            lines.append(f"| {summary['agents'][other]['name']} | {_delta_episodes(ds)} | {_ci(ds)} | "
+                         f"{_verdict_text(other, ds['verdict'])} |")
         lines.append("")
     r = summary.get("driveadapter_vs_teacher_rule_ds")
     if r is not None:
@@ -317,8 +322,7 @@ def results_markdown(summary: dict) -> str:
         for key, d in sd.items():
             ds, share = d["paired_delta"]["driving_score"], d["share_of_teacher_rule_ds"]
             lines.append(f"| {summary['agents'][key]['name']} | {summary['agents'][d['before']]['name']} | "
-                         f"{_delta_episodes(ds)} | {_pct(ds['mean'])} [{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] | "
-                         f"{SDAGGER_VERDICTS[ds['verdict']]} | {'' if share is None else f'{100 * share:.0f}%'} |")
+                         f"{_delta_episodes(ds)} | {_ci(ds)} | {SDAGGER_VERDICTS[ds['verdict']]} | {'' if share is None else f'{100 * share:.0f}%'} |")
         lines.append("")
     pd = summary.get("paired_deltas") or []
     if pd:
@@ -328,10 +332,8 @@ def results_markdown(summary: dict) -> str:
         for d in pd:
             a, b = (summary["agents"][k]["name"] for k in (d["a"], d["b"]))
             ds = d["driving_score"]
-            cells = [f"{_pct(d[m]['mean'])} [{_pct(d[m]['ci95'][0])}, {_pct(d[m]['ci95'][1])}]"
-                     for m in ("route_completion", "infraction_score")]
-            lines.append(f"| {a} | {b} | {_delta_episodes(ds)} | {_pct(ds['mean'])} [{_pct(ds['ci95'][0])}, "
-                         f"{_pct(ds['ci95'][1])}] | " + " | ".join(cells) + f" | {_pair_verdict(ds['verdict'], a, b)} |")
+            lines.append(f"| {a} | {b} | {_delta_episodes(ds)} | " + " | ".join(_ci(d[m]) for m, _ in METRICS)
+                         + f" | {_pair_verdict(ds['verdict'], a, b)} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -370,8 +372,9 @@ def plot_ds(summary: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     agents = list(summary["agents"].values())
-    # a row driven with the rule says so in its name once ("Teacher + Rule", not "Teacher + Rule (rule)")
-    names = [a["name"] + (" (rule)" if a["rule"] and "rule" not in a["name"].lower() else "") for a in agents]
+    # a row driven with the rule says so once: a ROW+rule row's name already ends in "+ Rule" (row_name)
+    names = [a["name"] + (" (rule)" if a["rule"] and not k.endswith("+rule") else "")
+             for k, a in summary["agents"].items()]
     mean = np.array([100 * a["driving_score"]["mean"] for a in agents])
     lo = np.array([100 * a["driving_score"]["ci95"][0] for a in agents])
     hi = np.array([100 * a["driving_score"]["ci95"][1] for a in agents])
@@ -442,20 +445,17 @@ def findings(summary: dict) -> list[str]:
                    f"{100 * GOAL_RATIO:.0f}%): " + ("met." if r >= GOAL_RATIO else "not met."))
     for other, d in (summary.get("paired_deltas_vs_driveadapter") or {}).items():
         ds = d["driving_score"]
-        out.append(f"DriveAdapter above {ag[other]['name']}: delta DS {_pct(ds['mean'])} "
-                   f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] over {_paired_text(ds)}: "
+        out.append(f"DriveAdapter above {ag[other]['name']}: delta DS {_ci(ds)} over {_paired_text(ds)}: "
                    f"{_verdict_text(other, ds['verdict'])}.")
     for key, d in (summary.get("student_dagger") or {}).items():
         ds, share = d["paired_delta"]["driving_score"], d["share_of_teacher_rule_ds"]
-        out.append(f"{ag[key]['name']} against {ag[d['before']]['name']}: delta DS {_pct(ds['mean'])} "
-                   f"[{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] over {_paired_text(ds)}: "
+        out.append(f"{ag[key]['name']} against {ag[d['before']]['name']}: delta DS {_ci(ds)} over {_paired_text(ds)}: "
                    f"{SDAGGER_VERDICTS[ds['verdict']]}"
                    + ("." if share is None else f"; {100 * share:.0f}% of teacher + rule's DS (goal >= "
                                                   f"{100 * GOAL_RATIO:.0f}%: {'met' if share >= GOAL_RATIO else 'not met'})."))
     for d in summary.get("paired_deltas") or []:
         a, b, ds = ag[d["a"]]["name"], ag[d["b"]]["name"], d["driving_score"]
-        out.append(f"{a} against {b}: delta DS {_pct(ds['mean'])} [{_pct(ds['ci95'][0])}, {_pct(ds['ci95'][1])}] "
-                   f"over {_paired_text(ds)}: {_pair_verdict(ds['verdict'], a, b)}.")
+        out.append(f"{a} against {b}: delta DS {_ci(ds)} over {_paired_text(ds)}: {_pair_verdict(ds['verdict'], a, b)}.")
     return out
 
 
