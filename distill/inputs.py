@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 from datatools.bev import draw_route_mask, to_segmentation
-from datatools.read import SkippedBatch, drive_collate
+from datatools.read import SkippedBatch, drive_collate, with_lease
 from schemas.bev import BevLayout
 from schemas.errors import SchemaError
 from schemas.frame import FrameSchema
@@ -69,7 +69,9 @@ class TrainCollate:
         if isinstance(samples, SkippedBatch):  # a batch holding NaN/inf under --nan skip: no values to stack
             return {SKIPPED: samples.reason, "size": len(samples)}
         collated = drive_collate(samples)
-        batch = {k: collated[k] for k in self.keep}  # pad masks and episode ids are not model inputs
+        # pad masks and episode ids are not model inputs; the batch keeps the collated one's shared memory, which
+        # the worker reuses once the training process drops the batch
+        batch = with_lease({k: collated[k] for k in self.keep}, collated)
         waypoints = batch[ROUTE_FIELD]
         if waypoints.ndim == 4:  # a history window: the route of the current frame
             waypoints = waypoints[:, -1]

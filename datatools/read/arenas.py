@@ -6,26 +6,36 @@ against 10 ms to copy the same bytes into a segment already made). So:
 
 - `Arena`: one segment of the batch's size, every tensor of the batch carved out of it (one shared-memory file
   and mapping per batch instead of one per field).
-- `ArenaPool` (a worker of `DriveDataset.loader`): the worker keeps its arenas and writes a new batch into one
-  the main process has let go of. Which arenas are free lives in a small shared table made by the loader, one
-  row per worker: the worker writes a token into an arena's slot before it sends a batch from it; the main
-  process (`ReclaimingLoader`) watches the batch's memory through a weak reference and, once nothing refers
-  to it any more (the batch and every view of it dropped), sets the slot back to 0 if it still holds that
-  token. Each start of workers gets a table of its own (workers of an epoch left early may still be running).
+- `ArenaPool`: every DataLoader worker that collates DriveDataset batches (any DataLoader: torch's default
+  collate, `drive_collate`, `DriveDataset.loader`) keeps its arenas and writes a new batch into one the main
+  process has let go of. Which of them are free lives in a small shared table the worker makes, one slot per
+  arena: the worker writes a token into a slot before it sends a batch from that slot's arena (`LeasedBatch`).
+  The batch travels with a lease: unpickled in the main process, it becomes the plain dict it holds, and its
+  lease (the table, the slot, the token and the arena's memory) goes to a registry that watches the arena's
+  memory through a weak reference. Each time a batch arrives, every earlier arena that nothing refers to any more
+  (the batch and every view of it dropped, or pinned and dropped) has its slot set back to 0, if the slot still
+  holds that batch's token.
   A batch, or any tensor taken from it, that is kept stays valid: its arena is never written again while it
-  lives; the worker makes a fresh arena instead. A plain DataLoader over a DriveDataset makes a fresh arena
-  per batch, as before.
+  lives; the worker makes a fresh arena instead. Each worker process has a table of its own, so the workers of
+  an iterator left early and those of the next never share a slot.
+- A LeasedBatch that is dropped in the worker without being sent (a collate function that builds another dict
+  from it) retires its arena from the pool: whatever was taken from it may still be sent and must never be
+  written over. `with_lease` hands the lease to the dict built from it instead (distill.inputs.TrainCollate).
+
+What the scheme trusts: that a batch reaches the main process through the DataLoader's queue (one unpickle), and
+that the main process does not hand its tensors to yet another process that outlives them there.
 """
 from __future__ import annotations
 
 import os
+import threading
 
 import numpy as np
 import torch
 from torch.multiprocessing.reductions import StorageWeakRef
-from torch.utils.data import DataLoader, get_worker_info
+from torch.utils.data import get_worker_info
 
-ARENA_MARK = "__arena__"  # (worker, slot, token) of a pooled batch; the loader takes it out before yielding
+SLOTS = 6  # arenas a worker keeps: its batches in flight (prefetch 2), the one in use, the ones just dropped
 
 
 class Arena:
@@ -57,115 +67,112 @@ class Arena:
         return t
 
 
-class ArenaPool:
-    """A worker's arenas, kept across batches (see the module docstring). `flags`: the loader's shared table
-    (workers x slots, int64; 0 = free); `worker`: this worker's row."""
+class Lease:
+    """One batch's hold on a pooled arena (the worker's side): which slot, under which token."""
 
-    def __init__(self, flags: torch.Tensor, worker: int):
-        self.flags, self.worker = flags, worker
-        self.arenas: list[Arena | None] = [None] * flags.shape[1]
+    def __init__(self, pool: "ArenaPool", slot: int, token: int):
+        self.pool, self.slot, self.token = pool, slot, token
+        self.handed = False  # sent to the main process, or passed on to another dict by with_lease
+
+    def retire(self) -> None:
+        if not self.handed:
+            self.pool.retire(self.slot, self.token)
+
+
+class ArenaPool:
+    """A worker's arenas, kept across batches (see the module docstring)."""
+
+    def __init__(self):
+        self.pid = os.getpid()
+        self.flags = torch.zeros(SLOTS, dtype=torch.int64).share_memory_()  # 0 = free, else the batch's token
+        self.arenas: list[Arena | None] = [None] * SLOTS
         self.sent = 0
 
-    def arena(self, nbytes: int) -> tuple[Arena, tuple[int, int, int] | None]:
-        """An arena of at least `nbytes` and its mark for the batch, or a one-off arena (mark None) when the main
-        process still holds every slot's batch."""
-        row = self.flags[self.worker]
-        for slot in range(row.numel()):
-            if int(row[slot]) != 0:
+    def arena(self, nbytes: int) -> tuple[Arena, Lease | None]:
+        """An arena of at least `nbytes` and its lease, or a one-off arena (lease None) when the main process
+        still holds every slot's batch."""
+        for slot in range(SLOTS):
+            if int(self.flags[slot]) != 0:
                 continue
             a = self.arenas[slot]
             if a is None or a.capacity < nbytes:
                 a = self.arenas[slot] = Arena(nbytes)
             a.off = 0
             self.sent += 1
-            token = (os.getpid() << 24) | (self.sent & 0xFFFFFF)  # unique per send, and per worker process
-            row[slot] = token
-            return a, (self.worker, slot, token)
+            token = (self.pid << 24) | (self.sent & 0xFFFFFF)  # unique per batch
+            self.flags[slot] = token
+            return a, Lease(self, slot, token)
         return Arena(nbytes), None
 
+    def retire(self, slot: int, token: int) -> None:
+        """The batch of `slot` was dropped unsent: its arena leaves the pool (what was taken from it lives on)."""
+        if int(self.flags[slot]) == token:
+            self.arenas[slot] = None
+            self.flags[slot] = 0
 
-_POOL: ArenaPool | None = None  # set in a worker of a ReclaimingLoader
+
+_POOL: ArenaPool | None = None
 
 
 def pool() -> ArenaPool | None:
-    """This worker's pool (None outside a ReclaimingLoader's workers)."""
-    return _POOL if get_worker_info() is not None else None
+    """This DataLoader worker's pool, made on first use (None outside a worker)."""
+    global _POOL
+    if get_worker_info() is None:
+        return None
+    if _POOL is None or _POOL.pid != os.getpid():
+        _POOL = ArenaPool()
+    return _POOL
 
 
-class _StartPool:
-    """worker_init_fn of a ReclaimingLoader: the worker's pool, then the caller's own worker_init_fn."""
+class LeasedBatch(dict):
+    """A batch collated into a pooled arena, in the worker. Pickled (on its way to the main process) it is
+    rebuilt there as a plain dict, and its arena is registered to be freed once nothing refers to it."""
 
-    def __init__(self, flags: torch.Tensor, then=None):
-        self.flags, self.then = flags, then
+    def __init__(self, values: dict, arena: Arena, lease: Lease):
+        super().__init__(values)
+        self.arena, self.lease = arena, lease
 
-    def __call__(self, worker_id: int) -> None:
-        global _POOL
-        _POOL = ArenaPool(self.flags, worker_id)
-        if self.then is not None:
-            self.then(worker_id)
+    def __reduce__(self):
+        self.lease.handed = True
+        return _arrived, (dict(self), self.lease.pool.flags, self.lease.slot, self.lease.token, self.arena.buf)
+
+    def __del__(self):
+        lease = getattr(self, "lease", None)
+        if lease is not None:
+            lease.retire()
 
 
-class ReclaimingLoader(DataLoader):
-    """A DataLoader whose workers reuse the shared memory of the batches the main process has dropped (module
-    docstring). Its batches are plain dicts, as from any DataLoader over a DriveDataset with drive_collate."""
+def with_lease(values: dict, batch: dict) -> dict:
+    """`values` (a dict built from `batch`, e.g. a subset of its tensors plus new ones) under `batch`'s lease, so
+    that its arena is reused once the main process drops it; `values` as it is when `batch` holds no lease."""
+    if not isinstance(batch, LeasedBatch):
+        return values
+    batch.lease.handed = True
+    return LeasedBatch(values, batch.arena, Lease(batch.lease.pool, batch.lease.slot, batch.lease.token))
 
-    def __init__(self, dataset, *, num_workers: int = 0, prefetch_factor: int | None = None, worker_init_fn=None,
-                 **kw):
-        self._slots = (prefetch_factor or 2) + 3  # the batches in flight, the one being used, the one just drawn
-        self._rows = max(num_workers, 1)
-        self.arena_flags = self._table()
-        self._held: list[tuple[StorageWeakRef, torch.Tensor, int, int, int]] = []
-        self._start = _StartPool(self.arena_flags, worker_init_fn) if num_workers > 0 else None
-        super().__init__(dataset, num_workers=num_workers, prefetch_factor=prefetch_factor,
-                         worker_init_fn=self._start or worker_init_fn, **kw)
 
-    def _table(self) -> torch.Tensor:
-        return torch.zeros((self._rows, self._slots), dtype=torch.int64).share_memory_()
+_HELD: list[tuple[StorageWeakRef, torch.Tensor, int, int]] = []  # the main process's leased arenas
+_HELD_LOCK = threading.Lock()  # batches are unpickled by the iterator or by the pin-memory thread
 
-    def __iter__(self):
-        if self._start is not None and not (self.persistent_workers and self._iterator is not None):
-            # new workers: a table of their own, so that workers of an iterator still alive (an epoch left
-            # early) never share a slot row with them
-            self.arena_flags = self._start.flags = self._table()
-        return _Reclaiming(super().__iter__(), self, self.arena_flags)
 
-    def reclaim(self) -> None:
-        """Free the slot of every batch whose memory nothing refers to any more."""
+def reclaim() -> None:
+    """Free the slot of every leased arena whose memory nothing in this process refers to any more."""
+    with _HELD_LOCK:
         held = []
-        for entry in self._held:
-            ref, flags, worker, slot, token = entry
+        for entry in _HELD:
+            ref, flags, slot, token = entry
             if not ref.expired():
                 held.append(entry)
-            elif int(flags[worker, slot]) == token:
-                flags[worker, slot] = 0
-        self._held = held
-
-    def received(self, batch, flags: torch.Tensor):
-        """Take a batch's mark out and watch its memory (`flags`: the table of the workers that made it)."""
-        if not isinstance(batch, dict) or ARENA_MARK not in batch:
-            return batch
-        worker, slot, token = batch.pop(ARENA_MARK)
-        t = next((v for v in batch.values() if torch.is_tensor(v)), None)
-        if t is None or t.is_pinned():  # pinned: the pin thread copied it and dropped the shared memory
-            if int(flags[worker, slot]) == token:
-                flags[worker, slot] = 0
-        else:
-            self._held.append((StorageWeakRef(t.untyped_storage()), flags, worker, slot, token))
-        return batch
+            elif int(flags[slot]) == token:
+                flags[slot] = 0
+        _HELD[:] = held
 
 
-class _Reclaiming:
-    """The iterator of a ReclaimingLoader: before each batch, the slots of dropped batches are freed."""
-
-    def __init__(self, it, loader: ReclaimingLoader, flags: torch.Tensor):
-        self.it, self.loader, self.flags = it, loader, flags
-
-    def __iter__(self):
-        return self
-
-    def __len__(self) -> int:
-        return len(self.it)
-
-    def __next__(self):
-        self.loader.reclaim()
-        return self.loader.received(next(self.it), self.flags)
+def _arrived(values: dict, flags: torch.Tensor, slot: int, token: int, buf: torch.Tensor) -> dict:
+    """A LeasedBatch unpickled (in the main process): watch its arena's memory, free the slots of dropped ones,
+    and hand the batch on as a plain dict. `buf` maps the same memory as the batch's tensors (torch rebuilds one
+    storage per shared segment), and it is not kept: only the batch holds the arena."""
+    reclaim()
+    with _HELD_LOCK:
+        _HELD.append((StorageWeakRef(buf.untyped_storage()), flags, slot, token))
+    return values

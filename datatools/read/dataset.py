@@ -18,7 +18,7 @@ from datatools.store.reader import DatasetReader, open_dataset
 from schemas import SchemaError
 from schemas.errors import NonFiniteValueError
 
-from .arenas import ARENA_MARK, Arena, ReclaimingLoader, pool
+from .arenas import Arena, LeasedBatch, pool
 from .samplers import BATCH_SAMPLERS
 
 NONFINITE_POLICIES = ("stop", "skip")
@@ -124,9 +124,9 @@ class DriveDataset(TorchDataset):
 
         The read goes to private memory. In a DataLoader worker the batch reaches the main process through
         shared memory, whose pages the kernel allocates and zeroes when it is made (about 0.6 ms per MB here,
-        as much as the read itself): so it is made once per batch, at the batch's own size, by whichever
-        collate function builds the batch (torch's default stacks into shared memory; `drive_collate`
-        gathers into one arena)."""
+        as much as the read itself): so the batch is copied into it once, by whichever collate function builds
+        the batch (torch's default collate and `drive_collate` both gather into one arena, which the worker
+        reuses once the main process has dropped the batch: datatools/read/arenas.py)."""
         g = self.global_rows(indices)
         vals: dict = {}
         where: dict = {}
@@ -167,8 +167,8 @@ class DriveDataset(TorchDataset):
     def _collated(vals: dict, where: dict, shared: bool = False) -> dict:
         """The batch in the order asked: rows asked out of storage order (uniform batches) and history windows
         are gathered. `shared` (a DataLoader worker): every tensor of the batch goes into one shared-memory
-        arena of the batch's size (torch would otherwise make a shared-memory file per tensor), in a worker of
-        `loader` one of the worker's kept arenas (datatools/read/arenas.py)."""
+        arena (torch would otherwise make a shared-memory file per tensor), one the worker keeps and reuses once
+        the main process has dropped the batch written there before (datatools/read/arenas.py)."""
         out = dict.fromkeys(vals)  # the batch's keys in the read's order
         plan = {}  # tensor name -> the row positions to gather (None: the value as it is)
         for k, v in vals.items():
@@ -186,14 +186,12 @@ class DriveDataset(TorchDataset):
         shapes = {k: tuple(vals[k].shape) if rows is None else tuple(rows.shape) + tuple(vals[k].shape[1:])
                   for k, rows in plan.items()}
         nbytes = sum(Arena.nbytes(shapes[k], vals[k].dtype) for k in plan)
-        kept = pool()  # a worker of DriveDataset.loader: an arena the main process has let go of
-        arena, mark = kept.arena(nbytes) if kept is not None else (Arena(nbytes), None)
+        kept = pool()  # in a DataLoader worker: an arena the main process has let go of
+        arena, lease = kept.arena(nbytes) if kept is not None else (Arena(nbytes), None)
         for k, rows in plan.items():
             dst = arena.take(shapes[k], vals[k].dtype)
             out[k] = dst.copy_(vals[k]) if rows is None else _take(vals[k], rows, out=dst)
-        if mark is not None:
-            out[ARENA_MARK] = mark
-        return out
+        return out if lease is None else LeasedBatch(out, arena, lease)
 
     def read_batch(self, indices) -> dict:
         """A collated batch: tensors with a leading batch axis (lists for strings), in the order asked."""
@@ -216,15 +214,15 @@ class DriveDataset(TorchDataset):
                sampler: str = "chunk", **kw):
         """A DataLoader over this dataset with drive_collate and batches of `sampler`: "chunk" (ChunkBatchSampler:
         a few blocks of consecutive frames per batch, the cheap read) or "uniform" (UniformBatchSampler: uniform
-        random batches). Its workers reuse the shared memory of batches the caller has dropped
-        (datatools/read/arenas.py); a batch kept stays valid."""
+        random batches). Its workers, like those of any DataLoader over a DriveDataset, reuse the shared memory
+        of batches the caller has dropped (datatools/read/arenas.py); a batch kept stays valid."""
         if sampler not in BATCH_SAMPLERS:
             raise ValueError(f"sampler must be one of {sorted(BATCH_SAMPLERS)}, got {sampler!r}")
         opts = ("drop_last", "num_replicas", "rank") + (("blocks_per_batch",) if sampler == "chunk" else ())
         batches = BATCH_SAMPLERS[sampler](self, batch_size, shuffle=shuffle, seed=seed,
                                           **{k: kw.pop(k) for k in opts if k in kw})
         kw.setdefault("persistent_workers", num_workers > 0)
-        return ReclaimingLoader(self, batch_sampler=batches, num_workers=num_workers, collate_fn=drive_collate, **kw)
+        return DataLoader(self, batch_sampler=batches, num_workers=num_workers, collate_fn=drive_collate, **kw)
 
     def __getitem__(self, i: int) -> dict:
         got = self.__getitems__([i])

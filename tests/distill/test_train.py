@@ -457,3 +457,32 @@ def test_a_run_folder_is_made_with_its_parents_and_keeps_the_recipes_key_order(t
     text = run.config.read_text()
     assert yaml.safe_load(text) == {"name": "da", "batch_size": 8, "adapter": {"z": 1, "a": 2}}
     assert text.index("name:") < text.index("batch_size:") < text.index("adapter:") and text.index("z:") < text.index("a:")
+
+
+def test_the_training_collate_keeps_the_workers_shared_memory_in_use(collection):
+    # TrainCollate builds a dict of its own from the collated batch and passes the batch's lease on
+    # (datatools/read/arenas.py): over many batches two workers write into at most their kept arenas, and every
+    # batch equals the same rows collated in this process
+    import os
+
+    from torch.utils.data import DataLoader
+
+    from datatools.read import DriveDataset
+    from datatools.read.arenas import SLOTS
+    from distill.inputs import TrainCollate
+
+    fields = ["lidar.points", "measurements", "route.waypoints", "bev.masks", "teacher.alpha"]
+    ds = DriveDataset(collection.root, fields=fields)
+    collate = TrainCollate(collection.schema.layout, fields)
+    loader = DataLoader(ds, batch_size=2, shuffle=False, num_workers=2, persistent_workers=True, collate_fn=collate)
+    segments, batches = set(), 0
+    for _ in range(-(-8 * SLOTS // len(loader))):
+        for k, batch in enumerate(loader):
+            want = collate(ds.__getitems__(list(range(2 * k, min(2 * k + 2, len(ds))))))
+            assert set(batch) == set(want)
+            for name, v in want.items():
+                assert torch.equal(batch[name], v), name
+            fd, _ = batch["lidar.points"].untyped_storage()._share_fd_cpu_()
+            segments.add(os.fstat(fd).st_ino)
+            batches += 1
+    assert batches >= 8 * SLOTS and len(segments) <= 2 * SLOTS

@@ -1,5 +1,6 @@
-"""DriveDataset.loader's workers reuse the shared memory of dropped batches (datatools/read/arenas.py): real
-DataLoader workers, real shared memory, values compared with the stored frames."""
+"""DataLoader workers over a DriveDataset reuse the shared memory of dropped batches (datatools/read/arenas.py):
+DriveDataset.loader and plain DataLoaders, real workers, real shared memory, values compared with the stored
+frames."""
 from __future__ import annotations
 
 import os
@@ -8,8 +9,8 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from datatools.read import DriveDataset, drive_collate
-from datatools.read.arenas import ARENA_MARK
+from datatools.read import DriveDataset, drive_collate, with_lease
+from datatools.read.arenas import SLOTS
 from datatools.store import EpisodeOutcome
 from helpers.store import episodes, small_schema, write
 
@@ -32,18 +33,40 @@ def _segment(t: torch.Tensor) -> int:
 
 
 def _check(batch, frames) -> None:
-    assert ARENA_MARK not in batch
+    assert type(batch) is dict and set(batch) == set(FIELDS)  # the plain batch: no lease, no extra key
     for k, ep_id in enumerate(batch["episode_id"]):
         want = frames[(ep_id, int(batch["step"][k]))]
         assert torch.equal(batch["bev.masks"][k], torch.from_numpy(want["bev.masks"]))
         assert torch.equal(batch["lidar.points"][k], torch.from_numpy(want["lidar.points"]).to(batch["lidar.points"].dtype))
 
 
-@pytest.mark.parametrize("sampler", ["uniform", "chunk"])
-def test_workers_write_new_batches_into_the_memory_of_dropped_ones(root, sampler):
+def _rebuilt(samples):
+    """A user's collate function that builds a dict of its own from the collated batch (the lease is left behind)."""
+    return {k: v for k, v in drive_collate(samples).items()}
+
+
+def _rebuilt_with_lease(samples):
+    batch = drive_collate(samples)
+    return with_lease({k: v for k, v in batch.items()}, batch)
+
+
+LOADERS = {
+    "loader-uniform": lambda dd, seed: dd.loader(4, num_workers=2, sampler="uniform", seed=seed),
+    "loader-chunk": lambda dd, seed: dd.loader(4, num_workers=2, sampler="chunk", seed=seed),
+    # torch's default collate (the Sample type is registered with it) and a user's collate passing the lease on
+    "plain": lambda dd, seed: DataLoader(dd, batch_size=4, shuffle=True, num_workers=2, persistent_workers=True,
+                                         generator=torch.Generator().manual_seed(seed)),
+    "plain-with-lease": lambda dd, seed: DataLoader(dd, batch_size=4, shuffle=True, num_workers=2,
+                                                    persistent_workers=True, collate_fn=_rebuilt_with_lease,
+                                                    generator=torch.Generator().manual_seed(seed)),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(LOADERS))
+def test_workers_write_new_batches_into_the_memory_of_dropped_ones(root, kind):
     root, frames = root
     dd = DriveDataset(root, fields=FIELDS)
-    loader = dd.loader(4, num_workers=2, sampler=sampler, seed=1)
+    loader = LOADERS[kind](dd, 1)
     segments, batches, seen = set(), 0, set()
     for _ in range(3):  # persistent workers: one pool per worker across the epochs
         for batch in loader:
@@ -54,14 +77,29 @@ def test_workers_write_new_batches_into_the_memory_of_dropped_ones(root, sampler
             seen.update((e, int(s)) for e, s in zip(batch["episode_id"], batch["step"]))
             batches += 1
     assert seen == set(frames) and batches == 3 * len(loader)
-    slots = loader.arena_flags.numel()
+    slots = 2 * SLOTS  # two workers
     assert batches > 2 * slots and len(segments) <= slots  # reused: at most one segment per slot
 
 
-def test_a_batch_kept_is_never_written_over(root):
+def test_a_collate_function_that_leaves_the_lease_behind_gets_fresh_memory_and_the_right_values(root):
     root, frames = root
     dd = DriveDataset(root, fields=FIELDS)
-    loader = dd.loader(4, num_workers=2, sampler="uniform", seed=2)
+    loader = DataLoader(dd, batch_size=4, shuffle=True, num_workers=2, persistent_workers=True, collate_fn=_rebuilt)
+    kept = []
+    for _ in range(2):
+        for batch in loader:
+            _check(batch, frames)
+            kept.append((batch, batch["bev.masks"].clone()))
+    assert all(torch.equal(b["bev.masks"], c) for b, c in kept)  # nothing written over
+    segments = {_segment(b["bev.masks"]) for b, _ in kept}
+    assert len(segments) == len(kept)  # every batch its own arena: the retired ones are never reused
+
+
+@pytest.mark.parametrize("kind", ["loader-uniform", "plain"])
+def test_a_batch_kept_is_never_written_over(root, kind):
+    root, frames = root
+    dd = DriveDataset(root, fields=FIELDS)
+    loader = LOADERS[kind](dd, 2)
     it = iter(loader)
     kept = next(it)
     kept_copy = {k: v.clone() if torch.is_tensor(v) else list(v) for k, v in kept.items()}
@@ -75,20 +113,21 @@ def test_a_batch_kept_is_never_written_over(root):
     assert torch.equal(view, view_copy)
     _check(kept, frames)
     # an epoch left early while a new one starts (workers restarting each epoch): the old iterator's workers may
-    # still run, and the new ones never take the slots of the batch still held from the old
+    # still run beside the new ones, each with a table of its own, and no batch held from the old is written over
     loader = dd.loader(4, num_workers=2, sampler="uniform", seed=4, persistent_workers=False)
     old = iter(loader)
-    held = next(old)
-    held_copy = held["bev.masks"].clone()
-    tables = {id(loader.arena_flags)}
-    for batch in loader:
-        _check(batch, frames)
-    tables.add(id(loader.arena_flags))
-    assert len(tables) == 2 and torch.equal(held["bev.masks"], held_copy)
+    held = [next(old) for _ in range(2)]
+    held_copy = [b["bev.masks"].clone() for b in held]
+    for _ in range(2):
+        for batch in loader:
+            _check(batch, frames)
+    for _ in range(3):
+        _check(next(old), frames)
+    assert all(torch.equal(b["bev.masks"], c) for b, c in zip(held, held_copy))
     del old
 
 
-def test_workers_that_restart_every_epoch_and_a_plain_dataloader_read_the_stored_frames(root):
+def test_workers_that_restart_every_epoch_and_a_one_worker_dataloader_read_the_stored_frames(root):
     root, frames = root
     dd = DriveDataset(root, fields=FIELDS)
     loader = dd.loader(4, num_workers=2, sampler="uniform", seed=3, persistent_workers=False)
@@ -98,7 +137,7 @@ def test_workers_that_restart_every_epoch_and_a_plain_dataloader_read_the_stored
             _check(batch, frames)
             n += len(batch["step"])
         assert n == len(dd)
-    plain = DataLoader(dd, batch_size=4, num_workers=1, collate_fn=drive_collate)  # no pool: a fresh arena each
+    plain = DataLoader(dd, batch_size=4, num_workers=1, collate_fn=drive_collate)
     assert sum(len(b["step"]) for b in plain if _check(b, frames) is None) == len(dd)
     with pytest.raises(ValueError, match="sampler must be one of"):
         dd.loader(4, sampler="random")
