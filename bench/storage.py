@@ -493,7 +493,7 @@ def main(argv=None):
              "chunk16": work / "zarr", "uniform1": work / "zarr-v1", "chunk1": work / "zarr-v1"}
     labels = {"uniform": "v2 DriveDataset, RandomSampler (uniform), default collate",
               "uniform_batched": "v2 DriveDataset, RandomSampler (uniform), drive_collate",
-              "uniform_loader": "v2 DriveDataset.loader, uniform batches, shared memory reused",
+              "uniform_loader": "v2 DriveDataset.loader, uniform batches (UniformBatchSampler)",
               "uniform1": "v1 DriveDataset, RandomSampler (uniform), default collate",
               "chunk": "v2 DriveDataset.loader (ChunkBatchSampler)",
               "chunk1": "v1 DriveDataset.loader (ChunkBatchSampler)",

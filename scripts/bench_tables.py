@@ -55,8 +55,8 @@ def storage_table(res: dict) -> str:
                            f"{goal(ub, 3)}; {goal(rate['uniform_batched'] / nv, 20)} |")
             if "uniform_loader" in rate:
                 ul = rate["uniform_loader"] / f
-                out.append(f"| the same uniform batches from `DriveDataset.loader(sampler=\"uniform\")`, whose workers reuse "
-                           f"the shared memory of dropped batches, {cache} cache, vs the folder; vs naive | {ul:.1f}x; "
+                out.append(f"| uniform batches from `DriveDataset.loader(sampler=\"uniform\")` (a fresh permutation per "
+                           f"epoch cut into batches), {cache} cache, vs the folder; vs naive | {ul:.1f}x; "
                            f"{rate['uniform_loader'] / nv:.1f}x | {goal(ul, 3)}; {goal(rate['uniform_loader'] / nv, 20)} |")
             out.append(f"| `ChunkBatchSampler` reads (`DriveDataset.loader`) vs the folder, {cache} cache | {c:.1f}x (v1: {rate['chunk1'] / f:.1f}x; "
                        f"float16 features: {rate['chunk16'] / f:.1f}x) | {goal(c, 5)} |")
