@@ -40,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchutil import parse_args_with_quick  # noqa: E402
 from datatools.collect import CollectConfig, EpisodeRunner, NullSink, collect, plan_episodes  # noqa: E402
+from datatools.collect.run import start_worker_context  # noqa: E402
 from datatools.sim.expert import RuleBasedExpert  # noqa: E402
 from datatools.store.writer import DatasetWriter  # noqa: E402
 from schemas import ALL_TAPS, FrameSchema, FrameSchemaConfig  # noqa: E402
@@ -124,6 +125,7 @@ def logging_overhead(col: Collection, episodes: int, steps: int) -> dict:
 
 def scaling(col: Collection, episodes: int, steps: int) -> dict:
 
+    start_worker_context()  # the pools' fork server, started once per process: no timed run pays for it
     out = {}
     for key, workers, encoder in (("one_thread", 1, "thread"), ("one", 1, None), ("two", 2, None)):
         with tempfile.TemporaryDirectory() as d:

@@ -33,7 +33,39 @@ log = logging.getLogger(__name__)
 PolicyFactory = Callable[[], object]
 
 
-def exit_with_parent(parent: int | None = None, poll_s: float = 0.5) -> None:
+# The third-party modules a simulator worker imports, loaded once by the fork server, so that a worker task
+# starts in about 0.3 s (drivekit's own modules, imported by the task itself) instead of the 3-4 s a fresh
+# interpreter takes. drivekit's modules are not preloaded: the server's sys.path is not the caller's (Python 3.11
+# does not pass it on), and a task must import the code its caller runs, which the task's own sys.path gives.
+WORKER_PRELOAD = ("numpy", "torch", "highway_env", "gymnasium", "zarr", "numcodecs", "cv2", "pyarrow",
+                  "pyarrow.parquet", "fsspec", "crc32c")
+
+
+def worker_context():
+    """The multiprocessing context of the simulator pools: a fork server that has imported WORKER_PRELOAD (where
+    the platform has one; a module it cannot import is left to the task), else spawn. Every task still runs in a process of its own, forked from the server,
+    which has only imported modules (no simulator, no torch op, no thread), so a task starts from the state a
+    fresh interpreter would reach by importing them (highway-env's IntersectionEnv changes IDM constants
+    process-wide when it runs: that stays inside the task's process). The server starts on first use, once per
+    process, and ends with it."""
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(list(WORKER_PRELOAD))
+    return ctx
+
+
+def start_worker_context() -> None:
+    """Start the fork server and let it finish its imports now (a benchmark does, so that no timed run pays
+    for them): one process forked from it that does nothing."""
+    ctx = worker_context()
+    if ctx.get_start_method() == "forkserver":
+        p = ctx.Process(target=int)
+        p.start()
+        p.join()
+
+
+def exit_with_parent(parent: int | None = None, poll_s: float = 0.5, forked_by_server: bool = False) -> None:
     """Make this process (a pool worker: a simulator, a study's training run) end when its parent is gone.
 
     A collector, an evaluation or a study killed without cleanup (SIGKILL, or SIGTERM's default) leaves its
@@ -45,8 +77,14 @@ def exit_with_parent(parent: int | None = None, poll_s: float = 0.5) -> None:
     `parent`: the pid of the process that started this one; the pool passes it (`initargs=(os.getpid(),)`).
     A spawned worker runs its initializer only after its imports, seconds on a loaded machine: a parent killed
     in that time has already handed it to another, so the worker leaves at once. Without it the parent is
-    whichever this process has when the initializer runs, and such a worker would wait for work forever."""
-    if parent is None:
+    whichever this process has when the initializer runs, and such a worker would wait for work forever.
+    `forked_by_server`: the worker's parent is the pool's fork server (worker_context), which leaves when the
+    process that started it does; the worker watches the server, and leaves at once if `parent` is gone."""
+    if forked_by_server:
+        if parent is not None and not _pid_alive(parent):
+            os._exit(1)
+        parent = os.getppid()
+    elif parent is None:
         parent = os.getppid()
     elif os.getppid() != parent:
         os._exit(1)
@@ -58,6 +96,16 @@ def exit_with_parent(parent: int | None = None, poll_s: float = 0.5) -> None:
                 os._exit(1)
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 @dataclass
@@ -238,7 +286,8 @@ def drive(plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFa
           fmt: str = "zarr", workers: int = 1, expert_factory: PolicyFactory | None = None,
           manifest_extra: dict | None = None, max_shard_frames: int = 256, progress: bool = True,
           label: str = "collect", backend: str = "local", encoder: str | None = None) -> CollectSummary:
-    """Drive `plans` in fresh worker processes (one env family each); write into `root`, or nowhere if None.
+    """Drive `plans` in fresh worker processes (one env family each, forked from worker_context's server); write
+    into `root`, or nowhere if None.
 
     backend "local": a process pool on this machine; "ray": the same worker function as Ray tasks on the
     cluster of RAY_ADDRESS (or a local Ray), for many machines writing to a shared fsspec URL."""
@@ -250,7 +299,7 @@ def drive(plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFa
                           max_shard_frames)
     if backend != "local":
         raise DrivekitError(f"unknown backend {backend!r}; use local or ray")
-    ctx = mp.get_context("spawn")
+    ctx = worker_context()
     # with a core to spare, each worker encodes its shards in a child process (off the simulator's GIL);
     # with a worker per core, on a thread (a second process per worker would only contend)
     if encoder is None:
@@ -263,7 +312,8 @@ def drive(plans: list[EpisodePlan], cfg: CollectConfig, policy_factory: PolicyFa
     bar = _Progress(len(plans), enabled=progress, label=label, count_frames=root is not None)
     try:
         with bar, ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, max_tasks_per_child=1,
-                                       initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
+                                       initializer=exit_with_parent,
+                                       initargs=(os.getpid(), 0.5, ctx.get_start_method() == "forkserver")) as pool:
             # worker indices continue after earlier runs' so shard names never collide
             base = _next_worker_index(root) if root is not None else 0
             futs = [pool.submit(_worker_task, base + i, t, cfg, root, fmt, policy_factory, expert_factory,

@@ -89,20 +89,33 @@ def test_a_killed_study_takes_its_training_workers_with_it(tmp_path, watched, co
             os.kill(worker, signal.SIGKILL)
 
 
-def _children(pid: int) -> list[int]:
-    kids = []
+def _descendants(pid: int) -> dict[int, int]:
+    """{pid: depth} of every process below `pid` (its children at depth 1)."""
+    parent_of = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             fields = stat.read_text().rsplit(")", 1)[1].split()
         except (FileNotFoundError, ProcessLookupError):
             continue
-        if int(fields[1]) == pid:
-            kids.append(int(stat.parent.name))
-    return kids
+        parent_of[int(stat.parent.name)] = int(fields[1])
+    out, frontier, depth = {}, [pid], 0
+    while frontier:
+        depth += 1
+        frontier = [p for p, pp in parent_of.items() if pp in frontier]
+        out.update((p, depth) for p in frontier)
+    return out
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except (FileNotFoundError, ProcessLookupError):
+        return b""
 
 
 def test_a_killed_evaluation_takes_its_simulator_workers_with_it(tmp_path):
-    # a real `drivekit eval` of the expert: its episodes run in a spawned pool worker, which must not outlive it
+    # a real `drivekit eval` of the expert: its episodes run in a pool worker forked from the pool's fork server
+    # (datatools.collect.run.worker_context), which must not outlive it, nor must the server
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     cli = subprocess.Popen([sys.executable, "-m", "cli.main", "eval", "--agent", "expert", "--episodes", "9",
                             "--max-steps", "450", "--workers", "1", "--quiet", "--out", str(tmp_path / "eval")],
@@ -111,18 +124,21 @@ def test_a_killed_evaluation_takes_its_simulator_workers_with_it(tmp_path):
         deadline, workers = time.time() + 120, []
         while not workers:
             assert time.time() < deadline and cli.poll() is None, "the evaluation never started a worker"
-            workers = [p for p in _children(cli.pid)
-                       if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()]
+            below = _descendants(cli.pid)
+            # a simulator worker: a child of the fork server (or, where there is none, a spawned process)
+            workers = [p for p, d in below.items() if d == 2 or b"spawn_main" in _cmdline(p)]
             time.sleep(0.2)
         time.sleep(3)  # into its episodes
         assert _running(workers[0])
+        below = list(_descendants(cli.pid))  # the workers, the fork server, the resource tracker
+        assert any(b"forkserver" in _cmdline(p) for p in below)
     finally:
         os.kill(cli.pid, signal.SIGKILL)
         cli.wait()
     deadline = time.time() + 10
-    while any(_running(w) for w in workers) and time.time() < deadline:
+    while any(_running(w) for w in below) and time.time() < deadline:
         time.sleep(0.1)
-    alive = [w for w in workers if _running(w)]
+    alive = [w for w in below if _running(w)]
     for w in alive:
         os.kill(w, signal.SIGKILL)
-    assert not alive, f"simulator worker(s) {alive} still ran 10 s after their evaluation was killed"
+    assert not alive, f"process(es) {alive} of the evaluation still ran 10 s after it was killed"
