@@ -47,16 +47,23 @@ def interleave_scenarios(pairs: list[tuple[str, int]]) -> list[tuple[str, int]]:
     return out
 
 
+TASKS_PER_WORKER = 2  # with several workers: tasks a worker takes in turn, so that a long family evens out
+
+
 def split_by_family(plans: list[EpisodePlan], workers: int) -> list[list[EpisodePlan]]:
     """Tasks of one env family each (highway-env's IntersectionEnv changes IDM constants process-wide, so a
-    process never mixes families), balanced over `workers` by splitting big families into chunks."""
+    process never mixes families), balanced over `workers` by splitting big families into chunks.
+
+    Each task is a process of its own and writes shards of its own. With one worker, one task per family. With
+    several, chunks of at most total / (workers x TASKS_PER_WORKER) episodes: the pool hands the next chunk to
+    whichever worker is free, so a family whose episodes run twice as long (highway against merge) no longer
+    holds one worker while the other waits. A task starts in about 0.5 s (datatools.collect.run.worker_context)."""
     by_family: dict[str, list[EpisodePlan]] = {}
     for p in plans:
         by_family.setdefault(p.family, []).append(p)
     total = len(plans)
-    # one task per worker where the families allow: every task is a fresh process (imports, map caches), so
-    # fewer, longer tasks spend less time starting up
-    target = max(1, -(-total // max(1, workers)))
+    workers = max(1, workers)
+    target = total if workers == 1 else max(1, -(-total // (workers * TASKS_PER_WORKER)))
     tasks: list[list[EpisodePlan]] = []
     for fam_plans in by_family.values():
         for i in range(0, len(fam_plans), target):

@@ -194,3 +194,19 @@ def test_action_noise_has_its_spread_and_its_correlation_time(tmp_path, tau):
         assert lag1 > 0.75, lag1
     recorded = open_dataset(tmp_path / "ds").manifest.collector
     assert recorded.get("noise_correlation_s") == (tau or None)
+
+
+def test_tasks_keep_one_family_each_and_let_two_workers_even_out_a_long_family():
+    from datatools.collect import split_by_family
+
+    plans = plan_episodes([("highway", s) for s in range(6)] + [("merge", s) for s in range(6)])
+    one = split_by_family(plans, 1)
+    assert sorted(len(t) for t in one) == [6, 6]  # one worker: one process per family
+    two = split_by_family(plans, 2)
+    for tasks in (one, two):
+        assert all(len({p.family for p in t}) == 1 for t in tasks)
+        assert sorted(p.episode_id for t in tasks for p in t) == sorted(p.episode_id for p in plans)
+    # two workers: four chunks of 3, so each worker drives half the highway episodes (twice as long as merge's)
+    # instead of one worker all six
+    assert [len(t) for t in two] == [3, 3, 3, 3]
+    assert [t[0].family for t in two][:2] == ["highway", "highway"]
