@@ -23,7 +23,7 @@ from schemas import SHARDS_DIR, MANIFEST_NAME, EPISODES_NAME
 from schemas.errors import DrivekitError
 from datatools.collect.collector import COLLECTOR_VERSION, CollectConfig, EpisodeRunner, NullSink
 from datatools.collect.plan import EpisodePlan, split_by_family
-from datatools.store.lock import holds_root_lock
+from datatools.store.lock import holds_root_lock, pid_alive
 from datatools.store.location import DatasetLocation
 from datatools.store.writer import DatasetWriter, finalize_dataset
 from datatools.store.formats import parse_shard_id
@@ -81,7 +81,7 @@ def exit_with_parent(parent: int | None = None, poll_s: float = 0.5, forked_by_s
     `forked_by_server`: the worker's parent is the pool's fork server (worker_context), which leaves when the
     process that started it does; the worker watches the server, and leaves at once if `parent` is gone."""
     if forked_by_server:
-        if parent is not None and not _pid_alive(parent):
+        if parent is not None and not pid_alive(parent):
             os._exit(1)
         parent = os.getppid()
     elif parent is None:
@@ -96,16 +96,6 @@ def exit_with_parent(parent: int | None = None, poll_s: float = 0.5, forked_by_s
                 os._exit(1)
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 @dataclass
