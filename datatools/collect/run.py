@@ -42,13 +42,16 @@ WORKER_PRELOAD = ("numpy", "torch", "highway_env", "gymnasium", "zarr", "numcode
 
 
 def worker_context():
-    """The multiprocessing context of the simulator pools: a fork server that has imported WORKER_PRELOAD (where
-    the platform has one; a module it cannot import is left to the task), else spawn. Every task still runs in a process of its own, forked from the server,
-    which has only imported modules (no simulator, no torch op, no thread), so a task starts from the state a
-    fresh interpreter would reach by importing them (highway-env's IntersectionEnv changes IDM constants
-    process-wide when it runs: that stays inside the task's process). The server starts on first use, once per
-    process, and ends with it."""
-    if "forkserver" not in mp.get_all_start_methods():
+    """The multiprocessing context of the simulator pools: on Linux a fork server that has imported
+    WORKER_PRELOAD (a module it cannot import is left to the task), elsewhere spawn. Every task still runs in a
+    process of its own, forked from the server, which has only imported modules (no simulator, no torch op; the
+    only threads are those numpy's BLAS, OpenCV and pyarrow start on import, as in any process a torch DataLoader
+    forks its workers from), so a task starts from the state a fresh interpreter reaches by importing them
+    (highway-env's IntersectionEnv changes IDM constants process-wide when it runs: that stays inside the task's
+    process). The server starts on first use, once per process, and ends with it."""
+    # Linux only: on macOS a fork without exec of a process that has loaded system frameworks can crash, which is
+    # why Python spawns there by default
+    if not sys.platform.startswith("linux") or "forkserver" not in mp.get_all_start_methods():
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
     ctx.set_forkserver_preload(list(WORKER_PRELOAD))
