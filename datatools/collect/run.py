@@ -23,7 +23,7 @@ from schemas import SHARDS_DIR, MANIFEST_NAME, EPISODES_NAME
 from schemas.errors import DrivekitError
 from datatools.collect.collector import COLLECTOR_VERSION, CollectConfig, EpisodeRunner, NullSink
 from datatools.collect.plan import EpisodePlan, split_by_family
-from datatools.store.lock import holds_root_lock, pid_alive
+from datatools.store.lock import holds_root_lock
 from datatools.store.location import DatasetLocation
 from datatools.store.writer import DatasetWriter, finalize_dataset
 from datatools.store.formats import parse_shard_id
@@ -35,8 +35,9 @@ PolicyFactory = Callable[[], object]
 
 # The third-party modules a simulator worker imports, loaded once by the fork server, so that a worker task
 # starts in about 0.3 s (drivekit's own modules, imported by the task itself) instead of the 3-4 s a fresh
-# interpreter takes. drivekit's modules are not preloaded: the server's sys.path is not the caller's (Python 3.11
-# does not pass it on), and a task must import the code its caller runs, which the task's own sys.path gives.
+# interpreter takes. drivekit's modules are not preloaded: the server imports with its own sys.path (Python 3.11
+# hands it the caller's but does not apply it), and a task must import the code its caller runs, which the
+# task's own sys.path gives.
 WORKER_PRELOAD = ("numpy", "torch", "highway_env", "gymnasium", "zarr", "numcodecs", "cv2", "pyarrow",
                   "pyarrow.parquet", "fsspec", "crc32c")
 
@@ -68,6 +69,16 @@ def start_worker_context() -> None:
         p.join()
 
 
+def _start_time(pid: int) -> str | None:
+    """The start time of a running process (/proc/PID/stat field 22, clock ticks since boot), None when there is
+    no such process or it has exited and waits to be reaped (a zombie): with the pid, it names one process."""
+    try:
+        fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return None if fields[0] in ("Z", "X") else fields[19]
+
+
 def exit_with_parent(parent: int | None = None, poll_s: float = 0.5, forked_by_server: bool = False) -> None:
     """Make this process (a pool worker: a simulator, a study's training run) end when its parent is gone.
 
@@ -81,21 +92,31 @@ def exit_with_parent(parent: int | None = None, poll_s: float = 0.5, forked_by_s
     A spawned worker runs its initializer only after its imports, seconds on a loaded machine: a parent killed
     in that time has already handed it to another, so the worker leaves at once. Without it the parent is
     whichever this process has when the initializer runs, and such a worker would wait for work forever.
-    `forked_by_server`: the worker's parent is the pool's fork server (worker_context), which leaves when the
-    process that started it does; the worker watches the server, and leaves at once if `parent` is gone."""
+    `forked_by_server`: the worker's parent is the pool's fork server (worker_context, Linux only). That parent
+    never changes: every process the server forks holds the server's liveness pipe open (so that it could ask
+    the server for processes of its own), so the server outlives the collector while any worker lives. Such a
+    worker watches the collector itself (`parent`) through /proc: gone, a zombie, or its pid taken by a process
+    that started at another time."""
     if forked_by_server:
-        if parent is not None and not pid_alive(parent):
+        started = _start_time(parent) if parent is not None else None
+        if started is None:
             os._exit(1)
-        parent = os.getppid()
-    elif parent is None:
-        parent = os.getppid()
-    elif os.getppid() != parent:
-        os._exit(1)
+
+        def gone() -> bool:
+            return _start_time(parent) != started
+    else:
+        if parent is None:
+            parent = os.getppid()
+        elif os.getppid() != parent:
+            os._exit(1)
+
+        def gone() -> bool:
+            return os.getppid() != parent
 
     def watch() -> None:
         while True:
             time.sleep(poll_s)
-            if os.getppid() != parent:
+            if gone():
                 os._exit(1)
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()

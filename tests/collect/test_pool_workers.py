@@ -31,10 +31,15 @@ PARENT = textwrap.dedent('''
 
     if __name__ == "__main__":
         mode = sys.argv[2]
-        init = None if mode == "plain" else exit_with_parent
+        init = None if mode in ("plain", "server-plain") else exit_with_parent
         # what drivekit's pools pass: the parent's own pid ("slow-start-no-pid": the watch without it)
         args = (os.getpid(),) if mode in ("watch", "slow-start") else ()
-        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=init, initargs=args) as pool:
+        ctx = mp.get_context("spawn")
+        if mode.startswith("server"):  # the simulator pools: workers forked by the fork server
+            from datatools.collect.run import worker_context
+            ctx = worker_context()
+            args = (os.getpid(), 0.5, True) if init else ()
+        with ProcessPoolExecutor(1, mp_context=ctx, initializer=init, initargs=args) as pool:
             pool.submit(work, sys.argv[1])
             time.sleep(120)
 ''')
@@ -84,6 +89,20 @@ def test_a_killed_study_takes_its_training_workers_with_it(tmp_path, watched, co
     worker, alive = _worker_after_parent_killed(tmp_path, control)
     try:
         assert alive, f"the {control} worker died with its parent: this test would not see the defect"
+    finally:
+        if alive:
+            os.kill(worker, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the fork server is used on Linux only")
+def test_a_killed_collection_takes_the_workers_its_fork_server_made_with_it(tmp_path):
+    # a simulator pool's worker is the fork server's child, not the collector's: it watches the server, which
+    # leaves when the collector is killed; without the watch (the control) it lives on
+    worker, alive = _worker_after_parent_killed(tmp_path, "server-watch")
+    assert not alive, f"worker {worker} still runs 10 s after its collector was killed"
+    worker, alive = _worker_after_parent_killed(tmp_path, "server-plain")
+    try:
+        assert alive, "the unwatched worker died with its collector: this test would not see the defect"
     finally:
         if alive:
             os.kill(worker, signal.SIGKILL)
