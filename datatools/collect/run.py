@@ -73,7 +73,8 @@ def _start_time(pid: int) -> str | None:
     """The start time of a running process (/proc/PID/stat field 22, clock ticks since boot), None when there is
     no such process or it has exited and waits to be reaped (a zombie): with the pid, it names one process."""
     try:
-        fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
     except (OSError, IndexError):
         return None
     return None if fields[0] in ("Z", "X") else fields[19]

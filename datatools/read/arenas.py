@@ -72,7 +72,7 @@ class Lease:
 
     def __init__(self, pool: "ArenaPool", slot: int, token: int):
         self.pool, self.slot, self.token = pool, slot, token
-        self.handed = False  # sent to the main process, or passed on to another dict by with_lease
+        self.handed = False  # pickled on its way to the main process
 
     def retire(self) -> None:
         if not self.handed:
@@ -145,10 +145,10 @@ class LeasedBatch(dict):
 def with_lease(values: dict, batch: dict) -> dict:
     """`values` (a dict built from `batch`, e.g. a subset of its tensors plus new ones) under `batch`'s lease, so
     that its arena is reused once the main process drops it; `values` as it is when `batch` holds no lease."""
-    if not isinstance(batch, LeasedBatch):
+    if not isinstance(batch, LeasedBatch) or batch.lease is None:
         return values
-    batch.lease.handed = True
-    return LeasedBatch(values, batch.arena, Lease(batch.lease.pool, batch.lease.slot, batch.lease.token))
+    lease, batch.lease = batch.lease, None  # moved: the old dict's end no longer retires the arena
+    return LeasedBatch(values, batch.arena, lease)
 
 
 _HELD: list[tuple[StorageWeakRef, torch.Tensor, int, int]] = []  # the main process's leased arenas

@@ -42,8 +42,7 @@ def _env_key(path: str) -> str:
     return "DRIVEKIT_ROOT_LOCK_" + hashlib.sha1(path.encode()).hexdigest()[:12]
 
 
-def pid_alive(pid: int) -> bool:
-    """Whether a process of this pid exists (a zombie counts: it has not been reaped yet)."""
+def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -102,7 +101,7 @@ def root_lock(root, command: str):
             if holder is None:
                 continue  # released meanwhile: try again
             stale = holder.get("host") == me["host"] and isinstance(holder.get("pid"), int) \
-                and not pid_alive(holder["pid"])
+                and not _alive(holder["pid"])
             if not stale:
                 raise RootLockedError(f"{loc.url} is being written by another drivekit ({describe(holder)}); "
                                       f"wait for it, or remove {p} if that process is gone") from None
@@ -214,7 +213,7 @@ def _remote_lock(loc: DatasetLocation, command: str):
         if holder is None:
             continue  # released meanwhile: try again
         stale = holder.get("host") == me["host"] and isinstance(holder.get("pid"), int) \
-            and not pid_alive(holder["pid"]) and isinstance(holder.get("token"), str)
+            and not _alive(holder["pid"]) and isinstance(holder.get("token"), str)
         if not stale:
             raise RootLockedError(f"{loc.url} is being written by another drivekit ({describe(holder)}); "
                                   f"wait for it, or delete {where} if that job is gone")
