@@ -38,13 +38,6 @@ def _check_finite(ds: DatasetReader, got: dict, rows: np.ndarray) -> None:
                                       f"(frame {int(ds.frame[row])})")
 
 
-def _in_storage_order(where: np.ndarray, n_read: int) -> bool:
-    """Whether the batch's row positions into the `n_read` rows read are exactly 0..n_read-1 (one row per
-    sample, in storage order): then the read is the batch as it stands, no gather."""
-    return (where.ndim == 1 and len(where) == n_read
-            and (n_read == 0 or (where[0] == 0 and bool(np.all(np.diff(where) == 1)))))
-
-
 class SkippedBatch:
     """What a batch holding NaN/inf reads as under `nonfinite="skip"`: its size and the reason, no values."""
 
@@ -118,97 +111,95 @@ class DriveDataset(TorchDataset):
     def global_rows(self, indices) -> np.ndarray:
         return self.anchors[np.asarray(indices, dtype=np.int64)]
 
-    def _read(self, indices) -> tuple[dict, dict, int]:
-        """Read every needed frame once, in storage order (whole-chunk copies), and say where each sample's
-        frames are: returns (values of the unique rows, per-field row positions per sample, batch size).
-
-        The read goes to private memory. In a DataLoader worker the batch reaches the main process through
-        shared memory, whose pages the kernel allocates and zeroes when it is made (about 0.6 ms per MB here,
-        as much as the read itself): so the batch is copied into it once, by whichever collate function builds
-        the batch (torch's default collate and `drive_collate` both gather into one arena, which the worker
-        reuses once the main process has dropped the batch: datatools/read/arenas.py)."""
-        g = self.global_rows(indices)
-        vals: dict = {}
-        where: dict = {}
+    def _layout(self, n: int) -> list[tuple[str, tuple[int, ...], torch.dtype]]:
+        """(key, shape, dtype) of every tensor of a batch of n samples, in the batch's key order (strings,
+        which stay lists, left out)."""
+        out = []
         for deltas, names in self._groups.items():
+            windowed = self._windowed(deltas, names)
+            lead = (n, len(deltas)) if windowed else (n,)
+            for name in names:
+                spec = self.ds.schema[name]
+                if spec.dtype != "str":
+                    f16 = self.keep_float16 and spec.codec == "f16"
+                    dtype = np.dtype(np.float16 if f16 else spec.np_dtype)
+                    out.append((name, lead + tuple(spec.shape), torch.from_numpy(np.empty(0, dtype)).dtype))
+                if windowed:
+                    out.append((name + PAD_SUFFIX, lead, torch.bool))
+        return out
+
+    def _windowed(self, deltas: tuple[int, ...], names: list[str]) -> bool:
+        return deltas != (0,) or any(n in self.history for n in names)
+
+    def _read(self, indices, shared: bool = False) -> dict:
+        """The batch of `indices`, every tensor in batch order (the sample axis first, then a history window's).
+
+        A group of fields without history is read straight into the batch: format v2 decodes each big frame
+        into its row. Fields with history are read once per frame they need, then gathered into their windows.
+        `shared` (a DataLoader worker): every tensor lies in one shared-memory arena, the worker's own to reuse
+        once the main process has dropped the batch (datatools/read/arenas.py), so a batch costs no fresh
+        memory (the kernel zeroes a new segment's pages: about 0.6 ms per MB here, as much as the read) and the
+        read itself is the only copy; the result is then a LeasedBatch."""
+        g = self.global_rows(indices)
+        n = len(g)
+        arena = lease = None
+        if shared:
+            layout = self._layout(n)
+            nbytes = sum(Arena.nbytes(shape, dtype) for _, shape, dtype in layout)
+            kept = pool()  # in a DataLoader worker: an arena the main process has let go of
+            arena, lease = kept.arena(nbytes) if kept is not None else (Arena(nbytes), None)
+            dst = {k: arena.take(shape, dtype) for k, shape, dtype in layout}
+        try:
+            batch = self._fill(g, dst if shared else None)
+        except BaseException:
+            if lease is not None:
+                lease.retire()
+            raise
+        return batch if lease is None else LeasedBatch(batch, arena, lease)
+
+    def _fill(self, g: np.ndarray, dst: dict | None) -> dict:
+        """The batch of global rows `g`, into the tensors of `dst` (key -> tensor) or new ones."""
+        batch: dict = {}
+        for deltas, names in self._groups.items():
+            if not self._windowed(deltas, names):
+                into = {k: dst[k].numpy() for k in names if dst is not None and k in dst}
+                got = self.ds.read_fields(names, g, keep_float16=self.keep_float16, out=into)
+                _check_finite(self.ds, got, g)
+                for k in names:
+                    v = got[k]
+                    batch[k] = v if isinstance(v, list) else dst[k] if k in into else torch.from_numpy(v)
+                continue
             d = np.asarray(deltas)
             want = g[:, None] + d[None, :]
             rows = np.clip(want, self._first[g][:, None], self._last[g][:, None])
             unique, inverse = np.unique(rows.reshape(-1), return_inverse=True)
             got = self.ds.read_fields(names, unique, keep_float16=self.keep_float16)
             _check_finite(self.ds, got, unique)
-            windowed = deltas != (0,) or any(n in self.history for n in names)
-            inv = inverse.reshape(rows.shape) if windowed else inverse.reshape(-1)
-            for n in names:
-                v = got[n]
-                where[n] = inv
-                vals[n] = v if isinstance(v, list) else torch.from_numpy(v)
-                if windowed:
-                    vals[n + PAD_SUFFIX] = torch.from_numpy(rows != want)
-                    where[n + PAD_SUFFIX] = None
-        return vals, where, len(g)
-
-    @staticmethod
-    def _sample(vals: dict, where: dict, i: int) -> dict:
-        out = {}
-        for k, v in vals.items():
-            w = where[k]
-            if w is None:  # pad masks and values gathered in batch order are per sample already
-                out[k] = v[i]
-            elif isinstance(v, list):
-                out[k] = [v[j] for j in w[i]] if np.ndim(w[i]) else v[w[i]]
-            elif np.ndim(w[i]):
-                out[k] = _take(v, w[i])
-            else:
-                out[k] = v[int(w[i])]  # a view: the collate function makes the only copy
-        return out
-
-    @staticmethod
-    def _collated(vals: dict, where: dict, shared: bool = False) -> dict:
-        """The batch in the order asked: rows asked out of storage order (uniform batches) and history windows
-        are gathered. `shared` (a DataLoader worker): every tensor of the batch goes into one shared-memory
-        arena (torch would otherwise make a shared-memory file per tensor), one the worker keeps and reuses once
-        the main process has dropped the batch written there before (datatools/read/arenas.py)."""
-        out = dict.fromkeys(vals)  # the batch's keys in the read's order
-        plan = {}  # tensor name -> the row positions to gather (None: the value as it is)
-        for k, v in vals.items():
-            w = where[k]
-            if isinstance(v, list):  # strings
-                out[k] = v if w is None else [[v[j] for j in row] if np.ndim(row) else v[row] for row in w]
-            elif w is None or _in_storage_order(w, len(v)):
-                plan[k] = None  # pad masks, values already in batch order, reads that are the batch
-            else:
-                plan[k] = np.asarray(w)
-        if not shared:
-            for k, rows in plan.items():
-                out[k] = vals[k] if rows is None else _take(vals[k], rows)
-            return out
-        shapes = {k: tuple(vals[k].shape) if rows is None else tuple(rows.shape) + tuple(vals[k].shape[1:])
-                  for k, rows in plan.items()}
-        nbytes = sum(Arena.nbytes(shapes[k], vals[k].dtype) for k in plan)
-        kept = pool()  # in a DataLoader worker: an arena the main process has let go of
-        arena, lease = kept.arena(nbytes) if kept is not None else (Arena(nbytes), None)
-        for k, rows in plan.items():
-            dst = arena.take(shapes[k], vals[k].dtype)
-            out[k] = dst.copy_(vals[k]) if rows is None else _take(vals[k], rows, out=dst)
-        return out if lease is None else LeasedBatch(out, arena, lease)
+            inv = inverse.reshape(rows.shape)
+            pad = torch.from_numpy(rows != want)
+            for k in names:
+                v = got[k]
+                if isinstance(v, list):
+                    batch[k] = [[v[j] for j in row] for row in inv]
+                else:
+                    batch[k] = _take(torch.from_numpy(v), inv, out=None if dst is None else dst[k])
+                batch[k + PAD_SUFFIX] = pad if dst is None else dst[k + PAD_SUFFIX].copy_(pad)
+        return batch
 
     def read_batch(self, indices) -> dict:
         """A collated batch: tensors with a leading batch axis (lists for strings), in the order asked."""
-        vals, where, _ = self._read(indices)
-        return self._collated(vals, where)
+        return self._read(indices)
 
     def __getitems__(self, indices) -> "Samples":
-        # the DataLoader path: one batched read; `drive_collate` takes the batch as read (gathered, in a
-        # worker into one shared-memory arena), the default collate function gets per-sample views of the read
-        # (and makes the only copy, into shared memory in a worker)
+        # the DataLoader path: one batched read (in a worker: into one shared-memory arena); `drive_collate`
+        # and torch's default collate take it as the batch, any other collate function gets per-sample views
         try:
-            vals, where, n = self._read(indices)
+            batch = self._read(indices, shared=get_worker_info() is not None)
         except NonFiniteValueError as e:
             if self.nonfinite != "skip":
                 raise
             return SkippedBatch(str(e), len(indices))
-        return Samples(vals, where, n)
+        return Samples(batch, len(indices))
 
     def loader(self, batch_size: int, num_workers: int = 0, shuffle: bool = True, seed: int = 0,
                sampler: str = "chunk", **kw):
@@ -251,10 +242,12 @@ class Sample(dict):
 
 class Samples(Sequence):
     """The samples of one batched read: per-sample dicts (views, each built on first use) for any collate
-    function, or the whole batch at once through `drive_collate` or torch's default collate."""
+    function, or the whole batch at once through `drive_collate` or torch's default collate. A batch read into
+    a worker's arena and never handed on whole (a collate function that stacks the views itself) leaves the
+    arena's pool when this is dropped: the views may live on in what that function built."""
 
-    def __init__(self, vals: dict, where: dict, n: int):
-        self._vals, self._where, self._n = vals, where, n
+    def __init__(self, batch: dict, n: int):
+        self._batch, self._n = batch, n
         self._items: list[Sample | None] = [None] * n
 
     def __len__(self) -> int:
@@ -267,11 +260,11 @@ class Samples(Sequence):
             raise IndexError(f"sample {i} of a batch of {self._n}")
         i %= self._n
         if self._items[i] is None:
-            self._items[i] = Sample(DriveDataset._sample(self._vals, self._where, i))
+            self._items[i] = Sample({k: v[i] for k, v in self._batch.items()})
         return self._items[i]
 
     def collated(self) -> dict:
-        return DriveDataset._collated(self._vals, self._where, shared=get_worker_info() is not None)
+        return self._batch
 
 
 def _collate_samples(batch, *, collate_fn_map=None):

@@ -137,6 +137,12 @@ class ShardReader(Protocol):
         concurrently across shards before read_fields; empty when there is nothing to fetch ahead."""
         ...
 
+    def fill_tasks(self, names, rows, out: dict, out_pos: np.ndarray) -> list[Callable[[], object]] | None:
+        """Callables that each read part of `rows` of `names` into out[name][out_pos] (the whole read, run
+        concurrently across shards instead of chunk_tasks + read_fields); None: this format reads through
+        chunk_tasks then read_fields."""
+        ...
+
     def read_fields(self, names, rows=None, *, encoded: bool = False, out: dict | None = None,
                     out_pos: np.ndarray | None = None) -> dict:
         """{name: values for `rows`} (None: all; a slice or an int array), stacked on a leading axis; strings

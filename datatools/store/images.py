@@ -22,13 +22,13 @@ def encode_image(image: np.ndarray, codec: str, jpeg_quality: int = 90, png_comp
 
 
 def decode_image(data: bytes, shape: tuple[int, ...], out: np.ndarray | None = None) -> np.ndarray:
-    """RGB pixels of encoded image bytes (into `out` when given, saving a copy)."""
-    if not data:  # an optional image never written
+    """RGB pixels of encoded image bytes (bytes or a uint8 array; into `out` when given, saving a copy)."""
+    if not len(data):  # an optional image never written
         if out is None:
             return np.zeros(shape, np.uint8)
         out[...] = 0
         return out
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    bgr = cv2.imdecode(data if isinstance(data, np.ndarray) else np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None or bgr.shape != tuple(shape):
         raise CorruptShardError(f"stored image does not decode to {tuple(shape)}")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out)

@@ -123,24 +123,37 @@ class DatasetReader:
             raise IndexError(f"row out of range for a dataset of {n} frames")
         return np.where(rows < 0, rows + n, rows)
 
-    def read_fields(self, names, rows, *, keep_float16: bool = False) -> dict:
-        """{name: values for `rows`}; arrays stacked on a leading axis, strings as lists, in row order.
+    def read_fields(self, names, rows, *, keep_float16: bool = False, out: dict | None = None) -> dict:
+        """{name: values for `rows`}; arrays stacked on a leading axis, strings as lists, in row order (any
+        order, repeats allowed).
 
         keep_float16: f16 fields come back as stored (float16) instead of cast to float32, which halves
-        their bytes on the way to the GPU; the values are identical."""
+        their bytes on the way to the GPU; the values are identical.
+        out: {name: array of len(rows) rows} to read into instead of new arrays (DriveDataset reads a batch
+        into shared memory this way); a name it lacks gets a new one. Format v2 decodes big frames straight
+        into their rows."""
         names = list(names)
         specs = [self.schema[n] for n in names]  # SchemaError for an unknown field
         rows = self._check_rows(rows)
         shards = self.shard_of[rows]
         groups = [(int(s), np.flatnonzero(shards == s)) for s in np.unique(shards)]
-        tasks = []
+        out = dict(out or {})
+        for spec in specs:
+            if spec.name not in out:
+                out[spec.name] = alloc_output(spec, len(rows), keep_float16=keep_float16)
+        tasks, later = [], []
         for s, pos in groups:
-            tasks += self.reader(s).chunk_tasks(names, self.row[rows[pos]])
-        run_tasks(tasks)  # every shard's missing chunks, decoded concurrently
-        out = {spec.name: alloc_output(spec, len(rows), keep_float16=keep_float16) for spec in specs}
-        for s, pos in groups:
-            self.reader(s).read_fields(names, self.row[rows[pos]], out=out, out_pos=pos)
-        return out
+            r, rows_s = self.reader(s), self.row[rows[pos]]
+            fill = r.fill_tasks(names, rows_s, out, pos)
+            if fill is None:
+                tasks += r.chunk_tasks(names, rows_s)
+                later.append((r, rows_s, pos))
+            else:
+                tasks += fill
+        run_tasks(tasks)  # every shard's read (or its missing chunks), concurrently
+        for r, rows_s, pos in later:
+            r.read_fields(names, rows_s, out=out, out_pos=pos)
+        return {n: out[n] for n in names}
 
     def read_field(self, name: str, rows):
         return self.read_fields([name], rows)[name]

@@ -303,6 +303,10 @@ class McapShardReader:
         """Nothing to fetch ahead: read_fields decompresses each chunk once, in file order."""
         return []
 
+    def fill_tasks(self, names, rows, out: dict, out_pos) -> None:
+        """None: read_fields does the whole read (chunk_tasks has nothing to fetch ahead)."""
+        return None
+
     def read_fields(self, names, rows=None, *, encoded: bool = False, out: dict | None = None,
                     out_pos: np.ndarray | None = None) -> dict:
         """Values of several fields at `rows` (None: all; a slice, an int array or a bool mask), stacked on a

@@ -169,6 +169,10 @@ class ZarrShardReaderV1(ReaderCommon):
         """Callables that load the chunks `rows` need into the cache (run them together across shards)."""
         return [functools.partial(self._load, n, c) for n, c in self.missing_chunks(names, rows)]
 
+    def fill_tasks(self, names, rows, out: dict, out_pos) -> None:
+        """None: a v1 read is chunk_tasks (whole chunks, cached) then read_fields."""
+        return None
+
     def _evict(self, name: str) -> None:
         cache = self._cache.get(name)
         if not cache:

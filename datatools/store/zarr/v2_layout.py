@@ -44,6 +44,7 @@ from pathlib import Path
 
 import crc32c as _crc
 import numpy as np
+import zstandard
 from numcodecs import Zstd
 
 from schemas import FieldSpec, FrameSchema, SchemaError
@@ -144,8 +145,7 @@ def encode_inner(plan: ArrayPlan, value: np.ndarray) -> bytes:
 
 
 def decode_inner(plan: ArrayPlan, data: bytes) -> np.ndarray:
-    if len(data) < 4 or struct.unpack("<I", data[-4:])[0] != _crc.crc32c(data[:-4]):
-        raise ValueError("crc32c mismatch")
+    _check_crc(data)
     b = data[:-4]
     if plan.level is not None:
         b = _zstd(plan.level).decode(b)
@@ -153,6 +153,31 @@ def decode_inner(plan: ArrayPlan, data: bytes) -> np.ndarray:
     if a.size != math.prod(plan.frame_shape):
         raise ValueError(f"decodes to {a.size} values, expected {math.prod(plan.frame_shape)}")
     return a.reshape(plan.frame_shape)
+
+
+def _check_crc(data) -> None:
+    if len(data) < 4 or struct.unpack("<I", data[-4:])[0] != _crc.crc32c(data[:-4]):
+        raise ValueError("crc32c mismatch")
+
+
+def decode_inner_into(plan: ArrayPlan, data: bytes, out: np.ndarray) -> None:
+    """decode_inner straight into `out`, a C-contiguous array of the plan's dtype and frame shape (a row of the
+    caller's result): no buffer of its own, no copy after. The stored frame's decoded size is checked before
+    anything is written (zstd records it in the frame header)."""
+    _check_crc(data)
+    b = memoryview(data)[:-4]
+    if plan.level is None:
+        if len(b) != plan.frame_nbytes:
+            raise ValueError(f"holds {len(b)} bytes, expected {plan.frame_nbytes}")
+        out.reshape(-1).view(np.uint8)[:] = np.frombuffer(b, np.uint8)
+        return
+    try:
+        size = zstandard.frame_content_size(b)
+    except zstandard.ZstdError as e:
+        raise ValueError(f"not a zstd frame ({e})") from None
+    if size != plan.frame_nbytes:
+        raise ValueError(f"decodes to {size} bytes, expected {plan.frame_nbytes}")
+    _zstd(plan.level).decode(b, out=out)
 
 
 def chunk_key(plan: ArrayPlan, outer: int) -> str:

@@ -7,12 +7,13 @@ frame by frame, which is what salvage copies around.
 from __future__ import annotations
 
 import functools
-import math
+import itertools
 import os
 import threading
 from collections import OrderedDict
 from pathlib import Path
 
+import crc32c as _crc
 import numpy as np
 import zarr
 
@@ -21,10 +22,12 @@ from schemas import CorruptShardError, FrameSchema, SchemaError, UnknownVersionE
 from ..base import IMAGE_CODECS, EncodedImage, EpisodeRecord
 from ..images import decode_image
 from ..values import alloc_output, check_field_list, consecutive, copy_into
-from .common import CACHE_BYTES_PER_FIELD, SHARD_VERSION_V2, ReaderCommon, dir_nbytes, group_meta, read_json
-from .v2_layout import BIG_FRAME_BYTES, EMPTY, V2_BLOCK_ROWS, ArrayPlan, chunk_key, decode_inner, parse_index
+from .common import SHARD_VERSION_V2, ReaderCommon, dir_nbytes, group_meta, read_json
+from .v2_layout import (EMPTY, V2_BLOCK_ROWS, ArrayPlan, chunk_key, decode_inner, decode_inner_into,
+                        parse_index)
 
 MAX_OPEN_FILES = 256  # outer chunk files the readers of a process keep open (see _OpenFiles)
+SMALL_BLOCK_BYTES = 64 << 20  # small arrays' outer chunks the readers of a process keep (see _Blocks): ~70k frames
 
 
 class ZarrShardReaderV2(ReaderCommon):
@@ -33,7 +36,7 @@ class ZarrShardReaderV2(ReaderCommon):
     ITER_BLOCK = 64  # iter_frames reads 64 frames at a time, whatever the shard's block_rows
 
     def __init__(self, path, schema: FrameSchema | None = None, *, allow_incomplete: bool = False,
-                 cache_bytes_per_field: int = CACHE_BYTES_PER_FIELD, meta: dict | None = None):
+                 meta: dict | None = None):
         p = Path(path)
         self.path = str(p)
         self.meta = meta if meta is not None else group_meta(p)
@@ -62,9 +65,7 @@ class ZarrShardReaderV2(ReaderCommon):
             raise CorruptShardError(f"{p}: no arrays for fields {', '.join(missing)}")
         self._index: dict[tuple[str, int], np.ndarray] = {}
         self._entries: dict[tuple[str, int], list] = {}  # the index as Python ints, for one-row reads
-        self._cache: dict[str, OrderedDict] = {}
-        self._cached_bytes: dict[str, int] = {}
-        self._cache_bytes = cache_bytes_per_field
+        self._uid = next(_READER_IDS)  # this reader's key into _BLOCKS (a shard rewritten in place is reopened)
         self._group: zarr.Group | None = None  # opened by array(), for outside-reader access only
 
     @property
@@ -116,15 +117,15 @@ class ZarrShardReaderV2(ReaderCommon):
     def _close_files(self, name: str | None = None) -> None:
         _OPEN_FILES.close(self.path, name)
 
-    def _read_rows(self, name: str, rows) -> list[np.ndarray]:
-        """Decoded values of one array at `rows` (sorted unique), each raising CorruptShardError on damage.
+    def _runs(self, name: str, rows: list[int]):
+        """(rows, their index entries, their bytes) for each run of back-to-back inner chunks of one array at
+        `rows` (sorted Python ints, repeats allowed), in order: one pread per run, never the bytes between
+        entries not asked for. A missing or unreadable chunk raises CorruptShardError.
 
         The per-row cost is what a uniform random read pays for every array of a sample, so this works on
         Python ints and kept file descriptors (no Path objects, no numpy bookkeeping per row)."""
         plan = self.plans[name]
         R = plan.outer_rows
-        rows = [int(r) for r in rows]
-        out = []
         k = 0
         while k < len(rows):
             o = rows[k] // R
@@ -144,110 +145,193 @@ class ZarrShardReaderV2(ReaderCommon):
                                                 f"(array {name!r}: inner chunk not stored)")
                 fd = _OPEN_FILES.acquire(key, os.path.join(self.path, name, chunk_key(plan, o)))
                 try:
-                    blobs = [os.pread(fd, ent[0][1], ent[0][0])] if len(sel) == 1 else _read_ranges(fd, ent)
+                    runs = [(sel, ent, os.pread(fd, ent[0][1], ent[0][0]))] if len(sel) == 1 else \
+                        _read_ranges(fd, sel, ent)
                 finally:
                     _OPEN_FILES.release(key)
             except (OSError, ValueError) as e:
                 raise CorruptShardError(f"{self.path}: field {plan.field!r} frames {sel[0]}-{sel[-1]} "
                                         f"unreadable (array {name!r}, outer chunk {o}: {_why(e)})") from None
-            for r, data in zip(sel, blobs):
-                try:
-                    out.append(decode_inner(plan, data))
-                except Exception as e:
-                    raise CorruptShardError(f"{self.path}: field {plan.field!r} frame {r} unreadable "
-                                            f"(array {name!r}: {_why(e)})") from None
+            yield from runs
             k = j
+
+    def _blobs(self, name: str, rows: list[int]):
+        """(row, inner chunk bytes) of one array at `rows` (sorted Python ints), in order."""
+        for sel, ent, blob in self._runs(name, rows):
+            if len(sel) == 1:
+                yield sel[0], blob
+                continue
+            lo = ent[0][0]
+            view = memoryview(blob)
+            for r, (off, nb) in zip(sel, ent):
+                yield r, view[off - lo:off - lo + nb]
+
+    def _read_rows(self, name: str, rows) -> list[np.ndarray]:
+        """Decoded values of one array at `rows` (sorted unique), each raising CorruptShardError on damage."""
+        plan = self.plans[name]
+        out = []
+        for r, data in self._blobs(name, [int(r) for r in rows]):
+            try:
+                out.append(decode_inner(plan, data))
+            except Exception as e:
+                raise CorruptShardError(f"{self.path}: field {plan.field!r} frame {r} unreadable "
+                                        f"(array {name!r}: {_why(e)})") from None
         return out
 
-    def _load(self, names, rows) -> None:
-        """Decode the inner chunks of `rows` of every array of `names` not yet cached."""
-        rows = sorted({int(r) for r in rows})
-        for field in names:
-            for a in self._arrays_of[field]:
-                cache = self._cache.get(a)
-                if cache is None:
-                    cache = self._cache[a] = OrderedDict()
-                need = [r for r in rows if r not in cache]
-                if need:
-                    added = 0
-                    for r, v in zip(need, self._read_rows(a, need)):
-                        cache[r] = v
-                        added += v.nbytes
-                    self._cached_bytes[a] = self._cached_bytes.get(a, 0) + added
+    def _bad(self, plan: ArrayPlan, r: int, e: BaseException) -> CorruptShardError:
+        return CorruptShardError(f"{self.path}: field {plan.field!r} frame {r} unreadable (array {plan.name!r}: "
+                                 f"{_why(e)})")
+
+    def _values_into(self, plan: ArrayPlan, rows: list[int], pos: list[int], dst: np.ndarray) -> None:
+        """Frames `rows` (sorted) of one array decoded into dst[pos]: straight from zstd into each row (float16
+        storage cast on the way, through one frame-sized buffer); uncompressed frames a run at a time, each
+        frame's crc32c checked."""
+        if plan.level is not None:
+            buf = np.empty(plan.frame_shape, plan.np_dtype) if dst.dtype != plan.np_dtype else None
+            for p, (r, data) in zip(pos, self._blobs(plan.name, rows)):
+                try:
+                    decode_inner_into(plan, data, dst[p] if buf is None else buf)
+                except Exception as e:
+                    raise self._bad(plan, r, e) from None
+                if buf is not None:
+                    copy_into(dst, slice(p, p + 1), buf[None])
+            return
+        nb = plan.frame_nbytes
+        R = plan.outer_rows
+        k = 0
+        while k < len(rows):
+            o = rows[k] // R
+            j = k
+            while j < len(rows) and rows[j] // R == o:
+                j += 1
+            sel, at = rows[k:j], pos[k:j]
+            where = slice(at[0], at[-1] + 1) if consecutive(np.asarray(at)) else at
+            block = self._block(plan, o)
+            if block is None:  # not laid out back to back: row by row, which says what is wrong
+                vals = np.stack(self._read_rows(plan.name, sel))
+            else:
+                first, raw, checked = block
+                idx = [r - o * R - first for r in sel]
+                if min(idx) < 0 or max(idx) >= len(raw):
+                    vals = np.stack(self._read_rows(plan.name, sel))  # a row not stored: raises, naming it
+                else:
+                    for i, r in zip(idx, sel):
+                        if not checked[i]:
+                            if _crc.crc32c(raw[i, :nb]) != int(raw[i, nb:].view("<u4")[0]):
+                                raise self._bad(plan, r, ValueError("crc32c mismatch"))
+                            checked[i] = True
+                    vals = raw[idx, :nb].view(plan.np_dtype).reshape((len(sel),) + plan.frame_shape)
+            copy_into(dst, where, vals)
+            k = j
+
+    def _block(self, plan: ArrayPlan, o: int):
+        """(first row, (rows, frame bytes + crc) uint8 array, crc-checked flags) of an uncompressed array's
+        outer chunk, read whole once and kept (process-wide, up to SMALL_BLOCK_BYTES, least recently used
+        first out): a small field's frames are a few bytes each, so a uniform random read would otherwise pay a
+        pread per array per sample. Each frame's crc32c is checked when it is first read. None when the
+        inner chunks are not back to back with one size (then the caller reads row by row)."""
+        key = (self._uid, plan.name, o)
+        got = _BLOCKS.get(key)
+        if got is not None:
+            return got
+        ent = self._entries.get((plan.name, o))
+        if ent is None:
+            try:
+                ent = self._entries[(plan.name, o)] = self._outer_index(plan.name, o).tolist()
+            except (OSError, ValueError):
+                return None
+        w = plan.frame_nbytes + 4
+        stored = [i for i, (off, _) in enumerate(ent) if off != EMPTY]
+        if not stored:
+            return None
+        first, last = stored[0], stored[-1]
+        base = ent[first][0]
+        if any(ent[i] != [base + (i - first) * w, w] for i in range(first, last + 1)):
+            return None
+        fkey = (self.path, plan.name, o)
+        try:
+            fd = _OPEN_FILES.acquire(fkey, os.path.join(self.path, plan.name, chunk_key(plan, o)))
+            try:
+                blob = os.pread(fd, (last - first + 1) * w, base)
+            finally:
+                _OPEN_FILES.release(fkey)
+        except OSError:
+            return None
+        if len(blob) != (last - first + 1) * w:
+            return None
+        got = (first, np.frombuffer(blob, np.uint8).reshape(last - first + 1, w), np.zeros(last - first + 1, bool))
+        _BLOCKS.put(key, got, len(blob))
+        return got
+
+    def _small(self, name: str, rows: list[int]) -> np.ndarray:
+        """The frames `rows` (sorted) of a small array (an image's byte counts, a string's codes)."""
+        plan = self.plans[name]
+        got = np.empty((len(rows),) + plan.frame_shape, plan.np_dtype)
+        self._values_into(plan, rows, list(range(len(rows))), got)
+        return got
 
     def chunk_tasks(self, names, rows) -> list:
-        """One callable that decodes what `rows` need (DatasetReader.read_fields runs them across shards)."""
-        rows = self._rows(rows)
-        names = list(names)
-        rows = rows.tolist()
-        if all(r in self._cache.get(a, ()) for f in names for a in self._arrays_of[f] for r in rows):
-            return []
-        return [functools.partial(self._load, names, rows)]
+        """Nothing to fetch ahead: every frame is decoded into its place by read_fields (see fill_tasks)."""
+        return []
 
-    def _evict(self, name: str) -> None:
-        cache = self._cache.get(name)
-        if not cache:
-            return
-        total = self._cached_bytes.get(name, 0)  # kept up to date by _load: no walk over the cache per read
-        while len(cache) > 1 and total > self._cache_bytes:
-            _, old = cache.popitem(last=False)
-            total -= old.nbytes
-        self._cached_bytes[name] = total
+    def fill_tasks(self, names, rows, out: dict, out_pos) -> list:
+        """One callable that reads `rows` of `names` into out[name][out_pos]: the whole read of this shard, for
+        DatasetReader.read_fields to run beside other shards'."""
+        return [functools.partial(self.read_fields, list(names), rows, out=out, out_pos=out_pos)]
 
     def read_fields(self, names, rows=None, *, encoded: bool = False, out: dict | None = None,
                     out_pos: np.ndarray | None = None) -> dict:
-        """Values of several fields for `rows` (see ZarrShardReader v1: same contract)."""
+        """Values of several fields for `rows`, in any order, repeats allowed (see ZarrShardReader v1: same
+        contract).
+
+        Every frame is decoded into its place in `out`, and no decoded frame is kept between reads (a process
+        rarely reads a frame twice: uniform batches, a chunk block per batch): no buffer and no copy per frame
+        beyond the output itself, and a reader's memory does not grow with what it has read."""
         names = list(names)
         for n in names:
             if n not in self.schema:
                 raise SchemaError(f"shard has no field {n!r}")
         rows = self._rows(rows)
-        self._load(names, rows)
         if out is None:
             out = {n: alloc_output(self.schema[n], len(rows), encoded) for n in names}
             out_pos = np.arange(len(rows))
+        order = np.argsort(rows, kind="stable")
+        srt = rows[order].tolist()
+        pos = np.asarray(out_pos)[order].tolist()
         for name in names:
             spec = self.schema[name]
             arrays = self._arrays_of[name]
-            caches = [self._cache[a] for a in arrays]
+            plan = self.plans[arrays[0]]
             dst = out[name]
+            if not srt:
+                continue
             if spec.codec in IMAGE_CODECS:
-                for p, r in zip(out_pos, rows):
-                    slot, n = caches[0][int(r)], int(caches[1][int(r)])
+                lengths = self._small(arrays[1], srt).tolist()
+                slot = np.empty(plan.frame_shape, np.uint8)
+                for p, n, (r, data) in zip(pos, lengths, self._blobs(plan.name, srt)):
+                    try:
+                        decode_inner_into(plan, data, slot)
+                    except Exception as e:
+                        raise self._bad(plan, r, e) from None
                     if not 0 <= n <= slot.size:
-                        raise CorruptShardError(f"{self.path}: field {name!r} frame {int(r)}: image length {n} "
+                        raise CorruptShardError(f"{self.path}: field {name!r} frame {r}: image length {n} "
                                                 f"outside its {slot.size}-byte slot")
-                    data = slot[:n].tobytes()
                     if encoded:
-                        dst[p] = EncodedImage(data, spec.codec)
+                        dst[p] = EncodedImage(slot[:n].tobytes(), spec.codec)
                         continue
                     try:
-                        decode_image(data, spec.shape, out=dst[p])
+                        decode_image(slot[:n], spec.shape, out=dst[p])
                     except CorruptShardError as e:
                         raise CorruptShardError(f"{self.path}: field {name!r}: {e}") from None
             elif spec.dtype == "str":
                 cats = self.categories.get(name, [])
-                for p, r in zip(out_pos, rows):
-                    c = int(caches[0][int(r)])
+                for p, r, c in zip(pos, srt, self._small(arrays[0], srt).tolist()):
                     if not 0 <= c < len(cats):
-                        raise CorruptShardError(f"{self.path}: field {name!r} frame {int(r)}: code {c} has no "
+                        raise CorruptShardError(f"{self.path}: field {name!r} frame {r}: code {c} has no "
                                                 "category")
                     dst[p] = cats[c]
-            elif len(rows) == 1 or math.prod(spec.shape) * dst.itemsize >= BIG_FRAME_BYTES:
-                # one frame, or big frames: each straight from the cache into its place (stacking first
-                # would copy every big frame twice)
-                cache = caches[0]
-                for p, r in zip(out_pos, rows):
-                    copy_into(dst, slice(int(p), int(p) + 1), cache[int(r)][None])
             else:
-                cache = caches[0]
-                vals = np.stack([cache[int(r)] for r in rows]) if len(rows) else np.zeros((0,) + spec.shape)
-                pos = out_pos
-                if len(pos) and consecutive(np.asarray(pos)):
-                    pos = slice(int(pos[0]), int(pos[-1]) + 1)
-                copy_into(dst, pos, vals)
-            for a in arrays:
-                self._evict(a)
+                self._values_into(plan, srt, pos, dst)
         return out
 
     # ---------------------------------------------------------------- checks
@@ -337,30 +421,26 @@ class ZarrShardReaderV2(ReaderCommon):
                 problems += self._mixed_episode_ids(name, self.read_field("episode_id"))
             except CorruptShardError as e:
                 problems.append(f"{name}: {str(e).split(': ', 1)[-1]}")
-        self._cache.clear()
-        self._cached_bytes.clear()
         return problems
 
     def close(self) -> None:
-        self._cache.clear()
-        self._cached_bytes.clear()
         self._index.clear()
         self._entries.clear()
+        _BLOCKS.drop(self._uid)
         self._close_files()
 
 
-def _read_ranges(fd: int, ent) -> list[bytes]:
-    """The bytes of each (offset, nbytes) entry, in order: one pread per run of back-to-back entries (rows
-    read in order), never the bytes between entries that are not asked for."""
-    out: list[bytes] = []
+def _read_ranges(fd: int, rows: list[int], ent) -> list[tuple[list[int], list, bytes]]:
+    """(rows, entries, bytes) of each run of back-to-back (offset, nbytes) entries, in order: one pread per
+    run (rows read in order), never the bytes between entries that are not asked for."""
+    out = []
     k = 0
     while k < len(ent):
         j = k + 1
-        while j < len(ent) and int(ent[j][0]) == int(ent[j - 1][0]) + int(ent[j - 1][1]):
+        while j < len(ent) and ent[j][0] == ent[j - 1][0] + ent[j - 1][1]:
             j += 1
-        lo, hi = int(ent[k][0]), int(ent[j - 1][0]) + int(ent[j - 1][1])
-        blob = os.pread(fd, hi - lo, lo)
-        out += [blob[int(off) - lo:int(off) - lo + int(nb)] for off, nb in ent[k:j]]
+        lo, hi = ent[k][0], ent[j - 1][0] + ent[j - 1][1]
+        out.append((rows[k:j], ent[k:j], os.pread(fd, hi - lo, lo)))
         k = j
     return out
 
@@ -421,6 +501,46 @@ class _OpenFiles:
 
 
 _OPEN_FILES = _OpenFiles(MAX_OPEN_FILES)
+
+
+class _Blocks:
+    """The small arrays' outer chunks kept by every reader of the process (see ZarrShardReaderV2._block), least
+    recently used dropped first beyond `limit` bytes."""
+
+    def __init__(self, limit: int):
+        self.limit, self.bytes = limit, 0
+        self.items: OrderedDict = OrderedDict()
+        self.lock = threading.Lock()
+
+    def get(self, key):
+        with self.lock:
+            got = self.items.get(key)
+            if got is not None:
+                self.items.move_to_end(key)
+            return None if got is None else got[0]
+
+    def put(self, key, value, nbytes: int) -> None:
+        with self.lock:
+            if key in self.items:
+                return
+            self.items[key] = (value, nbytes)
+            self.bytes += nbytes
+            while self.bytes > self.limit and len(self.items) > 1:
+                _, (_, n) = self.items.popitem(last=False)
+                self.bytes -= n
+
+    def drop(self, uid: int) -> None:
+        with self.lock:
+            for k in [k for k in self.items if k[0] == uid]:
+                self.bytes -= self.items.pop(k)[1]
+
+    def after_fork(self) -> None:
+        self.lock = threading.Lock()
+
+
+_BLOCKS = _Blocks(SMALL_BLOCK_BYTES)
+os.register_at_fork(after_in_child=_BLOCKS.after_fork)
+_READER_IDS = itertools.count()
 os.register_at_fork(after_in_child=_OPEN_FILES.after_fork)
 
 
