@@ -38,21 +38,17 @@ METRICS = (("driving_score", "DS"), ("route_completion", "RC"), ("infraction_sco
 
 def bootstrap_ci(values, *, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED,
                  level: float = 0.95) -> tuple[float, float]:
-    """Percentile bootstrap interval of the mean of `values` (one value per episode)."""
-    x = np.asarray(values, dtype=np.float64)
-    if x.size == 0:
-        return (float("nan"), float("nan"))
-    rng = np.random.default_rng(seed)
-    means = x[rng.integers(0, x.size, size=(resamples, x.size))].mean(axis=1)
-    a = (1.0 - level) / 2.0
-    return (float(np.quantile(means, a)), float(np.quantile(means, 1.0 - a)))
+    """Percentile bootstrap interval of the mean of `values` (one value per episode): `bootstrap_ci_runs` of one
+    run."""
+    return bootstrap_ci_runs(np.asarray(values, dtype=np.float64)[None, :], resamples=resamples, seed=seed,
+                             level=level)
 
 
 def bootstrap_ci_runs(mat, *, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED,
                       level: float = 0.95) -> tuple[float, float]:
     """Two-level percentile bootstrap interval of the mean of `mat` (runs x episodes, every run on the same
     episodes): each resample draws the episodes with replacement (one draw for every run) and the runs with
-    replacement. With one run it is `bootstrap_ci` (the same episode draws)."""
+    replacement."""
     x = np.asarray(mat, dtype=np.float64)
     if x.size == 0:
         return (float("nan"), float("nan"))

@@ -168,7 +168,7 @@ def test_several_training_runs_per_arm_count_the_spread_between_runs():
 
 
 def test_a_row_of_several_trainings_pools_them_and_its_interval_counts_their_spread():
-    from distill.study_summary import bootstrap_ci_runs, findings, readme_section, row_summary
+    from distill.study_summary import findings, readme_section, row_summary
 
     rng = np.random.default_rng(5)
     noise = rng.uniform(-0.05, 0.05, 30)
@@ -179,7 +179,6 @@ def test_a_row_of_several_trainings_pools_them_and_its_interval_counts_their_spr
     # one run: the plain summary, with its run count
     one = row_summary(good)
     assert one["runs"] == 1 and one["driving_score"] == row_summary([good])["driving_score"]
-    assert bootstrap_ci_runs([[s.driving_score for s in good]]) == bootstrap_ci([s.driving_score for s in good])
     # two trainings that disagree: the mean pools both, the interval spans the runs' spread, the counts cover both
     two = row_summary([good, bad])
     ds = two["driving_score"]

@@ -126,12 +126,7 @@ class ZarrShardReaderV2(ReaderCommon):
         Python ints and kept file descriptors (no Path objects, no numpy bookkeeping per row)."""
         plan = self.plans[name]
         R = plan.outer_rows
-        k = 0
-        while k < len(rows):
-            o = rows[k] // R
-            j = k
-            while j < len(rows) and rows[j] // R == o:
-                j += 1
+        for o, k, j in _outer_groups(rows, R):
             sel = rows[k:j]
             key = (self.path, name, o)
             try:
@@ -153,7 +148,6 @@ class ZarrShardReaderV2(ReaderCommon):
                 raise CorruptShardError(f"{self.path}: field {plan.field!r} frames {sel[0]}-{sel[-1]} "
                                         f"unreadable (array {name!r}, outer chunk {o}: {_why(e)})") from None
             yield from runs
-            k = j
 
     def _blobs(self, name: str, rows: list[int]):
         """(row, inner chunk bytes) of one array at `rows` (sorted Python ints), in order."""
@@ -174,8 +168,7 @@ class ZarrShardReaderV2(ReaderCommon):
             try:
                 out.append(decode_inner(plan, data))
             except Exception as e:
-                raise CorruptShardError(f"{self.path}: field {plan.field!r} frame {r} unreadable "
-                                        f"(array {name!r}: {_why(e)})") from None
+                raise self._bad(plan, r, e) from None
         return out
 
     def _bad(self, plan: ArrayPlan, r: int, e: BaseException) -> CorruptShardError:
@@ -198,12 +191,7 @@ class ZarrShardReaderV2(ReaderCommon):
             return
         nb = plan.frame_nbytes
         R = plan.outer_rows
-        k = 0
-        while k < len(rows):
-            o = rows[k] // R
-            j = k
-            while j < len(rows) and rows[j] // R == o:
-                j += 1
+        for o, k, j in _outer_groups(rows, R):
             sel, at = rows[k:j], pos[k:j]
             where = slice(at[0], at[-1] + 1) if consecutive(np.asarray(at)) else at
             block = self._block(plan, o)
@@ -222,7 +210,6 @@ class ZarrShardReaderV2(ReaderCommon):
                             checked[i] = True
                     vals = raw[idx, :nb].view(plan.np_dtype).reshape((len(sel),) + plan.frame_shape)
             copy_into(dst, where, vals)
-            k = j
 
     def _block(self, plan: ArrayPlan, o: int):
         """(first row, (rows, frame bytes + crc) uint8 array, crc-checked flags) of an uncompressed array's
@@ -428,6 +415,18 @@ class ZarrShardReaderV2(ReaderCommon):
         self._entries.clear()
         _BLOCKS.drop(self._uid)
         self._close_files()
+
+
+def _outer_groups(rows: list[int], outer_rows: int):
+    """(outer chunk, start, end) of each run of `rows` (sorted) that lies in one outer chunk file."""
+    k = 0
+    while k < len(rows):
+        o = rows[k] // outer_rows
+        j = k
+        while j < len(rows) and rows[j] // outer_rows == o:
+            j += 1
+        yield o, k, j
+        k = j
 
 
 def _read_ranges(fd: int, rows: list[int], ent) -> list[tuple[list[int], list, bytes]]:
