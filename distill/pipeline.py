@@ -562,9 +562,9 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
                                if exp.get("student_dagger") else None),
             "note": exp.get("note", "")}
     summary = build_summary(rows, meta, pairs=ev.get("pairs") or ())
-    study_files = write_results(summary, out / "study")
+    study_files = write_results(summary, out / "study", rows)
     if results_dir is not None:
-        write_results(summary, results_dir)
+        write_results(summary, results_dir, rows)
 
     # pictures ---------------------------------------------------------------------------------------------------
     preview = None

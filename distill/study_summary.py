@@ -396,26 +396,66 @@ def plot_ds(summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def write_results(summary: dict, out_dir: str | Path) -> dict:
+EPISODES_FILE = "episodes.jsonl"  # every row's per-episode scores, beside summary.json
+
+
+def write_episodes(rows, out_dir: str | Path) -> str:
+    """rows [(row, name, rule, [scores of each run])] -> out_dir/episodes.jsonl: one line per row, run and episode
+    (the episode's EpisodeScore fields, its DS and IS, and the row, the run's index and whether the rule drove)."""
+    path = Path(out_dir) / EPISODES_FILE
+    with open(path, "w") as f:
+        for row, _name, rule, runs in rows:
+            for k, scores in enumerate(runs):
+                for e in scores:
+                    f.write(json.dumps({"row": row, "run": k, "rule": bool(rule), **e.to_dict()}) + "\n")
+    return str(path)
+
+
+def write_results(summary: dict, out_dir: str | Path, rows=None) -> dict:
+    """summary.json, results.md and ds.png into out_dir; with `rows` (the summary's [(row, name, rule, [scores of
+    each run])]) also episodes.jsonl, one line per row, run and episode, so that a later study can be paired with
+    this one per episode (scripts/compare_eval.py `DIR::ROW`) without the evaluation folders."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    files = {"episodes": write_episodes(rows, out)} if rows is not None else {}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "results.md").write_text(f"# {summary.get('experiment', 'study')}: closed loop on "
                                     f"`{summary.get('benchmark', '?')}`/{summary.get('split', 'eval')}\n\n"
                                     + results_markdown(summary))
     plot_ds(summary, out / "ds.png")
-    return {"summary": str(out / "summary.json"), "results": str(out / "results.md"), "plot": str(out / "ds.png")}
+    return {"summary": str(out / "summary.json"), "results": str(out / "results.md"), "plot": str(out / "ds.png"),
+            **files}
+
+
+def _score(d: dict) -> EpisodeScore:
+    return EpisodeScore(d["episode_id"], d["scenario"], int(d["seed"]), d["outcome"], float(d["route_completion"]),
+                        list(d.get("infractions", [])), float(d.get("rule_fired_frac", 0.0)), int(d.get("steps", 0)))
 
 
 def load_episode_scores(eval_row_dir: str | Path) -> list[EpisodeScore]:
     """The per-episode JSON files `evaluate_policy` wrote for one agent."""
-    scores = []
-    for p in sorted(Path(eval_row_dir, "episodes").glob("*.json")):
-        d = json.loads(p.read_text())
-        scores.append(EpisodeScore(d["episode_id"], d["scenario"], int(d["seed"]), d["outcome"],
-                                   float(d["route_completion"]), list(d.get("infractions", [])),
-                                   float(d.get("rule_fired_frac", 0.0)), int(d.get("steps", 0))))
-    return scores
+    return [_score(json.loads(p.read_text())) for p in sorted(Path(eval_row_dir, "episodes").glob("*.json"))]
+
+
+def load_row_runs(results_dir: str | Path, row: str) -> list[list[EpisodeScore]]:
+    """Row `row`'s per-episode scores of each training run, from a study's results folder (its episodes.jsonl);
+    [] when the folder has no such row. Raises FileNotFoundError without episodes.jsonl."""
+    runs: dict[int, list[EpisodeScore]] = {}
+    with open(Path(results_dir) / EPISODES_FILE) as f:
+        for line in f:
+            d = json.loads(line)
+            if d["row"] == row:
+                runs.setdefault(int(d["run"]), []).append(_score(d))
+    return [sorted(runs[k], key=lambda e: e.episode_id) for k in sorted(runs)]
+
+
+def row_names(results_dir: str | Path) -> list[str]:
+    """The rows episodes.jsonl holds, in the order the study wrote them."""
+    seen: dict[str, None] = {}
+    with open(Path(results_dir) / EPISODES_FILE) as f:
+        for line in f:
+            seen.setdefault(json.loads(line)["row"], None)
+    return list(seen)
 
 
 GOALS = {"teacher": 0.80, "teacher+rule": 0.90}  # the study's targets for the teacher rows (DS)

@@ -9,6 +9,10 @@ drove (matched by episode id; the others are left out and counted). Writes compa
 95% bootstrap intervals, and the paired delta A - B) and compare.md, with the same bootstrap as the study
 (distill/study_summary.py).
 
+A_DIR / B_DIR may also be `RESULTS::ROW`: row ROW of a study's results folder (the episodes.jsonl that
+`drivekit study` writes beside summary.json), every training run of the row at once, e.g.
+`results/study::driveadapter`; so studies of other sessions pair per episode without their evaluation folders.
+
 `--a-runs` / `--b-runs`: more training runs of the same recipe (other seeds), evaluated on the same episodes. Then
 the comparison also gives each run's mean and the delta of the arms' means over all their runs, with a two-level
 bootstrap that resamples the runs as well as the episodes (`paired_delta_runs`), over the episodes every run
@@ -26,8 +30,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from distill.study_summary import (METRICS, _pct, agent_summary, load_episode_scores, paired_delta,  # noqa: E402
-                                   paired_delta_runs)
+from distill.study_summary import (EPISODES_FILE, METRICS, _pct, agent_summary, load_episode_scores,  # noqa: E402
+                                   load_row_runs, paired_delta, paired_delta_runs, row_names)
 
 
 def delta_table(deltas: dict, names: list[str]) -> list[str]:
@@ -39,6 +43,30 @@ def delta_table(deltas: dict, names: list[str]) -> list[str]:
         lines.append(f"| {short} | {d['episodes']} | {_pct(d['mean'])} [{_pct(d['ci95'][0])}, {_pct(d['ci95'][1])}] "
                      f"| {verdict} |")
     return lines
+
+
+def load_arm(refs: list[str]) -> tuple[list[list], list[str]]:
+    """Each reference's runs (an evaluation folder: one; `RESULTS::ROW`: every run of the row) and their labels."""
+    runs, labels = [], []
+    for ref in refs:
+        if "::" in ref:
+            folder, row = ref.rsplit("::", 1)
+            try:
+                found = load_row_runs(folder, row)
+            except FileNotFoundError:
+                sys.exit(f"{folder}: no {EPISODES_FILE} (not a study's results folder, or one written before it "
+                         "kept per-episode scores)")
+            if not found:
+                sys.exit(f"{folder}: no row {row!r} in {EPISODES_FILE} (it holds {', '.join(row_names(folder))})")
+            runs += found
+            labels += [row if k == 0 else f"{row}-seed{k}" for k in range(len(found))]
+        else:
+            scores = load_episode_scores(ref)
+            if not scores:
+                sys.exit(f"{ref}: no episodes/*.json (not an evaluation folder)")
+            runs.append(scores)
+            labels.append(Path(ref).name)
+    return runs, labels
 
 
 def main() -> None:
@@ -53,14 +81,11 @@ def main() -> None:
     ap.add_argument("--paired-runs", action="store_true",
                     help="A's k-th run and B's k-th run are one training each way: resample them together")
     args = ap.parse_args()
-    if args.paired_runs and len(args.a_runs) != len(args.b_runs):
-        sys.exit(f"--paired-runs needs as many runs in each arm (A {1 + len(args.a_runs)}, B {1 + len(args.b_runs)})")
-    names = args.names or [Path(args.a).name, Path(args.b).name]
-    dirs = [[args.a, *args.a_runs], [args.b, *args.b_runs]]
-    runs = [[load_episode_scores(d) for d in arm] for arm in dirs]
-    for d, r in zip(dirs[0] + dirs[1], runs[0] + runs[1]):
-        if not r:
-            sys.exit(f"{d}: no episodes/*.json (not an evaluation folder)")
+    (a_runs, a_labels), (b_runs, b_labels) = load_arm([args.a, *args.a_runs]), load_arm([args.b, *args.b_runs])
+    runs, labels = [a_runs, b_runs], [a_labels, b_labels]
+    if args.paired_runs and len(a_runs) != len(b_runs):
+        sys.exit(f"--paired-runs needs as many runs in each arm (A {len(a_runs)}, B {len(b_runs)})")
+    names = args.names or [a_labels[0], b_labels[0]]
     rows = [runs[0][0], runs[1][0]]
     # both agents are summarised over the episodes both drove, so their means are comparable
     common = {s.episode_id for s in rows[0]} & {s.episode_id for s in rows[1]}
@@ -68,13 +93,13 @@ def main() -> None:
         sys.exit(f"{args.a} and {args.b} share no episode id: they did not drive the same episodes")
     dropped = [len(r) - len(common) for r in rows]
     rows = [[s for s in r if s.episode_id in common] for r in rows]
-    out = {"a": {"name": names[0], "dir": Path(args.a).name, **agent_summary(rows[0])},
-           "b": {"name": names[1], "dir": Path(args.b).name, **agent_summary(rows[1])},
+    out = {"a": {"name": names[0], "dir": a_labels[0], **agent_summary(rows[0])},
+           "b": {"name": names[1], "dir": b_labels[0], **agent_summary(rows[1])},
            "paired_delta_a_minus_b": {m: paired_delta(rows[0], rows[1], m) for m, _ in METRICS},
            "episodes_only_in_a_or_b_left_out": dropped, "command": args.command}
-    several = bool(args.a_runs or args.b_runs)
+    several = len(a_runs) > 1 or len(b_runs) > 1
     if several:
-        out["runs"] = {"a": [Path(d).name for d in dirs[0]], "b": [Path(d).name for d in dirs[1]]}
+        out["runs"] = {"a": a_labels, "b": b_labels}
         out["paired_delta_runs_a_minus_b"] = {m: paired_delta_runs(runs[0], runs[1], m, paired_runs=args.paired_runs)
                                               for m, _ in METRICS}
     dst = Path(args.out)

@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 from distill.metrics import EpisodeScore
+from distill.study_summary import load_row_runs, write_episodes
 
 from helpers import ROOT
 
@@ -62,3 +63,37 @@ def test_paired_runs_keep_each_training_with_its_pair(tmp_path):
     # pairs need as many runs on each side: one line, non-zero exit
     r = _run(a, b, "--a-runs", a2, "--paired-runs", "--out", tmp_path / "bad")
     assert r.returncode != 0 and "as many runs" in r.stderr and "Traceback" not in r.stderr
+
+
+def _scores(rcs, outcome="timeout"):
+    return [EpisodeScore(f"ep{i:02d}", "highway", i, outcome, rc, [], 0.0, 100) for i, rc in enumerate(rcs)]
+
+
+def test_rows_of_a_study_results_folder_pair_with_an_evaluation_folder(tmp_path):
+    # a results folder as `drivekit study --results` writes it: row "student" of two runs, row "teacher" of one
+    results = tmp_path / "results"
+    results.mkdir()
+    student = [_scores([0.9] * 20), _scores([0.1] * 20)]
+    write_episodes([("teacher", "Teacher", False, [_scores([0.5] * 20, "collision")]),
+                    ("student", "Student", False, student)], results)
+    back = load_row_runs(results, "student")
+    assert [[e.to_dict() for e in run] for run in back] == [[e.to_dict() for e in run] for run in student]
+    assert load_row_runs(results, "teacher")[0][0].infractions == [] and load_row_runs(results, "nobody") == []
+    b = _write(tmp_path / "b", [0.5] * 20)
+    r = _run(f"{results}::student", b, "--out", tmp_path / "rows")
+    assert r.returncode == 0, r.stderr
+    got = json.loads((tmp_path / "rows" / "compare.json").read_text())
+    assert got["runs"] == {"a": ["student", "student-seed1"], "b": ["b"]}  # every run of the row, at once
+    d = got["paired_delta_runs_a_minus_b"]["driving_score"]
+    assert d["runs"] == [2, 1] and abs(d["mean"]) < 1e-9
+    # the same two runs given as evaluation folders give the same comparison
+    r = _run(_write(tmp_path / "s0", [0.9] * 20), b, "--a-runs", _write(tmp_path / "s1", [0.1] * 20),
+             "--out", tmp_path / "dirs")
+    dirs = json.loads((tmp_path / "dirs" / "compare.json").read_text())["paired_delta_runs_a_minus_b"]
+    assert dirs == got["paired_delta_runs_a_minus_b"]
+    # a row it does not hold, or a folder without episodes.jsonl: one line naming what is there, non-zero exit
+    r = _run(f"{results}::nobody", b, "--out", tmp_path / "bad")
+    assert r.returncode != 0 and "no row 'nobody'" in r.stderr and "teacher, student" in r.stderr
+    assert "Traceback" not in r.stderr
+    r = _run(f"{tmp_path / 'b'}::student", b, "--out", tmp_path / "bad")
+    assert r.returncode != 0 and "no episodes.jsonl" in r.stderr and "Traceback" not in r.stderr

@@ -121,6 +121,12 @@ def test_tiny_study_end_to_end(tmp_path):
     ds = {k: a["driving_score"]["mean"] for k, a in s["agents"].items()}
     assert abs(s["driveadapter_vs_teacher_rule_ds"] - ds["driveadapter"] / ds["teacher+rule"]) < 1e-9
     assert (out / "study" / "ds.png").stat().st_size > 0 and "[" in (out / "study" / "results.md").read_text()
+    # every row's per-episode scores beside the summary (episodes.jsonl), as its evaluation folder holds them
+    from distill.study_summary import load_episode_scores, load_row_runs
+
+    for row in s["agents"]:
+        assert [[e.to_dict() for e in run] for run in load_row_runs(out / "study", row)] == \
+            [[e.to_dict() for e in load_episode_scores(out / "eval" / row)]], row
 
     # student DAgger, two rounds: each round's student drove one episode into a copy of the round before's data,
     # the teacher labelled it, and the recipe was trained again on all of it; each round is compared with the last
@@ -235,3 +241,5 @@ def test_tiny_study_end_to_end(tmp_path):
     assert s2["student_dagger"]["driveadapter+sdagger1"]["paired_delta"]["driving_score"]["runs"] == [2, 2]
     assert set(s2["train"]["choose"]["chosen_step"]) == set(got["runs"])
     assert "| DriveAdapter | no | 2 x 2 |" in (out / "study" / "results.md").read_text()
+    assert [[e.to_dict() for e in run] for run in load_row_runs(out / "study", "driveadapter")] == \
+        [[e.to_dict() for e in load_episode_scores(out / "eval" / d)] for d in ("driveadapter", "driveadapter-seed1")]
