@@ -15,6 +15,7 @@ from torch.utils.data import DataLoader, Dataset as TorchDataset, default_collat
 from torch.utils.data._utils.collate import collate, default_collate_fn_map
 
 from datatools.store.reader import DatasetReader, open_dataset
+from datatools.store.values import output_dtype
 from schemas import SchemaError
 from schemas.errors import NonFiniteValueError
 
@@ -121,8 +122,7 @@ class DriveDataset(TorchDataset):
             for name in names:
                 spec = self.ds.schema[name]
                 if spec.dtype != "str":
-                    f16 = self.keep_float16 and spec.codec == "f16"
-                    dtype = np.dtype(np.float16 if f16 else spec.np_dtype)
+                    dtype = output_dtype(spec, self.keep_float16)
                     out.append((name, lead + tuple(spec.shape), torch.from_numpy(np.empty(0, dtype)).dtype))
                 if windowed:
                     out.append((name + PAD_SUFFIX, lead, torch.bool))

@@ -20,12 +20,17 @@ from .base import IMAGE_CODECS
 BLOCK_ROWS = 16  # frames per chunk of the big fields in a format-v1 shard, the default read block
 
 
+def output_dtype(spec: FieldSpec, keep_float16: bool = False) -> np.dtype:
+    """The dtype a read gives a numeric field: float16 for f16 fields when keep_float16, else the field's own."""
+    return np.dtype(np.float16 if keep_float16 and spec.codec == "f16" else spec.np_dtype)
+
+
 def alloc_output(spec: FieldSpec, n: int, encoded: bool = False, keep_float16: bool = False):
-    """An empty result for n values of a field: an array in the field's dtype (float16 for f16 fields
-    when keep_float16), or a list for strings and (encoded) images."""
+    """An empty result for n values of a field: an array in output_dtype, or a list for strings and (encoded)
+    images."""
     if spec.dtype == "str" or (encoded and spec.codec in IMAGE_CODECS):
         return [None] * n
-    return np.empty((n,) + spec.shape, np.dtype(np.float16 if keep_float16 and spec.codec == "f16" else spec.np_dtype))
+    return np.empty((n,) + spec.shape, output_dtype(spec, keep_float16))
 
 
 def place_values(spec: FieldSpec, dst, pos: np.ndarray, vals) -> None:

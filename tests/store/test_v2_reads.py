@@ -48,18 +48,24 @@ def _outer_file(root, array, outer=0):
     return path / array / chunk_key(plan, outer), plan
 
 
+def _written_outer(tmp_path, n_episodes, n_frames, array):
+    """A fresh one-shard dataset: (its root, its frames, the outer chunk file of `array`, the array's plan, the
+    file's bytes, its index entries)."""
+    root = tmp_path / "ds"
+    schema = small_schema()
+    eps = episodes(schema, n_episodes, n_frames)
+    write(root, schema, eps)
+    f, plan = _outer_file(root, array)
+    data = f.read_bytes()
+    return root, _frames(eps), f, plan, data, parse_index(data[-(16 * plan.outer_rows + 4):], plan.outer_rows, len(data))
+
+
 def test_a_damaged_small_frame_fails_alone_after_its_outer_chunk_was_read(tmp_path):
     """A small field's outer chunk is read whole and kept; each frame's crc32c is still checked the first time
     that frame is read, so a damaged frame next to ones already read is refused, naming it."""
-    root = tmp_path / "ds"
-    schema = small_schema()
-    eps = episodes(schema, 2, 5)
-    write(root, schema, eps)
-    flat = _frames(eps)
-    f, plan = _outer_file(root, "speed")
+    root, flat, f, plan, data, idx = _written_outer(tmp_path, 2, 5, "speed")
     assert plan.level is None  # stored uncompressed: the path that keeps whole outer chunks
-    data = bytearray(f.read_bytes())
-    idx = parse_index(bytes(data[-(16 * plan.outer_rows + 4):]), plan.outer_rows, len(data))
+    data = bytearray(data)
     bad = 3
     off, nb = (int(x) for x in idx[bad])
     data[off] ^= 0x10
@@ -78,15 +84,8 @@ def test_a_damaged_small_frame_fails_alone_after_its_outer_chunk_was_read(tmp_pa
 def test_a_zstd_frame_of_the_wrong_size_is_refused_not_read_short(tmp_path):
     """A big frame decodes straight into the caller's array: one whose stored size is not the field's (a valid
     zstd frame under a valid crc32c) must raise, not leave the rest of the row as it was."""
-    root = tmp_path / "ds"
-    schema = small_schema()
-    eps = episodes(schema, 1, 4)
-    write(root, schema, eps)
-    flat = _frames(eps)
-    f, plan = _outer_file(root, "bev.masks")
+    root, flat, f, plan, data, idx = _written_outer(tmp_path, 1, 4, "bev.masks")
     assert plan.level is not None and plan.frame_nbytes >= BIG_FRAME_BYTES  # decoded straight into its row
-    data = f.read_bytes()
-    idx = parse_index(data[-(16 * plan.outer_rows + 4):], plan.outer_rows, len(data))
     chunks = [None if int(o) == EMPTY else data[int(o):int(o) + int(n)] for o, n in idx]
     bad = 2
     short = Zstd(level=3).encode(np.ones(7, np.uint8).tobytes())

@@ -114,6 +114,14 @@ class ZarrShardReaderV2(ReaderCommon):
             self._index[key] = idx
         return idx
 
+    def _entries_of(self, name: str, outer: int) -> list:
+        """The (offset, nbytes) index entries of array `name`'s outer chunk `outer`, as Python ints, kept per
+        reader (the per-row lookups of a read work on these)."""
+        ent = self._entries.get((name, outer))
+        if ent is None:
+            ent = self._entries[(name, outer)] = self._outer_index(name, outer).tolist()
+        return ent
+
     def _close_files(self, name: str | None = None) -> None:
         _OPEN_FILES.close(self.path, name)
 
@@ -130,9 +138,7 @@ class ZarrShardReaderV2(ReaderCommon):
             sel = rows[k:j]
             key = (self.path, name, o)
             try:
-                ent = self._entries.get((name, o))
-                if ent is None:
-                    ent = self._entries[(name, o)] = self._outer_index(name, o).tolist()
+                ent = self._entries_of(name, o)
                 ent = [ent[r - o * R] for r in sel]
                 for r, (off, _) in zip(sel, ent):
                     if off == EMPTY:
@@ -221,12 +227,10 @@ class ZarrShardReaderV2(ReaderCommon):
         got = _BLOCKS.get(key)
         if got is not None:
             return got
-        ent = self._entries.get((plan.name, o))
-        if ent is None:
-            try:
-                ent = self._entries[(plan.name, o)] = self._outer_index(plan.name, o).tolist()
-            except (OSError, ValueError):
-                return None
+        try:
+            ent = self._entries_of(plan.name, o)
+        except (OSError, ValueError):
+            return None
         w = plan.frame_nbytes + 4
         stored = [i for i, (off, _) in enumerate(ent) if off != EMPTY]
         if not stored:
