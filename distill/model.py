@@ -56,7 +56,10 @@ class DistillModel(nn.Module):
             meas = meas[:, -1]
         with torch.no_grad() if self.config.freeze_student else contextlib.nullcontext():
             s = self.student(inputs)
-            bev = seg_to_teacher_bev(s["seg_logits"], route, self.layout) if self.config.target == "bev" else None
+            # with student_gradient: seg the BEV is detached below, so no straight-through gradient is built
+            bev = (seg_to_teacher_bev(s["seg_logits"], route, self.layout,
+                                      straight_through=self.config.student_gradient != "seg")
+                   if self.config.target == "bev" else None)
         raw = s["raw_feature"]
         if self.config.student_gradient == "seg":  # the adapters' losses stop here: the student learns perception
             bev, raw = bev.detach(), raw.detach()

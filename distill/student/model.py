@@ -152,12 +152,19 @@ class StudentBEV(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------- BEV for the teacher
-def seg_to_teacher_bev(seg_logits: torch.Tensor, route_mask: torch.Tensor, layout: BevLayout) -> torch.Tensor:
+def seg_to_teacher_bev(seg_logits: torch.Tensor, route_mask: torch.Tensor, layout: BevLayout,
+                       straight_through: bool = True) -> torch.Tensor:
     """Predicted classes -> the teacher's input in [0, 1], hard (thresholded, merged back to mixed values) in
-    the forward pass with the soft expected value's gradient (straight-through, as DriveAdapter does)."""
+    the forward pass with the soft expected value's gradient (straight-through, as DriveAdapter does).
+
+    The soft merge only carries the gradient: where none can flow back (no autograd, logits that need no
+    gradient, or straight_through=False because the caller detaches the result) the hard masks are returned
+    alone, exactly (hard + soft - soft would differ from them by float rounding) and at half the cost."""
     p = seg_logits.sigmoid()
-    soft = from_segmentation(p, route_mask, layout, mode="soft") / 255.0
     hard = from_segmentation(p.detach(), route_mask, layout, mode="hard").float() / 255.0
+    if not (straight_through and torch.is_grad_enabled() and seg_logits.requires_grad):
+        return hard
+    soft = from_segmentation(p, route_mask, layout, mode="soft") / 255.0
     return hard + soft - soft.detach()
 
 

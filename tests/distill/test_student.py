@@ -240,3 +240,11 @@ def test_predicted_classes_merge_back_to_the_teacher_input(window):
     assert (bev[:, 2] == 120).any()  # broken lane markings come back as 120 / 255
     merged.sum().backward()  # straight-through: the soft merge's gradient
     assert logits.grad.abs().sum() > 0
+    # where no gradient can flow back, the hard masks alone: the same values, exactly, and no graph
+    soft_logits = logits.detach() * 0.3  # probabilities away from 0 and 1: the soft merge differs from the hard
+    with torch.no_grad():
+        plain = seg_to_teacher_bev(soft_logits, route, LAYOUT)
+    detached = seg_to_teacher_bev(soft_logits.requires_grad_(True), route, LAYOUT, straight_through=False)
+    st = seg_to_teacher_bev(soft_logits, route, LAYOUT)
+    assert torch.equal(plain, detached) and not detached.requires_grad and st.requires_grad
+    torch.testing.assert_close(plain, st.detach(), rtol=0, atol=1e-6)
