@@ -1,8 +1,10 @@
 """CPU figures of the Roach teacher, each beside a trivial baseline measured in the same run.
 
-    python bench/teacher.py [--threads N] [--repeat R] [--data ROOT] [--compare-losses --epochs E
+    python bench/teacher.py [--threads N] [--repeat R] [--layout NAME] [--data ROOT] [--compare-losses --epochs E
                             [--eval-episodes N --max-steps S --workers W --out DIR]]
 
+- the teacher's training step and forward with its input channels-last (the default) beside the same network
+  with the input left in the default contiguous layout (what it ran before), the same weights, interleaved;
 - forward ms/frame at batch 1 and 64 (all taps returned, as the collector and the featurizer run it) beside a
   single conv (Roach's first, 15 -> 8, k5 s2: the layer that dominates the teacher's cost) on the same input;
 - training step frames/s (forward + backward + AdamW, batch 64) beside the same single conv + linear head;
@@ -31,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from distill.teacher.config import TeacherTrainConfig  # noqa: E402
 from distill.teacher.model import RoachNet, count_parameters  # noqa: E402
 from distill.teacher.train import BCData, _prefetched, bc_loss, train_teacher  # noqa: E402
-from schemas import FrameSchema, get_layout  # noqa: E402
+from schemas import FrameSchema, FrameSchemaConfig, get_layout  # noqa: E402
 from schemas.synthetic import synthetic_frame  # noqa: E402
 
 from benchutil import timed  # noqa: E402
@@ -51,8 +53,8 @@ class SingleConv(nn.Module):
         return {"alpha": y[:, :2], "beta": y[:, 2:]}
 
 
-def inputs(batch: int):
-    sch = FrameSchema()
+def inputs(batch: int, layout: str = "roach15"):
+    sch = FrameSchema(FrameSchemaConfig(bev_layout=layout))
     frames = [synthetic_frame(sch, "bench", s) for s in range(min(batch, 8))]
     bev = np.stack([frames[i % len(frames)]["bev.masks"] for i in range(batch)])
     meas = np.stack([frames[i % len(frames)]["measurements"] for i in range(batch)])
@@ -62,7 +64,7 @@ def inputs(batch: int):
 def forward_figures(teacher, base, repeat: int) -> list[tuple]:
     rows = []
     for b in (1, 64):
-        bev, meas = inputs(b)
+        bev, meas = inputs(b, teacher.layout.name)
         with torch.inference_mode():
             t = timed(lambda: teacher(bev, meas, return_taps=True), repeat) / b
             s = timed(lambda: base(bev, meas), repeat) / b
@@ -73,7 +75,7 @@ def forward_figures(teacher, base, repeat: int) -> list[tuple]:
 def train_figures(teacher, base, repeat: int) -> list[tuple]:
 
     cfg = TeacherTrainConfig()
-    bev, meas = inputs(64)
+    bev, meas = inputs(64, teacher.layout.name)
     label = torch.rand(64, 2) * 2 - 1
     out = []
     for model in (base, teacher):
@@ -88,6 +90,45 @@ def train_figures(teacher, base, repeat: int) -> list[tuple]:
 
         out.append(64 / timed(step, repeat))
     return [("train step batch 64 (frames/s)", out[0], out[1])]
+
+
+class ContiguousInput(RoachNet):
+    """The teacher as it ran before its input went channels-last: the same network and weights, NCHW input."""
+
+    @staticmethod
+    def bev_to_input(bev: torch.Tensor) -> torch.Tensor:
+        return bev.float().mul_(1.0 / 255.0) if bev.dtype == torch.uint8 else bev
+
+
+def memory_format_figures(teacher: RoachNet, repeat: int, rounds: int = 3) -> list[tuple]:
+    """Train step (batch 32, the teacher recipe's) and forward (batch 64) frames/s: NCHW input vs channels-last,
+    each the median of `rounds` interleaved measurements."""
+    before = ContiguousInput(teacher.layout)
+    before.load_state_dict(teacher.state_dict())
+    cfg = TeacherTrainConfig()
+    got = {("train", k): [] for k in (0, 1)} | {("forward", k): [] for k in (0, 1)}
+    for _ in range(rounds):
+        for k, model in enumerate((before, teacher)):
+            bev, meas = inputs(32, teacher.layout.name)
+            label = torch.rand(32, 2) * 2 - 1
+            opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+
+            def step():
+                o = model(bev, meas)
+                loss = bc_loss(o["alpha"], o["beta"], label, cfg)["loss"]
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+
+            model.train()
+            got[("train", k)].append(32 / timed(step, repeat))
+            bev64, meas64 = inputs(64, teacher.layout.name)
+            model.eval()
+            with torch.inference_mode():
+                got[("forward", k)].append(64 / timed(lambda: model(bev64, meas64, return_taps=True), repeat))
+    med = {key: float(np.median(v)) for key, v in got.items()}
+    return [("train step batch 32 (frames/s)", med[("train", 0)], med[("train", 1)]),
+            ("forward batch 64, all taps (frames/s)", med[("forward", 0)], med[("forward", 1)])]
 
 
 def data_figures(roots: list[str], batch: int) -> list[tuple]:
@@ -145,6 +186,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--layout", default="roach15", help="BEV layout (the study's: roach15-144)")
     ap.add_argument("--data", action="append", default=None, help="collected dataset root (BEV-only expert data); "
                     "repeat for several")
     ap.add_argument("--compare-losses", action="store_true")
@@ -157,11 +199,14 @@ def main() -> None:
     a = ap.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
-    layout = get_layout("roach15")
+    layout = get_layout(a.layout)
     torch.manual_seed(0)
     teacher, base = RoachNet(layout), SingleConv(layout.num_channels, layout.size_px)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; teacher {count_parameters(teacher):,} "
-          f"parameters, baseline {count_parameters(base):,}")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; BEV layout {layout.name}; teacher "
+          f"{count_parameters(teacher):,} parameters, baseline {count_parameters(base):,}")
+    print(f"\n{'input memory format':<44} {'NCHW before':>12} {'chan-last':>12} {'chan-last/NCHW':>17}")
+    for name, b, t in memory_format_figures(teacher, a.repeat):
+        print(f"{name:<44} {b:>12.1f} {t:>12.1f} {t / b:>17.2f}", flush=True)
     rows = forward_figures(teacher.eval(), base.eval(), a.repeat) + train_figures(teacher.train(), base.train(), a.repeat)
     print(f"\n{'figure':<44} {'baseline':>12} {'teacher':>12} {'teacher/baseline':>17}")
     for name, b, t in rows:

@@ -78,7 +78,13 @@ class RoachNet(nn.Module):
     # ------------------------------------------------------------------ pieces
     @staticmethod
     def bev_to_input(bev: torch.Tensor) -> torch.Tensor:
-        """uint8 masks -> [0, 1]; a float BEV (e.g. the student's merged prediction) is taken as already scaled."""
+        """uint8 masks -> [0, 1]; a float BEV (e.g. the student's merged prediction) is taken as already scaled.
+
+        A batch comes out channels-last (the same values, stored channel-fastest): the convs that follow run
+        1.5-1.9x faster so on a CPU (forward + backward of the teacher, bench/teacher.py), mostly the first,
+        whose 15 input channels are too few for the default layout's kernels."""
+        if bev.ndim == 4:
+            bev = bev.contiguous(memory_format=torch.channels_last)  # uint8 first: a quarter of the bytes to move
         # in place: the BEV is the biggest tensor of the forward pass and the copy is the memory-bound part
         return bev.float().mul_(1.0 / 255.0) if bev.dtype == torch.uint8 else bev
 

@@ -62,7 +62,8 @@ class TeacherPolicy:
             out = self.model(torch.from_numpy(np.ascontiguousarray(bev)), torch.from_numpy(measurements),
                              return_taps=True)
         res = {k: out[k].numpy().astype(np.float32, copy=False) for k in ("alpha", "beta", "value")}
-        res["taps"] = {t: out["taps"][t].numpy().astype(np.float32, copy=False) for t in self.taps}
+        # C order: the conv taps come out of the network channels-last (RoachNet.bev_to_input)
+        res["taps"] = {t: np.ascontiguousarray(out["taps"][t].numpy(), dtype=np.float32) for t in self.taps}
         res["native"] = beta_to_native(res["alpha"], res["beta"])
         return res
 
