@@ -238,6 +238,7 @@ class ExperimentConfig:
         if self.teacher.get("choose"):
             self.teacher["choose"] = teacher_choose_section(self.teacher["choose"], self.name,
                                                             self.eval.get("split", "eval"))
+        self.teacher["seeds"] = teacher_seeds_of(self.teacher, self.name)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -290,10 +291,29 @@ def study_teacher_config(exp: dict) -> TeacherTrainConfig:
     """The teacher recipe a study trains: configs/teacher/default.yaml, the experiment's BEV layout, then every key
     of its `teacher:` section (any TeacherTrainConfig field; an unknown key is refused). A section without
     `dagger_rounds` trains no DAgger round (BC only)."""
-    section = {"dagger_rounds": 0, **{k: v for k, v in exp["teacher"].items() if k != "choose"}}
+    section = {"dagger_rounds": 0, **{k: v for k, v in exp["teacher"].items() if k not in ("choose", "seeds")}}
     base = TeacherTrainConfig.from_yaml().to_dict()
     d = merge(base, {"bev_layout": exp.get("bev_layout", base["bev_layout"]), **section})
     return TeacherTrainConfig.from_dict(d, f"experiment {exp.get('name', '?')!r}, teacher section")
+
+
+def teacher_seeds_of(teacher: dict, name: str) -> int:
+    """The experiment's `teacher.seeds`, checked: how many teachers the study trains (the recipe's seed plus 0 to
+    N - 1), the one whose chosen round drives best on the choice split being every row's teacher. More than one
+    needs teacher.choose (a seed is chosen by driving, never on the split the study reports on)."""
+    v = teacher.get("seeds", 1)
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ConfigError(f"experiment {name!r}: teacher.seeds must be an integer >= 1 (got {v!r})")
+    if v > 1 and not teacher.get("choose"):
+        raise ConfigError(f"experiment {name!r}: teacher.seeds: {v} needs teacher.choose (the teacher is chosen "
+                          "among the seeds by driving on the choice split)")
+    return v
+
+
+def teacher_dirs(out: Path, seeds: int) -> list[Path]:
+    """Each teacher's run folder: seed 0 in OUT/teacher (so a study run again with more seeds keeps it), seed k in
+    OUT/teacher-seedk."""
+    return [out / ("teacher" if k == 0 else f"teacher{seed_suffix(k)}") for k in range(seeds)]
 
 
 def distill_schema(exp: dict) -> FrameSchemaConfig:
@@ -357,46 +377,64 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
     clocks.append(clock)
     clock.stage("teacher")
 
-    # 1-2. teacher: expert data, BC, DAgger rounds --------------------------------------------------------------
-    teacher_dir = out / "teacher"
-    teacher = teacher_dir / "teacher.pt"
-    reused = []
+    # 1-2. teacher(s): expert data, BC, DAgger rounds; teacher.seeds > 1: one teacher per seed -----------------
     tcfg = study_teacher_config(exp)
-    if teacher.exists():
-        if not (teacher_dir / "config.yaml").is_file():
-            raise StudyResumeError(f"{teacher_dir} holds no config.yaml, so which recipe made it is unknown; "
-                                   "remove it or choose another --out")
-        saved = TeacherTrainConfig.from_yaml(teacher_dir / "config.yaml").to_dict()
-        _refuse_stale(teacher_dir, {**saved, "scale": first_scale}, {**tcfg.to_dict(), "scale": scale})
-        reused.append(f"teacher {teacher}")
+    n_teachers = int(exp["teacher"].get("seeds", 1))
+    tdirs = teacher_dirs(out, n_teachers)
+    tcfgs = [replace(tcfg, seed=tcfg.seed + k) for k in range(n_teachers)]
+    reused = []
+    for tdir, c in zip(tdirs, tcfgs):
+        if (tdir / "teacher.pt").exists():
+            if not (tdir / "config.yaml").is_file():
+                raise StudyResumeError(f"{tdir} holds no config.yaml, so which recipe made it is unknown; "
+                                       "remove it or choose another --out")
+            saved = TeacherTrainConfig.from_yaml(tdir / "config.yaml").to_dict()
+            _refuse_stale(tdir, {**saved, "scale": first_scale}, {**c.to_dict(), "scale": scale})
+            reused.append(f"teacher {tdir / 'teacher.pt'}")
     (out / "experiment.json").write_text(json.dumps({**exp, "scale": scale}, indent=2))
-    if not teacher.exists():
-        log(f"[1/5] teacher: expert data, behaviour cloning and {tcfg.dagger_rounds} DAgger round(s)")
-        # epochs: round 0 from scratch; each DAgger round warm-starts for dagger_epochs (the teacher recipe)
-        run_dagger(teacher_dir, tcfg, rounds=tcfg.dagger_rounds,
-                   episodes_per_round=_scaled(tcfg.dagger_episodes, scale),
-                   expert_episodes=_scaled(tcfg.expert_episodes, scale), epochs=None,
-                   benchmark=bench, workers=workers, eval_episodes=None, progress=progress, log=log)
-    log(f"teacher: {teacher}")
+    for k, (tdir, c) in enumerate(zip(tdirs, tcfgs)):
+        if not (tdir / "teacher.pt").exists():
+            log(f"[1/5] teacher{f' (seed {c.seed})' if n_teachers > 1 else ''}: expert data, behaviour cloning and "
+                f"{c.dagger_rounds} DAgger round(s)")
+            # epochs: round 0 from scratch; each DAgger round warm-starts for dagger_epochs (the teacher recipe)
+            run_dagger(tdir, c, rounds=c.dagger_rounds, episodes_per_round=_scaled(c.dagger_episodes, scale),
+                       expert_episodes=_scaled(c.expert_episodes, scale), epochs=None,
+                       benchmark=bench, workers=workers, eval_episodes=None, progress=progress, log=log)
+    teacher_dir = tdirs[0]
+    teacher = teacher_dir / "teacher.pt"
+    log(f"teacher: {', '.join(str(d / 'teacher.pt') for d in tdirs)}")
     # the rounds' own collect and train seconds are a floor for the stage (an OUT made before the clock ticked
     # while it ran holds only its last run's time)
-    clock.at_least("teacher", _rounds_seconds(teacher_dir / "rounds.json"))
+    clock.at_least("teacher", sum(_rounds_seconds(d / "rounds.json") for d in tdirs))
 
-    # 2b. the teacher's DAgger round chosen by driving on another split (teacher.choose) -------------------------
+    # 2b. the teacher's DAgger round (and seed) chosen by driving on another split (teacher.choose) --------------
     tchoose = exp["teacher"].get("choose")
     chosen_round = None
     if tchoose:
         clock.stage("teacher_choose")
         n = _scaled(tchoose["episodes"], scale)
-        log(f"[1/5] choosing the teacher's round: {len(teacher_rounds(teacher_dir))} rounds, each driven alone on "
-            f"{n} {bench}/{tchoose['split']} episodes")
-        c = choose_teacher_round(teacher_dir, benchmark=bench, split=tchoose["split"], episodes=n,
-                                 max_steps=exp["eval"].get("max_steps"), use_rule=False, workers=workers,
-                                 progress=progress)
+        by_seed = []
+        for tdir, c in zip(tdirs, tcfgs):
+            log(f"[1/5] choosing the teacher's round{f' (seed {c.seed})' if n_teachers > 1 else ''}: "
+                f"{len(teacher_rounds(tdir))} rounds, each driven alone on {n} {bench}/{tchoose['split']} episodes")
+            ch = choose_teacher_round(tdir, benchmark=bench, split=tchoose["split"], episodes=n,
+                                      max_steps=exp["eval"].get("max_steps"), use_rule=False, workers=workers,
+                                      progress=progress)
+            best = next(r for r in ch["rounds"] if r["round"] == ch["chosen"]["round"])
+            by_seed.append((ch, best["driving_score"]))
+        # the best chosen round over the seeds; a tie goes to the lower seed
+        k = max(range(n_teachers), key=lambda i: (by_seed[i][1]["mean"], -i))
+        c = by_seed[k][0]
+        teacher_dir = tdirs[k]
         chosen_round = {"episodes": n, "split": tchoose["split"], "round": c["chosen"]["round"],
                         "rounds": {str(r["round"]): r["driving_score"] for r in c["rounds"]}}
+        if n_teachers > 1:
+            chosen_round.update(seed=tcfgs[k].seed, folder=teacher_dir.name,
+                                seeds={str(cf.seed): {"round": ch["chosen"]["round"], "driving_score": ds}
+                                       for cf, (ch, ds) in zip(tcfgs, by_seed)})
         teacher = teacher_dir / "chosen.pt"
-        log(f"teacher: round {chosen_round['round']} ({teacher})")
+        log(f"teacher: round {chosen_round['round']}{f' of seed {tcfgs[k].seed}' if n_teachers > 1 else ''} "
+            f"({teacher})")
     clock.stage("distill_data")
 
     # 3. distillation data: teacher + rule drive, sensors and taps logged ----------------------------------------

@@ -268,8 +268,15 @@ def _teacher_choose_text(summary: dict) -> str:
     if not tc:
         return ""
     by_round = ", ".join(f"{r}: {_pct(ds['mean'])}" for r, ds in sorted(tc["rounds"].items(), key=lambda x: int(x[0])))
-    return (f" The teacher of every row is its DAgger round {tc['round']}, the best of its rounds driving alone over "
+    text = (f" The teacher of every row is its DAgger round {tc['round']}, the best of its rounds driving alone over "
             f"{tc['episodes']} episodes of the {tc['split']} split (DS by round: {by_round}).")
+    seeds = tc.get("seeds") or {}
+    if len(seeds) > 1:
+        each = ", ".join(f"seed {sd}: round {v['round']}, {_pct(v['driving_score']['mean'])}"
+                         for sd, v in sorted(seeds.items(), key=lambda x: int(x[0])))
+        text = (text[:-1] + f"; of the {len(seeds)} teachers trained (one per seed), seed {tc['seed']}'s chosen "
+                f"round drove best there ({each}).")
+    return text
 
 
 def _pct(x: float) -> str:

@@ -10,6 +10,7 @@ teacher:
   store_every: 5
   max_episode_steps: 40
   choose: {episodes: 1}       # every round's teacher drives 1 val episode alone; the best is the study's teacher
+  seeds: 2                    # two teachers (seeds 0 and 1), the one whose chosen round drove best is every row's
 distill_data:
   episodes: 2
   max_steps: 30

@@ -1,5 +1,6 @@
 """The study's teacher section: any teacher recipe field, on top of configs/teacher/default.yaml."""
 import pytest
+from pathlib import Path
 
 from distill.pipeline import load_experiment, study_teacher_config
 from distill.teacher.config import TeacherTrainConfig
@@ -13,8 +14,9 @@ def test_teacher_section_overrides_the_recipe_field_by_field():
     cfg = study_teacher_config(exp)
     assert cfg.bev_layout == exp["bev_layout"] != recipe.bev_layout
     assert exp["teacher"]["choose"] == {"episodes": 9, "split": "val"}  # the study's, not the recipe's
+    assert exp["teacher"]["seeds"] == 1  # the study's too: how many teachers it trains
     for key, value in exp["teacher"].items():
-        if key != "choose":
+        if key not in ("choose", "seeds"):
             assert getattr(cfg, key) == value, key
     # what the section leaves out stays the recipe's
     assert (cfg.loss, cfg.target_concentration, cfg.optim) == (recipe.loss, recipe.target_concentration, recipe.optim)
@@ -228,6 +230,22 @@ def test_bad_train_seeds_are_refused_in_one_line(seeds):
     with pytest.raises(ConfigError, match="train.seeds must be an integer >= 1"):
         build(ExperimentConfig, {**exp, "train": {**exp["train"], "seeds": seeds}}, "x")
     assert exp["train"]["seeds"] == 1  # the default: one training per row
+
+
+@pytest.mark.parametrize("teacher,needle", [({"seeds": 0}, "teacher.seeds must be an integer >= 1"),
+                                            ({"seeds": "2"}, "teacher.seeds must be an integer >= 1"),
+                                            ({"seeds": 2, "choose": None}, "teacher.seeds: 2 needs teacher.choose")])
+def test_bad_teacher_seeds_are_refused_in_one_line(teacher, needle):
+    from distill.pipeline import ExperimentConfig, study_teacher_config, teacher_dirs
+    from schemas.config_loader import build
+
+    exp = load_experiment("tiny")
+    with pytest.raises(ConfigError, match=needle):
+        build(ExperimentConfig, {**exp, "teacher": {**exp["teacher"], **teacher}}, "x")
+    one = build(ExperimentConfig, {**exp, "teacher": {**exp["teacher"], "seeds": 1}}, "x").to_dict()
+    # seeds is the study's, not the recipe's: every teacher has the recipe of seed 0 but its seed
+    assert study_teacher_config(one) == study_teacher_config(exp)
+    assert [d.name for d in teacher_dirs(Path("OUT"), 3)] == ["teacher", "teacher-seed1", "teacher-seed2"]
 
 
 def test_a_training_seed_offsets_the_recipes_seed_and_changes_nothing_else(tmp_path):

@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from datatools.store import open_dataset, validate_dataset
+from distill.study_summary import readme_section
 
 from helpers import ROOT
 
@@ -25,7 +26,18 @@ def test_tiny_study_end_to_end(tmp_path):
                        cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     # every artefact the demo promises exists and is real
-    assert (out / "teacher" / "teacher.pt").stat().st_size > 1_000_000  # 1.46 M float32 parameters
+    # teacher.seeds: 2, two teachers (seeds 0 and 1 of the recipe), each its own training
+    teachers = [out / "teacher" / "teacher.pt", out / "teacher-seed1" / "teacher.pt"]
+    assert all(t.stat().st_size > 1_000_000 for t in teachers)  # 1.46 M float32 parameters
+    import torch
+    import yaml
+    from distill.teacher.checkpoint import load_teacher
+
+    assert [yaml.safe_load((t.parent / "config.yaml").read_text())["seed"] for t in teachers] == [0, 1]
+    weights = [load_teacher(t).model.state_dict() for t in teachers]
+    assert not all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    summary = json.loads((out / "study" / "summary.json").read_text())
+    chosen_teacher = out / summary["teacher_choose"]["folder"] / "chosen.pt"
     zarr_root, mcap_root = out / "data" / "distill-zarr", out / "data" / "distill-mcap"
     assert validate_dataset(zarr_root).ok and validate_dataset(mcap_root).ok
     z, m = open_dataset(zarr_root), open_dataset(mcap_root)
@@ -39,10 +51,8 @@ def test_tiny_study_end_to_end(tmp_path):
     run = out / "runs" / "driveadapter"
     ckpt = load_checkpoint(run / "last.pt")
     assert ckpt["step"] > 0 and ckpt["teacher_sha256"] == z.manifest.teacher_sha256
-    assert ckpt["teacher_sha256"] == checkpoint_sha256(out / "teacher" / "teacher.pt")
+    assert ckpt["teacher_sha256"] == checkpoint_sha256(chosen_teacher)
     assert model_from_checkpoint(ckpt).student is not None
-    import yaml
-
     saved = yaml.safe_load((run / "config.yaml").read_text())  # the experiment's train.loss override was applied
     assert saved["loss"]["seg_dice_classes"] == "present" and saved["loss"]["seg_weight"] == 1.0
     steps = [rec["step"] for rec in read_metrics(run / "metrics.jsonl") if rec["split"] == "train"]
@@ -89,8 +99,17 @@ def test_tiny_study_end_to_end(tmp_path):
     assert {k: s["teacher_choose"][k] for k in ("episodes", "split", "round")} == {"episodes": 1, "split": "val",
                                                                                    "round": 0}
     assert list(s["teacher_choose"]["rounds"]) == ["0"]
-    assert open_dataset(out / "data" / "distill-zarr").manifest.teacher_sha256 == checkpoint_sha256(
-        out / "teacher" / "chosen.pt")
+    # ... of the seed whose chosen round drove best on val (a tie: the lower seed)
+    seeds = s["teacher_choose"]["seeds"]
+    assert sorted(seeds) == ["0", "1"] and all(v["round"] == 0 for v in seeds.values())
+    best = max(seeds, key=lambda k: (seeds[k]["driving_score"]["mean"], -int(k)))
+    assert s["teacher_choose"]["seed"] == int(best)
+    assert s["teacher_choose"]["folder"] == ("teacher" if best == "0" else "teacher-seed1")
+    for k, folder in (("0", "teacher"), ("1", "teacher-seed1")):
+        choice = json.loads((out / folder / "choice.json").read_text())
+        assert choice["rounds"][0]["driving_score"] == seeds[k]["driving_score"]
+    assert open_dataset(out / "data" / "distill-zarr").manifest.teacher_sha256 == checkpoint_sha256(chosen_teacher)
+    assert "of the 2 teachers trained (one per seed)" in readme_section(s, "drivekit study")
     assert s["train"]["shared_student"] == {"agent": "student_frozen_teacher", "max_steps": 4,
                                             "sharing": ["driveadapter"]}
     # train.choose: every run kept 2 checkpoints (its last among them), each drove 1 val episode, and the row
@@ -164,7 +183,7 @@ def test_tiny_study_end_to_end(tmp_path):
     summary = json.loads(again.stdout)
     assert summary["out"] == str(out) and [row["agent"] for row in summary["rows"]] == ROWS
     kinds = [x.split(" ")[0] for x in summary["reused"]]
-    assert kinds == ["teacher", "distillation", "MCAP", "trained", "trained", "student-DAgger", "trained",
+    assert kinds == ["teacher", "teacher", "distillation", "MCAP", "trained", "trained", "student-DAgger", "trained",
                      "student-DAgger", "trained"] + ["closed-loop"] * 6, summary["reused"]
     assert (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns == before  # nothing trained again
     assert json.loads((out / "study" / "summary.json").read_text())["agents"] == s["agents"]
