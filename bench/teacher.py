@@ -72,23 +72,25 @@ def forward_figures(teacher, base, repeat: int) -> list[tuple]:
     return rows
 
 
-def train_figures(teacher, base, repeat: int) -> list[tuple]:
-
+def train_rate(model, batch: int, layout: str, repeat: int) -> float:
+    """Frames/s of a BC training step (forward, the recipe's loss, backward, AdamW) on one batch of `batch`."""
     cfg = TeacherTrainConfig()
-    bev, meas = inputs(64, teacher.layout.name)
-    label = torch.rand(64, 2) * 2 - 1
-    out = []
-    for model in (base, teacher):
-        opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    bev, meas = inputs(batch, layout)
+    label = torch.rand(batch, 2) * 2 - 1
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
 
-        def step():
-            o = model(bev, meas)
-            loss = bc_loss(o["alpha"], o["beta"], label, cfg)["loss"]
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+    def step():
+        o = model(bev, meas)
+        loss = bc_loss(o["alpha"], o["beta"], label, cfg)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
 
-        out.append(64 / timed(step, repeat))
+    return batch / timed(step, repeat)
+
+
+def train_figures(teacher, base, repeat: int) -> list[tuple]:
+    out = [train_rate(model, 64, teacher.layout.name, repeat) for model in (base, teacher)]
     return [("train step batch 64 (frames/s)", out[0], out[1])]
 
 
@@ -105,23 +107,11 @@ def memory_format_figures(teacher: RoachNet, repeat: int, rounds: int = 3) -> li
     each the median of `rounds` interleaved measurements."""
     before = ContiguousInput(teacher.layout)
     before.load_state_dict(teacher.state_dict())
-    cfg = TeacherTrainConfig()
     got = {("train", k): [] for k in (0, 1)} | {("forward", k): [] for k in (0, 1)}
     for _ in range(rounds):
         for k, model in enumerate((before, teacher)):
-            bev, meas = inputs(32, teacher.layout.name)
-            label = torch.rand(32, 2) * 2 - 1
-            opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-
-            def step():
-                o = model(bev, meas)
-                loss = bc_loss(o["alpha"], o["beta"], label, cfg)["loss"]
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-
             model.train()
-            got[("train", k)].append(32 / timed(step, repeat))
+            got[("train", k)].append(train_rate(model, 32, teacher.layout.name, repeat))
             bev64, meas64 = inputs(64, teacher.layout.name)
             model.eval()
             with torch.inference_mode():
