@@ -30,7 +30,7 @@ from distill.choose import choose_checkpoint, choose_teacher_round, kept_checkpo
 from distill.config import DistillConfig
 from distill.evaluate import EvalResult, evaluate_policy, markdown_table
 from distill.student_dagger import collect_student_dagger, student_dagger_runs
-from distill.study_summary import SDAGGER_ROW, build_summary, load_episode_scores, write_results
+from distill.study_summary import SDAGGER_ROW, build_summary, load_episode_scores, seed_suffix, write_results
 from distill.teacher.checkpoint import checkpoint_sha256
 from distill.teacher.config import TeacherTrainConfig
 from distill.teacher.dagger import run_dagger
@@ -182,11 +182,6 @@ def seeds_of(tr: dict, name: str) -> int:
     return v
 
 
-def seed_suffix(seed: int) -> str:
-    """What a run folder, an eval folder and a row's run name add for training seed `seed` (seed 0: nothing, so a
-    one-seed study's layout is what it always was)."""
-    return f"-seed{seed}" if seed else ""
-
 
 def keep_every(steps: int, checkpoints: int) -> int:
     """The keep_every that gives a run of `steps` about `checkpoints` evenly spaced kept checkpoints, the last
@@ -313,7 +308,7 @@ def teacher_seeds_of(teacher: dict, name: str) -> int:
 def teacher_dirs(out: Path, seeds: int) -> list[Path]:
     """Each teacher's run folder: seed 0 in OUT/teacher (so a study run again with more seeds keeps it), seed k in
     OUT/teacher-seedk."""
-    return [out / ("teacher" if k == 0 else f"teacher{seed_suffix(k)}") for k in range(seeds)]
+    return [out / f"teacher{seed_suffix(k)}" for k in range(seeds)]
 
 
 def distill_schema(exp: dict) -> FrameSchemaConfig:
@@ -392,7 +387,7 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
             _refuse_stale(tdir, {**saved, "scale": first_scale}, {**c.to_dict(), "scale": scale})
             reused.append(f"teacher {tdir / 'teacher.pt'}")
     (out / "experiment.json").write_text(json.dumps({**exp, "scale": scale}, indent=2))
-    for k, (tdir, c) in enumerate(zip(tdirs, tcfgs)):
+    for tdir, c in zip(tdirs, tcfgs):
         if not (tdir / "teacher.pt").exists():
             log(f"[1/5] teacher{f' (seed {c.seed})' if n_teachers > 1 else ''}: expert data, behaviour cloning and "
                 f"{c.dagger_rounds} DAgger round(s)")

@@ -403,6 +403,12 @@ def plot_ds(summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def seed_suffix(seed: int) -> str:
+    """What a run folder, an eval folder and a row's run name add for training seed `seed` (seed 0: nothing, so a
+    one-seed study's layout is what it always was)."""
+    return f"-seed{seed}" if seed else ""
+
+
 EPISODES_FILE = "episodes.jsonl"  # every row's per-episode scores, beside summary.json
 
 

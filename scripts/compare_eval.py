@@ -31,7 +31,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from distill.study_summary import (EPISODES_FILE, METRICS, _pct, agent_summary, load_episode_scores,  # noqa: E402
-                                   load_row_runs, paired_delta, paired_delta_runs, row_names)
+                                   load_row_runs, paired_delta, paired_delta_runs, row_names, seed_suffix)
 
 
 def delta_table(deltas: dict, names: list[str]) -> list[str]:
@@ -59,7 +59,7 @@ def load_arm(refs: list[str]) -> tuple[list[list], list[str]]:
             if not found:
                 sys.exit(f"{folder}: no row {row!r} in {EPISODES_FILE} (it holds {', '.join(row_names(folder))})")
             runs += found
-            labels += [row if k == 0 else f"{row}-seed{k}" for k in range(len(found))]
+            labels += [row + seed_suffix(k) for k in range(len(found))]
         else:
             scores = load_episode_scores(ref)
             if not scores:
