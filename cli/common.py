@@ -13,6 +13,7 @@ import sys
 
 import typer
 from rich.console import Console, ConsoleDimensions
+from schemas.config_loader import ConfigError
 from schemas.errors import DrivekitError, NotFoundError, StorageFullError, one_line
 
 # wide enough that no table column is ever cut when stdout is a pipe or a file
@@ -187,4 +188,33 @@ def print_choice(res: dict, run: str, key: str, agent: str) -> None:
     s = res["settings"]
     console.print(f"chose {key} {res['chosen'][key]} of {run} on {s['benchmark']}/{s['split']}: {run}/chosen.pt "
                   f"(drive it as {agent}:{run}/chosen.pt); {run}/choice.json, {run}/choice.png",
+                  highlight=False, soft_wrap=True)
+
+
+def training_seeds(runs: list[str]) -> dict[int, str]:
+    """`drivekit distill choose-training`'s runs as {seed: run}: RUN is seed = its position, SEED=RUN names it."""
+    out: dict[int, str] = {}
+    for i, r in enumerate(runs):
+        seed, sep, path = r.partition("=")
+        if sep and seed.isdigit():
+            k, run = int(seed), path
+        else:
+            k, run = i, r
+        if k in out:
+            raise ConfigError(f"seed {k} is given twice ({out[k]} and {run})")
+        out[k] = run
+    return out
+
+
+def print_training_choice(res: dict, out: str) -> None:
+    """A training choice (distill/choose.py): a line per seed, then the chosen run."""
+    for r in res["seeds"]:
+        ds = r["driving_score"]
+        mark = "  <- chosen" if r["seed"] == res["chosen"]["seed"] else ""
+        console.print(f"seed {r['seed']:>3}: DS {100 * ds['mean']:5.1f} [{100 * ds['ci95'][0]:.1f}, "
+                      f"{100 * ds['ci95'][1]:.1f}] over {r['episodes']} episodes, {r['run']}{mark}",
+                      highlight=False, soft_wrap=True)
+    s = res["settings"]
+    console.print(f"chose seed {res['chosen']['seed']} on {s['benchmark']}/{s['split']}: {res['chosen']['run']} "
+                  f"(drive it as distill:{res['chosen']['run']}); {out}/choice.json, {out}/choice.png",
                   highlight=False, soft_wrap=True)

@@ -5,7 +5,7 @@ from typing import Optional
 
 import typer
 
-from cli.common import console, handle_errors, print_choice, show_progress
+from cli.common import console, handle_errors, print_choice, print_training_choice, show_progress, training_seeds
 
 
 def register(app: typer.Typer) -> None:
@@ -147,6 +147,29 @@ def register(app: typer.Typer) -> None:
         res = choose_checkpoint(run, benchmark=benchmark, split=split, episodes=episodes, max_steps=max_steps,
                                 use_rule=rule, workers=workers, progress=show_progress(quiet))
         print_choice(res, run, "step", "distill")
+
+    @distill.command("choose-training")
+    @handle_errors
+    def choose_training_cmd(
+        runs: list[str] = typer.Argument(..., help="run folders (or checkpoints) of one recipe, seed 0 first: "
+                                         "RUN's position is its seed unless given as SEED=RUN"),
+        out: str = typer.Option(..., "--out", help="folder for each seed's episodes, choice.json and choice.png"),
+        benchmark: str = typer.Option("default", help="benchmark name (configs/benchmarks/NAME.yaml)"),
+        split: str = typer.Option("val", help="benchmark split to choose on (never the one you report: eval)"),
+        episodes: int = typer.Option(18, min=1, help="episodes per training"),
+        max_steps: Optional[int] = typer.Option(450, "--max-steps", min=1, help="cap on policy steps per episode"),
+        rule: bool = typer.Option(False, "--rule/--no-rule", help="apply the safety rule while choosing"),
+        workers: int = typer.Option(1, min=1, help="simulator processes"),
+        quiet: bool = typer.Option(False, help="no progress bar"),
+    ) -> None:
+        """Drive each training closed loop on the same episodes and name the best (mean DS; the lower seed on a tie)."""
+        # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
+        from distill.choose import choose_training
+
+        by_seed = training_seeds(runs)
+        res = choose_training(out, by_seed, benchmark=benchmark, split=split, episodes=episodes, max_steps=max_steps,
+                              use_rule=rule, workers=workers, progress=show_progress(quiet))
+        print_training_choice(res, out)
 
     @distill.command("bypass-adapters")
     @handle_errors

@@ -20,6 +20,12 @@ A teacher run of `drivekit teacher dagger` is chosen among the same way, by DAgg
 (`choose_teacher_round`): each round's round<r>/teacher.pt drives (alone, without the rule, by default) in
 RUN/choice/round-<r>/, RUN/choice.json lists the rounds, and RUN/chosen.pt is the best round's teacher
 (`teacher:RUN/chosen.pt`; RUN/teacher.pt stays the last round's).
+
+Trainings of one recipe that differ only in their seed can drive very differently (on the study's benchmark the
+same recipe's three trainings drove 30 to 75 DS), so `choose_training` chooses among them the same way, by seed
+(`drivekit distill choose-training RUN...`, the study's `train.choose_seed`): OUT/seed-k/ holds seed k's
+episodes, OUT/choice.json every seed's DS and the chosen seed (the lower seed on a tie), OUT/choice.png the
+figure; nothing is copied, the chosen run is the agent.
 """
 from __future__ import annotations
 
@@ -88,12 +94,50 @@ def choose_teacher_round(run: str | os.PathLike, *, benchmark: str = "default", 
                    max_steps=max_steps, use_rule=use_rule, workers=workers, progress=progress)
 
 
-def _refuse(root: Path, split: str) -> None:
+def _refuse_reported(split: str, what: str = "checkpoint") -> None:
     if split == REPORTED_SPLIT:
-        raise ChooseError(f"refusing to choose on the {REPORTED_SPLIT!r} split: a checkpoint chosen on the "
+        raise ChooseError(f"refusing to choose on the {REPORTED_SPLIT!r} split: a {what} chosen on the "
                           "episodes a figure is reported on makes that figure optimistic; choose on 'val'")
+
+
+def _refuse(root: Path, split: str) -> None:
+    _refuse_reported(split)
     if not root.is_dir():
         raise NotFoundError(f"run folder {root} not found")
+
+
+def _settings_checked(record: Path, settings: dict, again: str) -> None:
+    """Refuse a choice record made with other settings than `settings` (`again`: what to remove to start over)."""
+    if record.is_file():
+        before = json.loads(record.read_text()).get("settings")
+        if before != settings:
+            diff = sorted(k for k in settings if (before or {}).get(k) != settings[k])
+            raise ChooseError(f"{record} holds a choice made with other settings (differs in {', '.join(diff)}); "
+                              f"choose with the same ones or remove {again}")
+
+
+def _drive_each(candidates, *, key: str, folder, record: Path, settings: dict, benchmark: str, split: str,
+                episodes: int, max_steps: int | None, use_rule: bool, workers: int, progress: bool) -> list[dict]:
+    """Drive each candidate (n, policy factory, fields of its row) into folder(n) unless its episodes are all there,
+    and record every candidate's DS, RC, outcomes in `record` as it finishes (a killed choice keeps what it
+    measured); returns the rows."""
+    # deferred: the simulator, torch and the agent load only when a choice is made
+    from .evaluate import evaluate_policy
+
+    rows = []
+    for n, factory, fields in candidates:
+        out = folder(n)
+        if not _complete(out, episodes):
+            evaluate_policy(factory, benchmark, split, use_rule=use_rule, workers=workers, episodes=episodes,
+                            max_steps=max_steps, out_dir=out, progress=progress, agent_name=f"{key} {n}")
+        s = agent_summary(load_episode_scores(out))
+        rows.append({key: n, **fields, "episodes": s["episodes"],
+                     "driving_score": s["driving_score"], "route_completion": s["route_completion"],
+                     "successes": s["successes"], "collisions": s["collisions"], "off_road": s["off_road"],
+                     "stuck": s["stuck"]})
+        atomic_write_bytes(record, json.dumps({"settings": settings, f"{key}s": rows, "chosen": None},
+                                              indent=2).encode())
+    return rows
 
 
 def _choose(root: Path, find, policy, *, key: str, none: str, benchmark: str, split: str, episodes: int,
@@ -102,9 +146,6 @@ def _choose(root: Path, find, policy, *, key: str, none: str, benchmark: str, sp
     when it lists nothing) unless its episodes are all in ROOT/choice/<key>-n/, record each in ROOT/choice.json as
     it finishes, copy the best to ROOT/chosen.pt. `key`: what n counts ("step" of a training run, "round" of a
     teacher's DAgger)."""
-    # deferred: the simulator, torch and the agent load only when a choice is made
-    from .evaluate import evaluate_policy
-
     _refuse(root, split)
     candidates = find(root)
     if not candidates:
@@ -113,31 +154,60 @@ def _choose(root: Path, find, policy, *, key: str, none: str, benchmark: str, sp
     settings = {"benchmark": benchmark, "split": split, "episodes": episodes, "max_steps": max_steps,
                 "use_rule": use_rule}
     record = root / "choice.json"
-    if record.is_file():
-        before = json.loads(record.read_text()).get("settings")
-        if before != settings:
-            diff = sorted(k for k in settings if (before or {}).get(k) != settings[k])
-            raise ChooseError(f"{record} holds a choice made with other settings (differs in {', '.join(diff)}); "
-                              f"choose with the same ones or remove {record} and {root / 'choice'}")
-    rows = []
-    for n, path in candidates:
-        out = root / "choice" / (f"step-{n:06d}" if key == "step" else f"{key}-{n}")
-        if not _complete(out, episodes):
-            evaluate_policy(policy(path), benchmark, split, use_rule=use_rule, workers=workers, episodes=episodes,
-                            max_steps=max_steps, out_dir=out, progress=progress, agent_name=f"{key} {n}")
-        s = agent_summary(load_episode_scores(out))
-        rows.append({key: n, "checkpoint": str(path.relative_to(root)), "episodes": s["episodes"],
-                     "driving_score": s["driving_score"], "route_completion": s["route_completion"],
-                     "successes": s["successes"], "collisions": s["collisions"], "off_road": s["off_road"],
-                     "stuck": s["stuck"]})
-        # written after every one: a killed choice keeps what it measured (and is refused with other settings)
-        atomic_write_bytes(record, json.dumps({"settings": settings, plural: rows, "chosen": None},
-                                              indent=2).encode())
+    _settings_checked(record, settings, f"{record} and {root / 'choice'}")
+    rows = _drive_each([(n, policy(path), {"checkpoint": str(path.relative_to(root))}) for n, path in candidates],
+                       key=key, folder=lambda n: root / "choice" / (f"step-{n:06d}" if key == "step" else f"{key}-{n}"),
+                       record=record, settings=settings, benchmark=benchmark, split=split, episodes=episodes,
+                       max_steps=max_steps, use_rule=use_rule, workers=workers, progress=progress)
     best = max(rows, key=lambda r: (r["driving_score"]["mean"], r[key]))
     chosen = root / "chosen.pt"
     atomic_write_bytes(chosen, (root / best["checkpoint"]).read_bytes())
     result = {"settings": settings, plural: rows, "chosen": {key: best[key], "checkpoint": best["checkpoint"],
                                                              "path": chosen.name}}
+    atomic_write_bytes(record, json.dumps(result, indent=2).encode())
+    plot_choice(result, root / "choice.png", title=root.name)
+    return result
+
+
+def choose_training(out: str | os.PathLike, runs: dict[int, str | os.PathLike], *, benchmark: str = "default",
+                    split: str = "val", episodes: int = 18, max_steps: int | None = 450, use_rule: bool = False,
+                    workers: int = 1, progress: bool = True) -> dict:
+    """Choose among trainings of one recipe ({seed: run folder or checkpoint}) by driving: each drives `episodes`
+    episodes of `split` (alone by default) in OUT/seed-k/, the highest mean DS wins (the lower seed on a tie), and
+    OUT/choice.json holds every seed's DS with its 95% interval, the checkpoint's sha256 and the chosen seed
+    (OUT/choice.png draws them). A seed whose episodes are all there is not driven again; a record of other
+    settings, or of a seed whose weights have changed since, is refused rather than mixed in."""
+    # deferred: torch and the agent load only when a choice is made
+    from .agent import DistillAgent
+    from .checkpoint import agent_sha256
+
+    root = Path(out)
+    _refuse_reported(split, "training")
+    runs = {int(seed): run for seed, run in runs.items()}
+    if not runs:
+        raise ChooseError(f"no training to choose among for {root}")
+    for seed, run in runs.items():
+        if not Path(run).exists():
+            raise NotFoundError(f"training run {run} (seed {seed}) not found")
+    root.mkdir(parents=True, exist_ok=True)
+    settings = {"benchmark": benchmark, "split": split, "episodes": episodes, "max_steps": max_steps,
+                "use_rule": use_rule}
+    record = root / "choice.json"
+    _settings_checked(record, settings, str(root))
+    shas = {seed: agent_sha256(run) for seed, run in runs.items()}
+    if record.is_file():
+        for r in json.loads(record.read_text()).get("seeds", []):
+            seed = r["seed"]
+            if seed in shas and r.get("sha256") != shas[seed]:
+                raise ChooseError(f"{record}: seed {seed} was driven with other weights than {runs[seed]} holds "
+                                  f"now; remove {root / f'seed-{seed}'} and {record} to drive it again")
+    rows = _drive_each([(seed, functools.partial(DistillAgent, str(run), num_threads=1),
+                         {"run": str(run), "sha256": shas[seed]}) for seed, run in sorted(runs.items())],
+                       key="seed", folder=lambda n: root / f"seed-{n}", record=record, settings=settings,
+                       benchmark=benchmark, split=split, episodes=episodes, max_steps=max_steps, use_rule=use_rule,
+                       workers=workers, progress=progress)
+    best = max(rows, key=lambda r: (r["driving_score"]["mean"], -r["seed"]))
+    result = {"settings": settings, "seeds": rows, "chosen": {"seed": best["seed"], "run": best["run"]}}
     atomic_write_bytes(record, json.dumps(result, indent=2).encode())
     plot_choice(result, root / "choice.png", title=root.name)
     return result
@@ -150,7 +220,7 @@ def plot_choice(result: dict, path: Path, title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    key = "round" if "rounds" in result else "step"
+    key = "round" if "rounds" in result else "seed" if "seeds" in result else "step"
     steps = result[f"{key}s"]
     x = [r[key] for r in steps]
     y = [100 * r["driving_score"]["mean"] for r in steps]
@@ -164,8 +234,8 @@ def plot_choice(result: dict, path: Path, title: str = "") -> None:
                 linestyle="none", label=f"chosen: {key} {c[key]}")
         ax.legend(loc="best")
     s = result["settings"]
-    ax.set_xlabel("training step" if key == "step" else "DAgger round")
-    if key == "round":
+    ax.set_xlabel({"step": "training step", "round": "DAgger round", "seed": "training seed"}[key])
+    if key != "step":
         ax.set_xticks(x)
     ax.set_ylabel(f"DS on {s['benchmark']}/{s['split']} (%)")
     ax.set_title(f"{title} ({steps[0]['episodes']} episodes per {key}, 95% CI)" if steps else title, fontsize=9)

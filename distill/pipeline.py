@@ -26,7 +26,7 @@ from datatools.store.convert import convert_dataset
 from datatools.store.location import DatasetLocation
 from distill.agents import agent_factory  # the same agent specs as `drivekit eval`
 from distill.checkpoint import agent_sha256, load_checkpoint
-from distill.choose import choose_checkpoint, choose_teacher_round, kept_checkpoints, teacher_rounds
+from distill.choose import choose_checkpoint, choose_teacher_round, choose_training, kept_checkpoints, teacher_rounds
 from distill.config import DistillConfig
 from distill.evaluate import EvalResult, evaluate_policy, markdown_table
 from distill.student_dagger import collect_student_dagger, student_dagger_runs
@@ -166,6 +166,17 @@ def choose_section(c: dict, name: str, eval_split: str) -> dict:
     return _choice_section(c, "train.choose", ("checkpoints", "episodes"), "checkpoint", name, eval_split)
 
 
+def choose_seed_section(c: dict, seeds: int, name: str, eval_split: str) -> dict:
+    """The experiment's `train.choose_seed:` section, checked: every training of a student row (train.seeds, at
+    least 2) drives `episodes` episodes of `split` (default val) alone, and the row is evaluated with the best one
+    only (distill/choose.py choose_training). The split the study reports on is refused."""
+    out = _choice_section(c, "train.choose_seed", ("episodes",), "training", name, eval_split)
+    if seeds < 2:
+        raise ConfigError(f"experiment {name!r}: train.choose_seed needs train.seeds >= 2 (got {seeds}): there is "
+                          "no training to choose among")
+    return out
+
+
 def teacher_choose_section(c: dict, name: str, eval_split: str) -> dict:
     """The experiment's `teacher.choose:` section, checked: after the DAgger rounds every round's teacher drives
     alone on `episodes` episodes of `split` (default val) and the best round is the study's teacher
@@ -228,6 +239,9 @@ class ExperimentConfig:
         self.train["seeds"] = seeds_of(self.train, self.name)
         if self.train.get("choose"):
             self.train["choose"] = choose_section(self.train["choose"], self.name, self.eval.get("split", "eval"))
+        if self.train.get("choose_seed"):
+            self.train["choose_seed"] = choose_seed_section(self.train["choose_seed"], self.train["seeds"], self.name,
+                                                            self.eval.get("split", "eval"))
         if self.eval.get("pairs") is not None:
             self.eval["pairs"] = eval_pairs_section(self.eval["pairs"], self)
         if self.teacher.get("choose"):
@@ -367,6 +381,9 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
         if (out / "experiment.json").is_file() else scale
     workers = int(workers or exp.get("workers", 1))
     bench = exp["benchmark"]
+    if exp["train"].get("choose_seed"):  # `--seeds` sets train.seeds after the experiment was loaded
+        choose_seed_section(exp["train"]["choose_seed"], int(exp["train"].get("seeds", 1)), exp["name"],
+                            exp["eval"].get("split", "eval"))
     # seconds per stage, summed over every run into OUT, killed ones included (a stage skipped on resume adds ~0)
     clock = StageClock(out / "stages.json")
     clocks.append(clock)
@@ -494,31 +511,64 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
                 + (f", {parallel} at a time" if parallel > 1 else "")
                 + (f", its student {Path(student_from[s][name]).name}'s, frozen" if name in sharing else ""))
         _train_agents(jobs, parallel, log, t_start)
-    clock.stage("student_dagger" if exp.get("student_dagger") else "eval")
 
-    # 4b. student DAgger: the listed agents drive, the teacher labels, each is trained again ---------------------
-    if exp.get("student_dagger"):
-        runs.update(_student_dagger_stage(exp, out, runs, zarr_root, teacher, sha, student_from, scale=scale,
-                                          workers=workers, progress=progress, log=log, reused=reused, t_start=t_start))
-        clock.stage("eval")
-
-    # 4c. each run's checkpoint chosen by driving on another split (train.choose) --------------------------------
     ev = exp["eval"]
-    choose = tr.get("choose")
+    choose, pick = tr.get("choose"), tr.get("choose_seed")
     n_choose = _scaled(choose["episodes"], scale) if choose else 0
     chosen: dict = {}
+
+    def choose_checkpoints(run_dirs) -> None:
+        """train.choose: each run's checkpoint chosen by driving on another split (those not chosen yet)."""
+        for run in run_dirs:
+            if Path(run).name in chosen:
+                continue
+            log(f"[4/5] choosing {Path(run).name}'s checkpoint: {len(kept_checkpoints(run))} kept, each driven on "
+                f"{n_choose} {bench}/{choose['split']} episodes")
+            c = choose_checkpoint(run, benchmark=bench, split=choose["split"], episodes=n_choose,
+                                  max_steps=ev.get("max_steps"), use_rule=False, workers=workers, progress=progress)
+            chosen[Path(run).name] = c["chosen"]["step"]  # by run: NAME for seed 0, NAME-seedk
+            log(f"      chose step {chosen[Path(run).name]} of {Path(run).name}")
+
+    def weights(run) -> Path:  # what a run drives: its chosen checkpoint with train.choose, else its own
+        return Path(run) / "chosen.pt" if choose else Path(run)
+
+    # {row: [(training seed, run folder)]}: the runs each row drives in the closed loop
+    evaluated = {name: list(enumerate(runs[name])) for name in exp["agents"]}
+
+    # 4a. train.choose_seed: each row's trainings drive on another split, only the best is evaluated -------------
+    picked: dict = {}
+    n_pick = _scaled(pick["episodes"], scale) if pick else 0
+    if pick:
+        if choose:
+            clock.stage("choose")
+            choose_checkpoints([r for name in exp["agents"] for r in runs[name]])
+        clock.stage("choose_training")
+        for name in exp["agents"]:
+            log(f"[4/5] choosing {row_name(name)}'s training: {len(runs[name])} seeds, each driven on {n_pick} "
+                f"{bench}/{pick['split']} episodes")
+            c = choose_training(out / "choice" / name, {k: weights(r) for k, r in enumerate(runs[name])},
+                                benchmark=bench, split=pick["split"], episodes=n_pick, max_steps=ev.get("max_steps"),
+                                use_rule=False, workers=workers, progress=progress)
+            k = c["chosen"]["seed"]
+            picked[name] = {"seed": k, "driving_score": {str(r["seed"]): r["driving_score"] for r in c["seeds"]}}
+            evaluated[name] = [(k, runs[name][k])]
+            log(f"      chose seed {k} ({Path(runs[name][k]).name})")
+
+    # 4b. student DAgger: the listed agents drive, the teacher labels, each is trained again (with
+    # train.choose_seed: from the chosen training only) -----------------------------------------------------------
+    if exp.get("student_dagger"):
+        clock.stage("student_dagger")
+        made = _student_dagger_stage(exp, out, runs, zarr_root, teacher, sha, student_from,
+                                     {name: [k for k, _ in evaluated[name]] for name in exp["agents"]}, scale=scale,
+                                     workers=workers, progress=progress, log=log, reused=reused, t_start=t_start)
+        runs.update({row: [r for _, r in v] for row, v in made.items()})
+        evaluated.update(made)
+
+    # 4c. each evaluated run's checkpoint chosen by driving on another split (train.choose) ----------------------
     if choose:
         clock.stage("choose")
-        for name, row_runs in runs.items():
-            for run in row_runs:
-                log(f"[4/5] choosing {row_name(name)}'s checkpoint ({Path(run).name}): {len(kept_checkpoints(run))} "
-                    f"kept, each driven on {n_choose} {bench}/{choose['split']} episodes")
-                c = choose_checkpoint(run, benchmark=bench, split=choose["split"], episodes=n_choose,
-                                      max_steps=ev.get("max_steps"), use_rule=False, workers=workers,
-                                      progress=progress)
-                chosen[Path(run).name] = c["chosen"]["step"]  # by run: NAME for seed 0, NAME-seedk
-                log(f"      chose step {chosen[Path(run).name]} of {Path(run).name}")
-        clock.stage("eval")
+        choose_checkpoints([r for v in evaluated.values() for _, r in v])
+    clock.stage("eval")
 
     # 5. closed loop -------------------------------------------------------------------------------------------
     eval_dir = out / "eval"
@@ -526,25 +576,25 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
     n_eval = _scaled(ev["episodes"], scale)
 
     specs = []
-    # (row, [agent spec of each run: one for a reference row, one per training seed for a student], rule); run k of
-    # a row drives into eval/ROW (k = 0) or eval/ROW-seedk
+    # (row, [(training seed, agent spec) of each run it drives: one for a reference row, one per training seed for
+    # a student, or the chosen one with train.choose_seed], rule); seed k's run drives into eval/ROW (k = 0) or
+    # eval/ROW-seedk
     for ref in ev.get("reference_agents", []):
         if ref == "expert":
-            specs.append(("expert", ["expert"], True))
+            specs.append(("expert", [(0, "expert")], True))
         elif ref == "teacher":
-            specs.append(("teacher", [f"teacher:{teacher}"], False))
+            specs.append(("teacher", [(0, f"teacher:{teacher}")], False))
         elif ref == "teacher+rule":
-            specs.append(("teacher+rule", [f"teacher:{teacher}"], True))
+            specs.append(("teacher+rule", [(0, f"teacher:{teacher}")], True))
     agent_rule = bool(ev.get("agent_rule", False))
     # with train.choose a row drives its chosen checkpoint, else the run's own (best.pt, else last.pt)
-    drives = {name: [f"distill:{Path(run) / 'chosen.pt' if choose else run}" for run in row_runs]
-              for name, row_runs in runs.items()}
+    drives = {name: [(k, f"distill:{weights(run)}") for k, run in row_runs] for name, row_runs in evaluated.items()}
     specs += [(name, drives[name], agent_rule) for name in runs]
     # agents also evaluated with the rule on top (row NAME+rule), e.g. DriveAdapter + rule as in the paper's Table 1
     specs += [(f"{name}+rule", drives[name], True) for name in ev.get("agents_with_rule", []) if name in runs]
 
     for row, agent_specs, rule in specs:
-        for s, spec in enumerate(agent_specs):
+        for s, spec in agent_specs:
             folder = eval_dir / f"{row}{seed_suffix(s)}"
             done = folder / "summary.json"
             if done.exists():  # a resumed study keeps the rows it already evaluated
@@ -556,12 +606,12 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
                                               videos=[{"path": str(v)} for v in vids]))
                     reused.append(f"closed-loop results {folder}")
                     continue
-            name = row_name(row) + (f" (seed {s})" if len(agent_specs) > 1 else "")
+            name = row_name(row) + (f" (seed {s})" if len(agent_specs) > 1 or s else "")
             log(f"[4/5] closed loop: {name} ({'with' if rule else 'without'} rule), {n_eval} episodes")
             factory, _ = agent_factory(spec)
             r = evaluate_policy(factory, bench, ev.get("split", "eval"), use_rule=rule, workers=workers,
                                 episodes=n_eval, max_steps=ev.get("max_steps"), out_dir=folder, progress=progress,
-                                agent_name=name, videos=int(ev.get("videos", 0)) if row in exp["agents"] and s == 0 else 0)
+                                agent_name=name, videos=int(ev.get("videos", 0)) if row in exp["agents"] and (s, spec) == agent_specs[0] else 0)
             results.append(r)
     clock.stop()
     stages = clock.stages
@@ -576,7 +626,7 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
     # figures with intervals: summary.json, results.md, ds.png (results_dir: also a copy to commit) ---------------
 
     rows = [(row, row_name(row), rule, [load_episode_scores(eval_dir / f"{row}{seed_suffix(s)}")
-                                        for s in range(len(agent_specs))])
+                                        for s, _ in agent_specs])
             for row, agent_specs, rule in specs]
     meta = {"experiment": exp["name"], "benchmark": bench, "split": ev.get("split", "eval"), "scale": scale,
             "git_sha": _git_sha(), "machine": _machine(), "wall_time_s": round(sum(stages.values()), 1),
@@ -589,6 +639,7 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
                                           "sharing": sorted(sharing)} if tr.get("shared_student") else None),
                       "choose": ({**choose, "episodes": n_choose, "chosen_step": chosen}
                                  if choose else None),
+                      "choose_seed": ({**pick, "episodes": n_pick, "chosen": picked} if pick else None),
                       "ema_decay": float((tr.get("optim") or {}).get("ema_decay") or 0.0) or None},
             "teacher_choose": chosen_round,
             "student_dagger_config": ({**exp["student_dagger"], "episodes": _scaled(exp["student_dagger"]["episodes"], scale)}
@@ -686,20 +737,19 @@ def _trained(run_dir: Path, name: str, tr: dict, steps: int, sha: str, data: Pat
 
 
 def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, teacher: Path, sha: str,
-                          student_from: dict, *, scale: float, workers: int, progress: bool, log, reused: list,
-                          t_start: float) -> dict:
+                          student_from: dict, row_seeds: dict, *, scale: float, workers: int, progress: bool, log,
+                          reused: list, t_start: float) -> dict:
     """Rounds of DAgger for trained students (distill/student_dagger.py). Round k of agent NAME: the run of round
     k - 1 (round 0: the agent itself) drives `episodes` train-split episodes (the teacher + rule on `teacher_prob`
     of the steps), the teacher labels them, and they join a copy of round k - 1's dataset
     (OUT/data/sdagger-NAME-rK-zarr, round 0: the distillation data); NAME's study recipe is then trained from
     scratch on that copy into OUT/runs/NAME+sdaggerK, a results row of its own; with a shared student
     (`student_from`: {seed: shared_students}) a round's run starts from it, as its agent's did. With several
-    training seeds each seed's run has rounds of its own (data sdagger-NAME-seedS-rK-zarr, run
-    NAME+sdaggerK-seedS). Returns {row: [run folder of each seed]}."""
+    training seeds each seed of `row_seeds[NAME]` (every seed, or the one train.choose_seed chose) has rounds of its
+    own (data sdagger-NAME-seedS-rK-zarr, run NAME+sdaggerK-seedS). Returns {row: [(seed, run folder)]}."""
     sd, tr, bench = exp["student_dagger"], exp["train"], exp["benchmark"]
     episodes = _scaled(sd["episodes"], scale)
     n_base = open_dataset(zarr_root).episodes.num_rows
-    seeds = range(int(tr.get("seeds", 1)))
 
     def where(name: str, k: int, seed: int) -> tuple[Path, Path]:
         return (out / "data" / f"sdagger-{name}{seed_suffix(seed)}-r{k}-zarr",
@@ -709,7 +759,7 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
         return {"round": k, "episodes": episodes, "teacher_prob": sd["teacher_prob"]}
 
     # before any work: refuse the rounds' data and runs that another experiment made
-    for name, seed in ((n, s) for n in sd["agents"] for s in seeds):
+    for name, seed in ((n, s) for n in sd["agents"] for s in row_seeds[n]):
         rounds = [where(name, k, seed) for k in range(1, sd["rounds"] + 1)]
         students = {agent_sha256(p) for p in [Path(runs[name][seed])] + [r for _, r in rounds]
                     if (p / "done").exists()}
@@ -726,7 +776,7 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
                 _refuse_stale(run_dir, json.loads(made_by.read_text()) if made_by.is_file() else {}, record(k))
 
     made: dict = {}
-    for name, seed in ((n, s) for n in sd["agents"] for s in seeds):
+    for name, seed in ((n, s) for n in sd["agents"] for s in row_seeds[n]):
         student, data_prev = Path(runs[name][seed]), Path(zarr_root)
         for k in range(1, sd["rounds"] + 1):
             data, run_dir = where(name, k, seed)
@@ -754,7 +804,7 @@ def _student_dagger_stage(exp: dict, out: Path, runs: dict, zarr_root: Path, tea
                                     steps=steps, progress=progress, student_from=student_from[seed].get(name),
                                     seed=seed)],
                               1, log, t_start)
-            made.setdefault(f"{name}+sdagger{k}", []).append(str(run_dir))
+            made.setdefault(f"{name}+sdagger{k}", []).append((seed, str(run_dir)))
             student, data_prev = run_dir, data
     return made
 

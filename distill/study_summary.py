@@ -248,7 +248,17 @@ def _train_extras_text(summary: dict) -> str:
     """How the rows' weights were kept and chosen (train.optim.ema_decay, train.choose), for the README's line."""
     tr = summary.get("train") or {}
     out = ""
-    if (tr.get("seeds") or 1) > 1:
+    pick = tr.get("choose_seed")
+    if pick:
+        names = summary.get("agents", {})
+        each = ", ".join(f"{names.get(row, {}).get('name', row)} {c['seed']}"
+                         for row, c in (pick.get("chosen") or {}).items())
+        out += (f"; every student row is the best of its {tr['seeds']} trainings (seeds 0-{tr['seeds'] - 1}) by mean "
+                f"DS driving alone over {pick['episodes']} episodes of the {pick['split']} split, and only that "
+                f"training is evaluated" + (f" (seed chosen: {each})" if each else "")
+                + ("; student-DAgger rounds start from the chosen training" if summary.get("student_dagger_config")
+                   else ""))
+    elif (tr.get("seeds") or 1) > 1:
         out += (f"; every student row is {tr['seeds']} trainings (seeds 0-{tr['seeds'] - 1}), each evaluated on the "
                 "same episodes")
     if tr.get("ema_decay"):

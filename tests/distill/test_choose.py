@@ -4,7 +4,7 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from distill.choose import ChooseError, choose_checkpoint, kept_checkpoints
+from distill.choose import ChooseError, choose_checkpoint, choose_training, kept_checkpoints
 from distill.teacher.checkpoint import checkpoint_sha256
 from distill.train import train
 
@@ -57,6 +57,50 @@ def test_the_reported_split_and_a_run_without_kept_checkpoints_are_refused(kept_
     assert r.exit_code == 1 and "has no kept checkpoints" in r.output and "--keep-every" in r.output
     r = CliRunner().invoke(app, ["distill", "choose", str(tmp_path / "none")])
     assert r.exit_code == 7 and "not found" in r.output
+
+
+def test_trainings_are_chosen_among_by_seed_the_lower_seed_on_a_tie(kept_run, tmp_path):
+    import shutil
+
+    from cli.main import app
+
+    # four "trainings": the run's two kept checkpoints, and a copy of each as seeds 2 and 3 (the same weights drive
+    # the same episodes the same way, so each copy ties with its original and the lower seed must win)
+    steps = [kept_run / "steps" / f"step-{k:06d}.pt" for k in (1, 2)]
+    runs = {0: steps[0], 1: steps[1]}
+    for seed, src in ((2, steps[0]), (3, steps[1])):
+        runs[seed] = tmp_path / f"seed{seed}.pt"
+        shutil.copy(src, runs[seed])
+    out = tmp_path / "choice"
+    res = choose_training(out, runs, **CHOICE)
+    rec = json.loads((out / "choice.json").read_text())
+    assert rec == json.loads(json.dumps(res))
+    ds = {r["seed"]: r["driving_score"]["mean"] for r in rec["seeds"]}
+    assert sorted(ds) == [0, 1, 2, 3] and ds[0] == ds[2] and ds[1] == ds[3]
+    assert [r["sha256"] for r in rec["seeds"]] == [checkpoint_sha256(runs[k]) for k in range(4)]
+    best = max(ds.values())
+    assert rec["chosen"] == {"seed": min(k for k, v in ds.items() if v == best), "run": str(runs[rec["chosen"]["seed"]])}
+    assert rec["chosen"]["seed"] in (0, 1)
+    assert all(len(list((out / f"seed-{k}" / "episodes").glob("*.json"))) == 1 for k in range(4))
+    assert (out / "choice.png").stat().st_size > 0
+
+    # by hand, with SEED=RUN: every seed is there, nothing is driven again, the same seed is named
+    episodes = sorted(out.rglob("episodes/*.json"))
+    stamps = [p.stat().st_mtime_ns for p in episodes]
+    r = CliRunner().invoke(app, ["distill", "choose-training", *[f"{k}={runs[k]}" for k in range(4)], "--out", str(out),
+                                 "--benchmark", "smoke", "--episodes", "1", "--max-steps", "6", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert f"chose seed {rec['chosen']['seed']} on smoke/val" in r.output
+    assert [p.stat().st_mtime_ns for p in episodes] == stamps
+
+    # a seed whose weights changed since it drove is refused, not reused; so is the reported split
+    shutil.copy(steps[1], runs[2])
+    with pytest.raises(ChooseError, match="seed 2 was driven with other weights"):
+        choose_training(out, runs, **CHOICE)
+    with pytest.raises(ChooseError, match="a training chosen on the episodes a figure is reported on"):
+        choose_training(tmp_path / "other", runs, **{**CHOICE, "split": "eval"})
+    r = CliRunner().invoke(app, ["distill", "choose-training", str(runs[0]), f"0={runs[1]}", "--out", str(out)])
+    assert r.exit_code == 2 and "seed 0 is given twice" in r.output
 
 
 def test_a_teacher_run_is_chosen_among_by_dagger_round(tmp_path):

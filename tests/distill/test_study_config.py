@@ -281,3 +281,19 @@ def test_the_study_compares_its_identity_late_adapters_with_their_starting_point
     exp = load_experiment("study")
     pairs = exp["eval"]["pairs"]
     assert ["adapters_late_identity", "student_frozen_teacher"] in pairs
+
+
+@pytest.mark.parametrize("seeds, section, needle", [
+    (2, {"episodes": 0}, "train.choose_seed.episodes must be an integer"),
+    (2, {"episodes": 3, "split": "eval"}, "the split the study reports on"),
+    (2, {"episodes": 3, "checkpoints": 2}, "unknown key.*checkpoints"),
+    (1, {"episodes": 3}, "train.choose_seed needs train.seeds >= 2")])
+def test_a_bad_choose_seed_section_is_refused_in_one_line(seeds, section, needle):
+    from distill.pipeline import ExperimentConfig
+    from schemas.config_loader import build
+
+    exp = load_experiment("tiny")
+    with pytest.raises(ConfigError, match=needle):
+        build(ExperimentConfig, {**exp, "train": {**exp["train"], "seeds": seeds, "choose_seed": section}}, "x")
+    good = build(ExperimentConfig, {**exp, "train": {**exp["train"], "seeds": 3, "choose_seed": {"episodes": 3}}}, "x")
+    assert good.train["choose_seed"] == {"episodes": 3, "split": "val"}

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from datatools.store import open_dataset, validate_dataset
-from distill.study_summary import readme_section
+from distill.study_summary import readme_section, seed_suffix
 
 from helpers import ROOT
 
@@ -262,3 +262,60 @@ def test_tiny_study_end_to_end(tmp_path):
     assert "| DriveAdapter | no | 2 x 2 |" in (out / "study" / "results.md").read_text()
     assert [[e.to_dict() for e in run] for run in load_row_runs(out / "study", "driveadapter")] == \
         [[e.to_dict() for e in load_episode_scores(out / "eval" / d)] for d in ("driveadapter", "driveadapter-seed1")]
+
+    # train.choose_seed: the same two trainings of every student row, each driven on 1 val episode (its chosen
+    # checkpoint, as train.choose makes it), and only the better one is evaluated; its student-DAgger round is
+    # the chosen training's. Everything was trained and evaluated above, so nothing is trained or driven on eval
+    pick = variant("pick", "student_dagger: {agents: [driveadapter], episodes: 1, rounds: 1}\n"
+                           "eval: {agents_with_rule: [driveadapter], pairs: [[driveadapter+rule, teacher+rule]]}\n"
+                           "train: {choose_seed: {episodes: 1}}")
+    r = subprocess.run([sys.executable, "-m", "cli.main", "study", "--experiment", pick, "--seeds", "2", "--out",
+                        str(out), "--quiet", "--json"], capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    got = json.loads(r.stdout)
+    # the four trainings, the chosen one's student-DAgger round and all five rows' evaluations are the ones above
+    assert sum(x.startswith("trained agent") for x in got["reused"]) == 5, got["reused"]
+    assert sum(x.startswith("closed-loop") for x in got["reused"]) == 5, got["reused"]
+    assert (out / "runs" / "driveadapter" / "last.pt").stat().st_mtime_ns == before
+    s3 = json.loads((out / "study" / "summary.json").read_text())
+    assert "choose_training" in s3["stage_seconds"]
+    picked = s3["train"]["choose_seed"]
+    assert {k: picked[k] for k in ("episodes", "split")} == {"episodes": 1, "split": "val"}
+    assert sorted(picked["chosen"]) == ["driveadapter", "student_frozen_teacher"]
+    for name, c in picked["chosen"].items():
+        choice = json.loads((out / "choice" / name / "choice.json").read_text())
+        assert [x["seed"] for x in choice["seeds"]] == [0, 1] and [x["episodes"] for x in choice["seeds"]] == [1, 1]
+        assert [x["run"] for x in choice["seeds"]] == [str(out / "runs" / f"{name}{sfx}" / "chosen.pt")
+                                                       for sfx in ("", "-seed1")]
+        best = max(choice["seeds"], key=lambda x: (x["driving_score"]["mean"], -x["seed"]))
+        assert c["seed"] == choice["chosen"]["seed"] == best["seed"]
+        assert c["driving_score"] == {str(x["seed"]): x["driving_score"] for x in choice["seeds"]}
+        assert (out / "choice" / name / "choice.png").stat().st_size > 0
+        sfx = seed_suffix(c["seed"])
+        # one run per row: the chosen training's evaluation, the one of the pooled study above
+        rows_of = {"student_frozen_teacher": [name], "driveadapter": [name, f"{name}+rule", f"{name}+sdagger1"]}[name]
+        for row in rows_of:
+            a = s3["agents"][row]
+            assert a["runs"] == 1, (row, a)
+            e = json.loads((out / "eval" / f"{row}{sfx}" / "summary.json").read_text())
+            assert abs(a["driving_score"]["mean"] - e["summary"]["driving_score"]) < 1e-9, row
+    assert sorted(got["runs"]) == sorted(["driveadapter", "driveadapter-seed1", "student_frozen_teacher",
+                                          "student_frozen_teacher-seed1",
+                                          f"driveadapter+sdagger1{seed_suffix(picked['chosen']['driveadapter']['seed'])}"])
+    text = readme_section(s3, "drivekit study")
+    assert "is the best of its 2 trainings" in text and "student-DAgger rounds start from the chosen" in text
+    # the same choice by hand: `drivekit distill choose-training` finds every seed driven and names the same seed;
+    # other settings are refused in one line
+    choice_dir = out / "choice" / "driveadapter"
+    def choose_by_hand(episodes: int):
+        return CliRunner().invoke(app, ["distill", "choose-training",
+                                        *[str(out / "runs" / f"driveadapter{sfx}" / "chosen.pt") for sfx in ("", "-seed1")],
+                                        "--out", str(choice_dir), "--episodes", str(episodes), "--max-steps", "30",
+                                        "--benchmark", "smoke", "--quiet"])
+
+    r = choose_by_hand(1)
+    assert r.exit_code == 0, r.stdout[-2000:]
+    assert f"chose seed {picked['chosen']['driveadapter']['seed']} on smoke/val" in r.stdout
+    r = choose_by_hand(2)
+    lines = [x for x in r.stderr.splitlines() if x.strip()]
+    assert r.exit_code == 1 and len(lines) == 1 and "other settings (differs in episodes)" in lines[0], r.stderr
