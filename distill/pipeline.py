@@ -166,12 +166,13 @@ def choose_section(c: dict, name: str, eval_split: str) -> dict:
     return _choice_section(c, "train.choose", ("checkpoints", "episodes"), "checkpoint", name, eval_split)
 
 
-def choose_seed_section(c: dict, seeds: int, name: str, eval_split: str) -> dict:
+def choose_seed_section(c: dict, name: str, eval_split: str, seeds: int | None = None) -> dict:
     """The experiment's `train.choose_seed:` section, checked: every training of a student row (train.seeds, at
-    least 2) drives `episodes` episodes of `split` (default val) alone, and the row is evaluated with the best one
-    only (distill/choose.py choose_training). The split the study reports on is refused."""
+    least 2, checked when `seeds` is given: the study's `--seeds` sets it after loading) drives `episodes`
+    episodes of `split` (default val) alone, and the row is evaluated with the best one only (distill/choose.py
+    choose_training). The split the study reports on is refused."""
     out = _choice_section(c, "train.choose_seed", ("episodes",), "training", name, eval_split)
-    if seeds < 2:
+    if seeds is not None and seeds < 2:
         raise ConfigError(f"experiment {name!r}: train.choose_seed needs train.seeds >= 2 (got {seeds}): there is "
                           "no training to choose among")
     return out
@@ -240,7 +241,7 @@ class ExperimentConfig:
         if self.train.get("choose"):
             self.train["choose"] = choose_section(self.train["choose"], self.name, self.eval.get("split", "eval"))
         if self.train.get("choose_seed"):
-            self.train["choose_seed"] = choose_seed_section(self.train["choose_seed"], self.train["seeds"], self.name,
+            self.train["choose_seed"] = choose_seed_section(self.train["choose_seed"], self.name,
                                                             self.eval.get("split", "eval"))
         if self.eval.get("pairs") is not None:
             self.eval["pairs"] = eval_pairs_section(self.eval["pairs"], self)
@@ -382,8 +383,8 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
     workers = int(workers or exp.get("workers", 1))
     bench = exp["benchmark"]
     if exp["train"].get("choose_seed"):  # `--seeds` sets train.seeds after the experiment was loaded
-        choose_seed_section(exp["train"]["choose_seed"], int(exp["train"].get("seeds", 1)), exp["name"],
-                            exp["eval"].get("split", "eval"))
+        choose_seed_section(exp["train"]["choose_seed"], exp["name"], exp["eval"].get("split", "eval"),
+                            seeds=int(exp["train"].get("seeds", 1)))
     # seconds per stage, summed over every run into OUT, killed ones included (a stage skipped on resume adds ~0)
     clock = StageClock(out / "stages.json")
     clocks.append(clock)

@@ -283,17 +283,27 @@ def test_the_study_compares_its_identity_late_adapters_with_their_starting_point
     assert ["adapters_late_identity", "student_frozen_teacher"] in pairs
 
 
-@pytest.mark.parametrize("seeds, section, needle", [
-    (2, {"episodes": 0}, "train.choose_seed.episodes must be an integer"),
-    (2, {"episodes": 3, "split": "eval"}, "the split the study reports on"),
-    (2, {"episodes": 3, "checkpoints": 2}, "unknown key.*checkpoints"),
-    (1, {"episodes": 3}, "train.choose_seed needs train.seeds >= 2")])
-def test_a_bad_choose_seed_section_is_refused_in_one_line(seeds, section, needle):
+@pytest.mark.parametrize("section, needle", [
+    ({"episodes": 0}, "train.choose_seed.episodes must be an integer"),
+    ({"episodes": 3, "split": "eval"}, "the split the study reports on"),
+    ({"episodes": 3, "checkpoints": 2}, "unknown key.*checkpoints")])
+def test_a_bad_choose_seed_section_is_refused_in_one_line(section, needle):
     from distill.pipeline import ExperimentConfig
     from schemas.config_loader import build
 
     exp = load_experiment("tiny")
     with pytest.raises(ConfigError, match=needle):
-        build(ExperimentConfig, {**exp, "train": {**exp["train"], "seeds": seeds, "choose_seed": section}}, "x")
+        build(ExperimentConfig, {**exp, "train": {**exp["train"], "seeds": 2, "choose_seed": section}}, "x")
     good = build(ExperimentConfig, {**exp, "train": {**exp["train"], "seeds": 3, "choose_seed": {"episodes": 3}}}, "x")
     assert good.train["choose_seed"] == {"episodes": 3, "split": "val"}
+
+
+def test_choose_seed_with_one_training_is_refused_before_any_work(tmp_path):
+    # train.seeds may come from `drivekit study --seeds N` after loading, so the study checks it when it starts
+    from distill.pipeline import run_study
+
+    exp = load_experiment("tiny")
+    exp["train"]["choose_seed"] = {"episodes": 1, "split": "val"}
+    with pytest.raises(ConfigError, match="train.choose_seed needs train.seeds >= 2 \\(got 1\\)"):
+        run_study(exp, tmp_path / "out", progress=False, log=lambda *a: None)
+    assert not (tmp_path / "out" / "teacher").exists()
