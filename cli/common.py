@@ -10,6 +10,7 @@ import io
 import json
 import logging
 import sys
+from typing import Annotated, Optional
 
 import typer
 from rich.console import Console, ConsoleDimensions
@@ -218,3 +219,13 @@ def print_training_choice(res: dict, out: str) -> None:
     console.print(f"chose seed {res['chosen']['seed']} on {s['benchmark']}/{s['split']}: {res['chosen']['run']} "
                   f"(drive it as distill:{res['chosen']['run']}); {out}/choice.json, {out}/choice.png",
                   highlight=False, soft_wrap=True)
+
+
+# the options of every choice made by driving (drivekit teacher choose, distill choose, distill choose-training):
+# `benchmark: ChoiceBenchmark = "default"` and so on, so the three commands say the same things the same way
+ChoiceBenchmark = Annotated[str, typer.Option(help="benchmark name (configs/benchmarks/NAME.yaml)")]
+ChoiceSplit = Annotated[str, typer.Option(help="benchmark split to choose on (never the one you report: eval)")]
+ChoiceMaxSteps = Annotated[Optional[int], typer.Option("--max-steps", min=1, help="cap on policy steps per episode")]
+ChoiceRule = Annotated[bool, typer.Option("--rule/--no-rule", help="apply the safety rule while choosing")]
+ChoiceWorkers = Annotated[int, typer.Option(min=1, help="simulator processes")]
+ChoiceQuiet = Annotated[bool, typer.Option(help="no progress bar")]

@@ -5,7 +5,9 @@ from typing import Optional
 
 import typer
 
-from cli.common import console, handle_errors, print_choice, print_training_choice, show_progress, training_seeds
+from cli.common import (ChoiceBenchmark, ChoiceMaxSteps, ChoiceQuiet, ChoiceRule, ChoiceSplit, ChoiceWorkers,
+                        console, handle_errors, print_choice,
+                        print_training_choice, show_progress, training_seeds)
 
 
 def register(app: typer.Typer) -> None:
@@ -132,13 +134,13 @@ def register(app: typer.Typer) -> None:
     @handle_errors
     def choose_cmd(
         run: str = typer.Argument(..., help="run folder of `drivekit distill train --keep-every K`"),
-        benchmark: str = typer.Option("default", help="benchmark name (configs/benchmarks/NAME.yaml)"),
-        split: str = typer.Option("val", help="benchmark split to choose on (never the one you report: eval)"),
+        benchmark: ChoiceBenchmark = "default",
+        split: ChoiceSplit = "val",
         episodes: int = typer.Option(27, min=1, help="episodes per kept checkpoint"),
-        max_steps: Optional[int] = typer.Option(450, "--max-steps", min=1, help="cap on policy steps per episode"),
-        rule: bool = typer.Option(False, "--rule/--no-rule", help="apply the safety rule while choosing"),
-        workers: int = typer.Option(1, min=1, help="simulator processes"),
-        quiet: bool = typer.Option(False, help="no progress bar"),
+        max_steps: ChoiceMaxSteps = 450,
+        rule: ChoiceRule = False,
+        workers: ChoiceWorkers = 1,
+        quiet: ChoiceQuiet = False,
     ) -> None:
         """Drive every kept checkpoint of RUN closed loop and copy the best (mean DS) to RUN/chosen.pt."""
         # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
@@ -154,13 +156,13 @@ def register(app: typer.Typer) -> None:
         runs: list[str] = typer.Argument(..., help="run folders (or checkpoints) of one recipe, seed 0 first: "
                                          "RUN's position is its seed unless given as SEED=RUN"),
         out: str = typer.Option(..., "--out", help="folder for each seed's episodes, choice.json and choice.png"),
-        benchmark: str = typer.Option("default", help="benchmark name (configs/benchmarks/NAME.yaml)"),
-        split: str = typer.Option("val", help="benchmark split to choose on (never the one you report: eval)"),
+        benchmark: ChoiceBenchmark = "default",
+        split: ChoiceSplit = "val",
         episodes: int = typer.Option(18, min=1, help="episodes per training"),
-        max_steps: Optional[int] = typer.Option(450, "--max-steps", min=1, help="cap on policy steps per episode"),
-        rule: bool = typer.Option(False, "--rule/--no-rule", help="apply the safety rule while choosing"),
-        workers: int = typer.Option(1, min=1, help="simulator processes"),
-        quiet: bool = typer.Option(False, help="no progress bar"),
+        max_steps: ChoiceMaxSteps = 450,
+        rule: ChoiceRule = False,
+        workers: ChoiceWorkers = 1,
+        quiet: ChoiceQuiet = False,
     ) -> None:
         """Drive each training closed loop on the same episodes and name the best (mean DS; the lower seed on a tie)."""
         # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast

@@ -5,7 +5,9 @@ from typing import List, Optional
 
 import typer
 
-from cli.common import console, handle_errors, print_choice, show_progress
+from cli.common import (ChoiceBenchmark, ChoiceMaxSteps, ChoiceQuiet, ChoiceRule, ChoiceSplit, ChoiceWorkers,
+                        console, handle_errors, print_choice,
+                        show_progress)
 
 teacher_app = typer.Typer(help="Train the privileged Roach teacher: behaviour cloning of the expert, DAgger.",
                           no_args_is_help=True)
@@ -98,13 +100,13 @@ def dagger(
 @handle_errors
 def choose_cmd(
     run: str = typer.Argument(..., help="teacher run folder of `drivekit teacher dagger` (its rounds.json)"),
-    benchmark: str = typer.Option("default", help="benchmark name (configs/benchmarks/NAME.yaml)"),
-    split: str = typer.Option("val", help="benchmark split to choose on (never the one you report: eval)"),
+    benchmark: ChoiceBenchmark = "default",
+    split: ChoiceSplit = "val",
     episodes: int = typer.Option(27, min=1, help="episodes per DAgger round"),
-    max_steps: Optional[int] = typer.Option(450, "--max-steps", min=1, help="cap on policy steps per episode"),
-    rule: bool = typer.Option(False, "--rule/--no-rule", help="apply the safety rule while choosing"),
-    workers: int = typer.Option(1, min=1, help="simulator processes"),
-    quiet: bool = typer.Option(False, help="no progress bar"),
+    max_steps: ChoiceMaxSteps = 450,
+    rule: ChoiceRule = False,
+    workers: ChoiceWorkers = 1,
+    quiet: ChoiceQuiet = False,
 ) -> None:
     """Drive every DAgger round's teacher of RUN closed loop and copy the best (mean DS) to RUN/chosen.pt."""
     # deferred: a command imports its stack when it runs, so `drivekit --help` and the other commands stay fast
