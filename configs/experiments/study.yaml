@@ -74,6 +74,9 @@ train:
   # lift of the two weak runs with it (weight-average-vs-step-240), each over 3 runs inside noise
   per_agent:
     bc_student: {student_gradient: all}   # it predicts actions, not a BEV: the action loss is what trains it
+  # not used here yet: `seeds: 3` with `choose_seed: {episodes: 18}` evaluates, per row, the one of three trainings
+  # that drives best on 18 val episodes (about 1 min a training here). On the seed-1 teacher DriveAdapter's chosen
+  # training drove 60.5 DS, 62% of its teacher + rule (results/study-pilots/teacher-seed1-all-rows)
 agents:                       # configs/distill/<name>.yaml
   - bc_student
   - student_frozen_teacher
