@@ -38,3 +38,20 @@ def agent_factory(spec: str):
         from distill.agent import DistillAgent
         return functools.partial(DistillAgent, arg), f"distill:{Path(arg).name}"
     raise DrivekitError(f"unknown agent {spec!r}; use {AGENT_HELP}")
+
+
+def agent_spec_sha256(spec: str) -> str | None:
+    """sha256 of the checkpoint agent `spec` drives with, without loading it (what its policy's `sha256` is); None
+    for the expert and the constant agent."""
+    kind, _, arg = spec.partition(":")
+    if not arg and spec.endswith(".pt"):
+        kind, arg = "teacher", spec
+    if kind == "teacher":
+        # deferred: a spec imports only what it names
+        from distill.teacher.checkpoint import checkpoint_sha256, teacher_path
+        return checkpoint_sha256(teacher_path(arg))
+    if kind == "distill":
+        # deferred: a spec imports only what it names
+        from distill.checkpoint import agent_sha256
+        return agent_sha256(arg)
+    return None

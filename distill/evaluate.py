@@ -32,11 +32,12 @@ class EvalResult:
     failures: list[str] = field(default_factory=list)
     out_dir: str | None = None
     videos: list[dict] = field(default_factory=list)  # {path, episode_id, outcome, same_as_eval, ...}
+    agent_sha256: str | None = None  # the checkpoint the agent drove with (a trained agent; None for the expert)
 
     def to_dict(self) -> dict:
-        return {"agent": self.agent, "benchmark": self.benchmark, "split": self.split, "use_rule": self.use_rule,
-                "summary": self.summary, "per_family": self.per_family, "failures": self.failures,
-                "videos": [v["path"] for v in self.videos]}
+        return {"agent": self.agent, "agent_sha256": self.agent_sha256, "benchmark": self.benchmark,
+                "split": self.split, "use_rule": self.use_rule, "summary": self.summary,
+                "per_family": self.per_family, "failures": self.failures, "videos": [v["path"] for v in self.videos]}
 
 
 def _family(scenario: str) -> str:
@@ -51,6 +52,7 @@ def evaluate_policy(policy_factory, benchmark: str, split: str = "eval", *, use_
     with the same outcome as in the evaluation)."""
     probe = policy_factory()
     name = agent_name or getattr(probe, "name", "agent")
+    sha = getattr(probe, "sha256", None)
     schema_cfg = getattr(probe, "schema_config", None)
     if schema_cfg is None and getattr(probe, "schema", None) is not None:
         schema_cfg = probe.schema.config  # a sensor-only agent drives with the sensors it was trained on
@@ -71,7 +73,7 @@ def evaluate_policy(policy_factory, benchmark: str, split: str = "eval", *, use_
     fams = sorted({_family(x.scenario) for x in scores})
     per_family = {f: summarize([x for x in scores if _family(x.scenario) == f]) for f in fams}
     res = EvalResult(name, benchmark, split, use_rule, summarize(scores), per_family, scores, s.failures,
-                     str(out_dir) if out_dir else None)
+                     str(out_dir) if out_dir else None, agent_sha256=sha)
     if out_dir is not None:
         write_eval(res, Path(out_dir))
         if videos > 0:

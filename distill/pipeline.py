@@ -24,7 +24,7 @@ from datatools.sim.benchmarks import load_benchmark
 from datatools.store import open_dataset
 from datatools.store.convert import convert_dataset
 from datatools.store.location import DatasetLocation
-from distill.agents import agent_factory  # the same agent specs as `drivekit eval`
+from distill.agents import agent_factory, agent_spec_sha256  # the same agent specs as `drivekit eval`
 from distill.checkpoint import agent_sha256, load_checkpoint
 from distill.choose import choose_checkpoint, choose_teacher_round, choose_training, kept_checkpoints, teacher_rounds
 from distill.config import DistillConfig
@@ -597,16 +597,11 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
     for row, agent_specs, rule in specs:
         for s, spec in agent_specs:
             folder = eval_dir / f"{row}{seed_suffix(s)}"
-            done = folder / "summary.json"
-            if done.exists():  # a resumed study keeps the rows it already evaluated
-                d = json.loads(done.read_text())
-                if d["summary"].get("episodes") == n_eval:
-                    vids = sorted((folder / "videos").glob("*.mp4"))
-                    results.append(EvalResult(d["agent"], d["benchmark"], d["split"], d["use_rule"], d["summary"],
-                                              d["per_family"], failures=d.get("failures", []),
-                                              videos=[{"path": str(v)} for v in vids]))
-                    reused.append(f"closed-loop results {folder}")
-                    continue
+            done = reusable_eval(folder, n_eval, spec)
+            if done is not None:  # a resumed study keeps the rows it already evaluated
+                results.append(done)
+                reused.append(f"closed-loop results {folder}")
+                continue
             name = row_name(row) + (f" (seed {s})" if len(agent_specs) > 1 or s else "")
             log(f"[4/5] closed loop: {name} ({'with' if rule else 'without'} rule), {n_eval} episodes")
             factory, _ = agent_factory(spec)
@@ -667,6 +662,25 @@ def _run_study(experiment, out, *, scale, workers, progress, log, results_dir, c
     return StudyResult(str(out), str(teacher), datasets, runs_by_name, str(out / "results.md"), str(out / "results.json"),
                        preview, time.perf_counter() - t_start, [r.to_dict() for r in results], study=study_files,
                        reused=reused)
+
+
+def reusable_eval(folder: Path, episodes: int, spec: str) -> EvalResult | None:
+    """The closed-loop result in `folder` when a resumed study may keep it: all `episodes` driven, by the weights
+    agent `spec` holds now (a folder that records none, written before evaluations recorded them, is trusted).
+    None: drive it (again): a run trained anew since, or a chosen checkpoint that changed, is never reported with
+    the episodes of the weights it replaced."""
+    done = Path(folder) / "summary.json"
+    if not done.is_file():
+        return None
+    d = json.loads(done.read_text())
+    if d["summary"].get("episodes") != episodes:
+        return None
+    if d.get("agent_sha256") and d["agent_sha256"] != agent_spec_sha256(spec):
+        return None
+    vids = sorted((Path(folder) / "videos").glob("*.mp4"))
+    return EvalResult(d["agent"], d["benchmark"], d["split"], d["use_rule"], d["summary"], d["per_family"],
+                      failures=d.get("failures", []), videos=[{"path": str(v)} for v in vids],
+                      agent_sha256=d.get("agent_sha256"))
 
 
 def _train_agents(jobs: list[dict], parallel: int, log, t_start: float) -> None:

@@ -311,7 +311,8 @@ def results_markdown(summary: dict) -> str:
               "success / collisions / off-road / timeouts / stuck count episodes."
               + (" A row of R x N episodes is R trainings (seeds), each driving the same N episodes: its means are "
                  "over trainings and episodes, its intervals resample both, and its counts are over all R x N."
-                 if any(a.get("runs", 1) > 1 for a in summary["agents"].values()) else ""), ""]
+                 if any(a.get("runs", 1) > 1 for a in summary["agents"].values()) else "")
+              + _chosen_training_text(summary), ""]
     deltas = summary.get("paired_deltas_vs_driveadapter") or {}
     if deltas:
         lines += ["Paired deltas, DriveAdapter minus each row, per episode (same seeds), DS:", "",
@@ -349,6 +350,19 @@ def results_markdown(summary: dict) -> str:
                          + f" | {_pair_verdict(ds['verdict'], a, b)} |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _chosen_training_text(summary: dict) -> str:
+    """With train.choose_seed: that each student row is one training, chosen on another split, and which."""
+    tr = summary.get("train") or {}
+    pick = tr.get("choose_seed")
+    if not pick or not pick.get("chosen"):
+        return ""
+    names = summary.get("agents", {})
+    each = ", ".join(f"{names.get(row, {}).get('name', row)} {c['seed']}" for row, c in pick["chosen"].items())
+    return (f" Each student row is one training: of its {tr.get('seeds')} (seeds 0-{(tr.get('seeds') or 1) - 1}), "
+            f"the one with the highest mean DS driving alone over {pick['episodes']} episodes of the {pick['split']} "
+            f"split (its +rule row drives it, its student-DAgger rows start from it); seeds chosen: {each}.")
 
 
 def _pair_verdict(verdict: str, a: str, b: str) -> str:

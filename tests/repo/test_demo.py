@@ -304,6 +304,9 @@ def test_tiny_study_end_to_end(tmp_path):
                                           f"driveadapter+sdagger1{seed_suffix(picked['chosen']['driveadapter']['seed'])}"])
     text = readme_section(s3, "drivekit study")
     assert "is the best of its 2 trainings" in text and "student-DAgger rounds start from the chosen" in text
+    md = (out / "study" / "results.md").read_text()
+    assert "Each student row is one training: of its 2 (seeds 0-1)" in md
+    assert f"DriveAdapter {picked['chosen']['driveadapter']['seed']}" in md.split("seeds chosen:")[1]
     # the same choice by hand: `drivekit distill choose-training` finds every seed driven and names the same seed;
     # other settings are refused in one line
     choice_dir = out / "choice" / "driveadapter"
