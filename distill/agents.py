@@ -11,9 +11,17 @@ AGENT_HELP = ("expert | constant | teacher:RUN_DIR_OR_PATH.pt | distill:RUN_DIR_
               "(a bare .pt path means teacher:PATH)")
 
 
+def _kind_and_arg(spec: str) -> tuple[str, str]:
+    """`KIND:ARG` split; a bare .pt path is `teacher:PATH`."""
+    kind, _, arg = spec.partition(":")
+    if not arg and spec.endswith(".pt"):
+        return "teacher", spec
+    return kind, arg
+
+
 def agent_factory(spec: str):
     """Returns (factory, display name)."""
-    kind, _, arg = spec.partition(":")
+    kind, arg = _kind_and_arg(spec)
     if spec == "expert":
         # deferred: a spec imports only the policy it names (the expert and the constant agent need no torch)
         from datatools.sim.expert import RuleBasedExpert
@@ -22,8 +30,6 @@ def agent_factory(spec: str):
         # deferred: a spec imports only the policy it names (the expert and the constant agent need no torch)
         from datatools.collect.baselines import ConstantPolicy
         return functools.partial(ConstantPolicy, 0.3, 0.0), "constant"
-    if not arg and spec.endswith(".pt"):
-        kind, arg = "teacher", spec
     if kind == "teacher":
         # deferred: a spec imports only the policy it names (the expert and the constant agent need no torch)
         from distill.teacher.checkpoint import teacher_path
@@ -43,9 +49,7 @@ def agent_factory(spec: str):
 def agent_spec_sha256(spec: str) -> str | None:
     """sha256 of the checkpoint agent `spec` drives with, without loading it (what its policy's `sha256` is); None
     for the expert and the constant agent."""
-    kind, _, arg = spec.partition(":")
-    if not arg and spec.endswith(".pt"):
-        kind, arg = "teacher", spec
+    kind, arg = _kind_and_arg(spec)
     if kind == "teacher":
         # deferred: a spec imports only what it names
         from distill.teacher.checkpoint import checkpoint_sha256, teacher_path

@@ -106,14 +106,18 @@ def _refuse(root: Path, split: str) -> None:
         raise NotFoundError(f"run folder {root} not found")
 
 
-def _settings_checked(record: Path, settings: dict, again: str) -> None:
-    """Refuse a choice record made with other settings than `settings` (`again`: what to remove to start over)."""
-    if record.is_file():
-        before = json.loads(record.read_text()).get("settings")
-        if before != settings:
-            diff = sorted(k for k in settings if (before or {}).get(k) != settings[k])
-            raise ChooseError(f"{record} holds a choice made with other settings (differs in {', '.join(diff)}); "
-                              f"choose with the same ones or remove {again}")
+def _settings_checked(record: Path, settings: dict, again: str) -> dict:
+    """The choice record in `record` ({} when there is none), refused when made with other settings than
+    `settings` (`again`: what to remove to start over)."""
+    if not record.is_file():
+        return {}
+    made = json.loads(record.read_text())
+    before = made.get("settings")
+    if before != settings:
+        diff = sorted(k for k in settings if (before or {}).get(k) != settings[k])
+        raise ChooseError(f"{record} holds a choice made with other settings (differs in {', '.join(diff)}); "
+                          f"choose with the same ones or remove {again}")
+    return made
 
 
 def _drive_each(candidates, *, key: str, folder, record: Path, settings: dict, benchmark: str, split: str,
@@ -193,14 +197,13 @@ def choose_training(out: str | os.PathLike, runs: dict[int, str | os.PathLike], 
     settings = {"benchmark": benchmark, "split": split, "episodes": episodes, "max_steps": max_steps,
                 "use_rule": use_rule}
     record = root / "choice.json"
-    _settings_checked(record, settings, str(root))
+    made = _settings_checked(record, settings, str(root))
     shas = {seed: agent_sha256(run) for seed, run in runs.items()}
-    if record.is_file():
-        for r in json.loads(record.read_text()).get("seeds", []):
-            seed = r["seed"]
-            if seed in shas and r.get("sha256") != shas[seed]:
-                raise ChooseError(f"{record}: seed {seed} was driven with other weights than {runs[seed]} holds "
-                                  f"now; remove {root / f'seed-{seed}'} and {record} to drive it again")
+    for r in made.get("seeds", []):
+        seed = r["seed"]
+        if seed in shas and r.get("sha256") != shas[seed]:
+            raise ChooseError(f"{record}: seed {seed} was driven with other weights than {runs[seed]} holds now; "
+                              f"remove {root / f'seed-{seed}'} and {record} to drive it again")
     rows = _drive_each([(seed, functools.partial(DistillAgent, str(run), num_threads=1),
                          {"run": str(run), "sha256": shas[seed]}) for seed, run in sorted(runs.items())],
                        key="seed", folder=lambda n: root / f"seed-{n}", record=record, settings=settings,
